@@ -1,0 +1,79 @@
+"""The actor contract shared by every method, and the isotropic Gaussian policy around it.
+
+A method's network is a Flax Linen module applied to ONE env's :class:`hepn_jax.envs.base.Obs`
+(N agents; the trainer vmaps over envs) that returns ``(mean, aux)``: the (N, n) world-frame
+action mean and a dict of scalars the losses need (for HEPN: ``partition_loss``).
+
+The policy distribution is a Gaussian with that mean and ONE shared, state-independent log-std
+(isotropic, so log pi(Q a | Q s) = log pi(a | s)). Log-probs are of the unsquashed sample; the
+environment squashes by norm.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from hepn_jax.envs.base import Obs
+
+Params = Any
+
+
+def gaussian_log_prob(action: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Sum over the n action components of an isotropic Gaussian log-density, shape (N,)."""
+    n = action.shape[-1]
+    z2 = jnp.sum(jnp.square(action - mean), axis=-1) * jnp.exp(-2.0 * log_std)
+    return -0.5 * z2 - n * log_std - 0.5 * n * math.log(2.0 * math.pi)
+
+
+def gaussian_entropy(log_std: jax.Array, n: int) -> jax.Array:
+    return n * (log_std + 0.5 * math.log(2.0 * math.pi * math.e))
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """A network plus the shared-log-std Gaussian. Methods with special sampling subclass this.
+
+    ``extras`` is whatever ``sample`` must hand to ``evaluate`` through the rollout buffer
+    (empty for most methods; the sampled DAG for GCS).
+    """
+
+    name: str
+    module: nn.Module
+    init_log_std: float = -0.5
+
+    def init(self, key: jax.Array, obs: Obs) -> Params:
+        return {"net": self.module.init(key, obs), "log_std": jnp.asarray(self.init_log_std, jnp.float32)}
+
+    def mean(self, params: Params, obs: Obs):
+        """(mean (N, n), aux dict) for one env."""
+        return self.module.apply(params["net"], obs)
+
+    def sample(self, params: Params, obs: Obs, key: jax.Array):
+        """(action (N, n), log_prob (N,), extras) for one env."""
+        mean, _ = self.mean(params, obs)
+        action = mean + jnp.exp(params["log_std"]) * jax.random.normal(key, mean.shape)
+        return action, gaussian_log_prob(action, mean, params["log_std"]), {}
+
+    def evaluate(self, params: Params, obs: Obs, action: jax.Array, extras: Any):
+        """(log_prob (N,), entropy (N,), aux) of a stored action under the current params."""
+        mean, aux = self.mean(params, obs)
+        log_prob = gaussian_log_prob(action, mean, params["log_std"])
+        entropy = jnp.broadcast_to(gaussian_entropy(params["log_std"], action.shape[-1]), log_prob.shape)
+        return log_prob, entropy, aux
+
+    def extra_loss(self, aux: dict, advantages: jax.Array, hparams: dict):
+        """Method-specific loss added to the actor loss, for one env: (scalar, metrics dict).
+
+        ``advantages`` (N,) are the normalised advantages of that env's agents; ``hparams`` the
+        traced training scalars (``partition_coef``, ...). Default: the partition loss if the
+        network reports one.
+        """
+        if "partition_loss" in aux:
+            loss = aux["partition_loss"]
+            return hparams["partition_coef"] * loss, {"partition_loss": loss}
+        return jnp.zeros(()), {}
