@@ -13,22 +13,51 @@ ARENAS = ("disk", "square", "torus")
 _EPS = 1e-12
 
 
+def sum_sq(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
+    """Sum of squares along ``axis``. A short last axis (n <= 4) is summed by explicit slices,
+    which XLA fuses with the surrounding element-wise code; a reduce op would split the fusion
+    (on CPU every such reduce became its own kernel, making the dynamics ~5x slower)."""
+    if axis in (-1, v.ndim - 1) and v.shape[-1] <= 4:
+        sq = v[..., 0] * v[..., 0]
+        for i in range(1, v.shape[-1]):
+            sq = sq + v[..., i] * v[..., i]
+        return sq[..., None] if keepdims else sq
+    return jnp.sum(v * v, axis=axis, keepdims=keepdims)
+
+
+def dot(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Inner product over the last axis (broadcasting), fused like :func:`sum_sq`."""
+    a, b = jnp.broadcast_arrays(a, b)
+    if a.shape[-1] <= 4:
+        out = a[..., 0] * b[..., 0]
+        for i in range(1, a.shape[-1]):
+            out = out + a[..., i] * b[..., i]
+        return out
+    return jnp.sum(a * b, axis=-1)
+
+
 def safe_norm(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
     """Euclidean norm with a finite gradient at zero (coincident agents must not give NaN)."""
-    sq = jnp.sum(v * v, axis=axis, keepdims=keepdims)
+    sq = sum_sq(v, axis=axis, keepdims=keepdims)
     safe = jnp.where(sq > _EPS, sq, 1.0)
     return jnp.where(sq > _EPS, jnp.sqrt(safe), 0.0)
 
 
+def _cap_scale(v: jax.Array, cap: float) -> jax.Array:
+    """min(1, cap / |v|) per vector (keepdims), via rsqrt and without dividing by zero."""
+    sq = sum_sq(v, keepdims=True)
+    over = sq > cap * cap
+    return jnp.where(over, cap * jax.lax.rsqrt(jnp.where(over, sq, 1.0)), 1.0)
+
+
 def squash_action(u: jax.Array) -> jax.Array:
     """Scale each action vector by min(1, 1/|u|): norm <= 1, direction kept (never per axis)."""
-    norm = safe_norm(u, keepdims=True)
-    return u * jnp.minimum(1.0, 1.0 / jnp.maximum(norm, 1e-12))
+    return u * _cap_scale(u, 1.0)
 
 
 def clip_speed(v: jax.Array, max_speed: float) -> jax.Array:
-    norm = safe_norm(v, keepdims=True)
-    return v * jnp.minimum(1.0, max_speed / jnp.maximum(norm, 1e-12))
+    """Scale each velocity by min(1, max_speed/|v|) (by norm, never per axis)."""
+    return v * _cap_scale(v, max_speed)
 
 
 def sample_in_arena(key: jax.Array, shape: tuple[int, ...], n: int, arena: str, size: float,
@@ -48,39 +77,69 @@ def sample_in_arena(key: jax.Array, shape: tuple[int, ...], n: int, arena: str, 
     return jax.random.uniform(kd, shape + (n,), minval=-half, maxval=half)
 
 
+def _split(v: jax.Array) -> list[jax.Array]:
+    return [v[..., i] for i in range(v.shape[-1])]
+
+
+def _sq(c: list[jax.Array]) -> jax.Array:
+    out = c[0] * c[0]
+    for ci in c[1:]:
+        out = out + ci * ci
+    return out
+
+
+def _boundary_components(p: list, v: list, arena: str, size: float):
+    """:func:`apply_boundary` on per-axis component arrays (all ops element-wise, one fusion)."""
+    if arena == "disk":
+        sq = _sq(p)
+        outside = sq > size * size
+        inv = jax.lax.rsqrt(jnp.where(outside, sq, 1.0))
+        normal = [pi * inv for pi in p]                                 # unit normal where outside
+        p = [jnp.where(outside, ni * size, pi) for ni, pi in zip(normal, p)]
+        v_out = sum(vi * ni for vi, ni in zip(v, normal))
+        hit = outside & (v_out > 0)
+        v = [jnp.where(hit, vi - v_out * ni, vi) for vi, ni in zip(v, normal)]
+        return p, v
+    half = size
+    if arena == "square":
+        v = [jnp.where(((pi > half) & (vi > 0)) | ((pi < -half) & (vi < 0)), 0.0, vi)
+             for pi, vi in zip(p, v)]
+        return [jnp.clip(pi, -half, half) for pi in p], v
+    if arena == "torus":
+        return [jnp.mod(pi + half, 2.0 * half) - half for pi in p], v
+    raise ValueError(f"arena must be one of {ARENAS}, got {arena!r}")
+
+
 def apply_boundary(pos: jax.Array, vel: jax.Array, arena: str, size: float):
     """Project positions back into the arena and remove the outward velocity component.
 
     ``size``: disk radius or half side. The torus wraps positions instead.
     """
-    if arena == "disk":
-        r = safe_norm(pos, keepdims=True)
-        outside = r > size
-        normal = pos / jnp.maximum(r, 1e-12)
-        pos = jnp.where(outside, normal * size, pos)
-        v_out = jnp.sum(vel * normal, axis=-1, keepdims=True)
-        vel = jnp.where(outside & (v_out > 0), vel - v_out * normal, vel)
-        return pos, vel
-    half = size
-    if arena == "square":
-        hit_hi, hit_lo = pos > half, pos < -half
-        pos = jnp.clip(pos, -half, half)
-        vel = jnp.where((hit_hi & (vel > 0)) | (hit_lo & (vel < 0)), 0.0, vel)
-        return pos, vel
-    if arena == "torus":
-        return jnp.mod(pos + half, 2.0 * half) - half, vel
-    raise ValueError(f"arena must be one of {ARENAS}, got {arena!r}")
+    p, v = _boundary_components(_split(pos), _split(vel), arena, size)
+    return jnp.stack(p, axis=-1), jnp.stack(v, axis=-1)
 
 
 def integrate(pos, vel, action, *, arena: str, size: float, dt: float, substeps: int,
               damping: float, accel: float, max_speed: float):
-    """Holonomic double integrator: ``substeps`` Euler steps of length ``dt`` (unrolled)."""
-    u = squash_action(action)
+    """Holonomic double integrator: ``substeps`` Euler steps of length ``dt`` (unrolled).
+
+    Runs on per-axis component arrays so every operation is element-wise on one shape and XLA
+    fuses all sub-steps into a single loop (about 10x faster on CPU than (..., n) arrays, whose
+    norms become separate reduce kernels). Mathematically identical to applying, per sub-step,
+    ``clip_speed((1 - damping) v + accel u dt)``, ``x + v dt`` and :func:`apply_boundary`.
+    """
+    u = _split(squash_action(action))
+    p, v = _split(pos), _split(vel)
+    cap = max_speed * max_speed
     for _ in range(substeps):  # static, small: unrolled so XLA fuses the whole step
-        vel = clip_speed((1.0 - damping) * vel + accel * u * dt, max_speed)
-        pos = pos + vel * dt
-        pos, vel = apply_boundary(pos, vel, arena, size)
-    return pos, vel
+        v = [(1.0 - damping) * vi + (accel * dt) * ui for vi, ui in zip(v, u)]
+        sq = _sq(v)
+        over = sq > cap
+        scale = jnp.where(over, max_speed * jax.lax.rsqrt(jnp.where(over, sq, 1.0)), 1.0)
+        v = [vi * scale for vi in v]
+        p = [pi + vi * dt for pi, vi in zip(p, v)]
+        p, v = _boundary_components(p, v, arena, size)
+    return jnp.stack(p, axis=-1), jnp.stack(v, axis=-1)
 
 
 def displacement(src: jax.Array, dst: jax.Array, arena: str, size: float) -> jax.Array:

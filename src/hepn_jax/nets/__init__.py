@@ -1,0 +1,148 @@
+"""Every policy network of the paper, built by name: ``make(method, **config) -> Policy``.
+
+=========  ==================================================  ===========================
+method     network (module)                                    notes
+=========  ==================================================  ===========================
+hepn       HEPN (nets.hepn.HEPN)                               partition loss in aux
+epn        HEPN without hierarchy (``hierarchical=False``)     ablation, Table 1
+hpn        hierarchy without equivariance (nets.hpn.HPN)       ablation, Table 1
+gpn        GraphSAGE (nets.graphsage.GraphSAGE)                ablation = GraphSAGE (paper)
+graphsage  GraphSAGE, two mean-aggregator layers               baseline
+mlp        MAPPO MLP actor on obs.flat (nets.mlp.MLPActor)     baseline
+esp        the MLP actor as ``ESPPolicy`` (group, coef)        trainer adds augmentation
+gcs        DAG generator + sequential actor (``GCSPolicy``)    generator loss in extra_loss
+=========  ==================================================  ===========================
+
+Every method takes ``init_log_std`` (default -0.5, the shared Gaussian log-std's initial value)
+besides its own fields (:func:`defaults` lists them). Unknown methods, unknown fields and invalid
+values raise ``ValueError`` naming the field and the allowed values, before anything is traced.
+``make_critic(**config)`` builds the centralised MAPPO critic shared by every method.
+HEPN/EPN/HPN are imported lazily so this module imports even while they are being edited.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+from hepn_jax.nets.api import Policy
+
+METHODS = ("hepn", "epn", "hpn", "gpn", "mlp", "esp", "graphsage", "gcs")
+_ACTIVATIONS = ("relu", "tanh", "silu")
+
+
+def _fail(field: str, value: Any, allowed: str):
+    raise ValueError(f"invalid config: {field}={value!r}; allowed: {allowed}")
+
+
+def _int(lo: int) -> Callable:
+    def check(field, v):
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+            _fail(field, v, f"an integer >= {lo}")
+    return check
+
+
+def _choice(*options) -> Callable:
+    def check(field, v):
+        if not isinstance(v, type(options[0])) or v not in options:
+            _fail(field, v, " | ".join(map(str, options)))
+    return check
+
+
+def _number(lo: float = -math.inf) -> Callable:
+    def check(field, v):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < lo:
+            _fail(field, v, "a finite number" + (f" >= {lo}" if lo > -math.inf else ""))
+    return check
+
+
+# field -> (default, validator), per method family (defaults must match the classes').
+_COMMON = {"init_log_std": (-0.5, _number())}
+_MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS))}
+_SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
+         "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
+         "normalise": (True, _choice(True, False))}
+_ESP = {**_MLP, "group": ("c4", _choice("c4", "d4", "random")), "group_size": (4, _int(1)),
+        "consistency_coef": (0.1, _number(0.0))}
+_GCS = {**_MLP, "gen_hidden": (64, _int(1)), "gcs_coef": (1.0, _number(0.0)),
+        "acyclic_coef": (1.0, _number(0.0)),
+        "acyclicity": ("none", _choice("none", "notears", "poly"))}
+
+
+def _core_fields(method: str) -> dict:
+    """Fields of nets-core's config dataclasses (validated by their ``validate``)."""
+    if method == "hpn":
+        from hepn_jax.nets.hpn import HPNConfig as cfg
+    else:
+        from hepn_jax.nets.hepn import HEPNConfig as cfg
+    fields = {f.name: (f.default, None) for f in dataclasses.fields(cfg)}
+    if method == "epn":
+        fields.pop("hierarchical", None)
+    return fields
+
+
+def _fields(method: str) -> dict:
+    own = {"mlp": _MLP, "esp": _ESP, "graphsage": _SAGE, "gpn": _SAGE, "gcs": _GCS}
+    return {**_COMMON, **(own[method] if method in own else _core_fields(method))}
+
+
+def defaults(method: str) -> dict:
+    """The config fields ``make(method, ...)`` accepts, with their defaults."""
+    _check_method(method)
+    return {k: d for k, (d, _) in _fields(method).items()}
+
+
+def _check_method(method):
+    if method not in METHODS:
+        _fail("method", method, " | ".join(METHODS))
+
+
+def _validated(method: str, config: dict) -> dict:
+    fields = _fields(method)
+    for key, value in config.items():
+        if key not in fields:
+            _fail(key, value, f"a config field of '{method}': " + ", ".join(sorted(fields)))
+        check = fields[key][1]
+        if check is not None:
+            check(key, value)
+    return {**{k: d for k, (d, _) in fields.items()}, **config}
+
+
+def make(method: str, **config) -> Policy:
+    """The Policy of ``method`` (see the module table) with ``config`` overriding defaults."""
+    _check_method(method)
+    cfg = _validated(method, config)
+    log_std = float(cfg.pop("init_log_std"))
+    if method in ("hepn", "epn", "hpn"):
+        from hepn_jax.nets import hepn
+        return Policy(method, hepn.build(method, **cfg), log_std)
+    if method in ("mlp", "esp"):
+        from hepn_jax.nets.mlp import MLPActor
+        module = MLPActor(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"))
+        if method == "mlp":
+            return Policy(method, module, log_std)
+        from hepn_jax.nets.esp import ESPPolicy
+        return ESPPolicy(method, module, log_std, **cfg)
+    if method in ("graphsage", "gpn"):
+        from hepn_jax.nets.graphsage import GraphSAGE
+        return Policy(method, GraphSAGE(**cfg), log_std)
+    from hepn_jax.nets.gcs import GCSNet, GCSPolicy
+    module = GCSNet(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"), cfg.pop("gen_hidden"))
+    return GCSPolicy(method, module, log_std, **cfg)
+
+
+_CRITIC = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
+           "activation": ("relu", _choice(*_ACTIVATIONS))}
+
+
+def make_critic(**config):
+    """The centralised MAPPO critic (nets.critic.Critic): fields hidden=64, layers=2, activation."""
+    from hepn_jax.nets.critic import Critic, CriticNet
+    for key, value in config.items():
+        if key not in _CRITIC:
+            _fail(key, value, "a critic config field: " + ", ".join(sorted(_CRITIC)))
+        _CRITIC[key][1](key, value)
+    return Critic(CriticNet(**config))
+
+
+__all__ = ["METHODS", "Policy", "defaults", "make", "make_critic"]

@@ -1,0 +1,269 @@
+"""Resource Collection: N agents mine K resource pools while avoiding each other and obstacles.
+
+The paper names this task but gives no rules and its source (HEPN ref [1]) was not found, so the
+rules below are THIS PROJECT'S DESIGN (spec: envs.md, "Resource Collection"):
+
+* N agents are discs of radius ``agent_radius`` (1) with the shared holonomic dynamics; K =
+  ``num_pools`` (3) pools are discs of radius ``pool_radius`` (5) holding ``pool_capacity`` (800)
+  units each; ``num_obstacles`` (3) static obstacles are discs of radius ``obstacle_radius`` (4).
+  Obstacles only penalise: agents pass through them (no contact forces).
+* Placement at reset: pools first, then obstacles, each fully inside the arena and at least
+  ``placement_gap`` (2, one agent diameter, so an agent in a pool never touches an obstacle) from
+  every disc placed before it. Each disc draws ``placement_candidates`` (64) uniform candidates
+  and keeps the first one that clears all earlier discs (fixed-shape rejection sampling in a
+  ``lax.scan``; selection depends on distances only, so the layout's law is rotation invariant
+  on the disk and invariant under the square's symmetries). The constructor raises ``ValueError``
+  unless, for every disc, the arena volume excluded by the discs before it is at most
+  ``placement_max_fill`` (0.5) of the volume its centre may take; then a candidate is rejected
+  with probability <= 0.5 and all 64 fail with probability <= 2^-64 (in that case the candidate
+  with the largest clearance is kept).
+* Mining: agent i is in pool k when |x_i - c_k| < pool_radius (pools never overlap, so at most one
+  pool). Pool k with n_k agents inside and R_k units left yields min(n_k * mine_rate, R_k) units
+  this step, split equally between its n_k agents: each removes min(rate, R_k / n_k), so a lone
+  agent removes min(1, remaining), the rule is permutation-invariant and deterministic, and the
+  total never exceeds what remains. The team gets ``mine_reward`` (+1) per unit mined.
+* Collisions, evaluated after the move: -``collision_penalty`` (1) per unordered agent pair with
+  centre distance < 2 * agent_radius (counted once per pair; coincident agents count, without
+  NaN) and -``obstacle_penalty`` (1) per agent overlapping at least one obstacle (centre distance
+  < agent_radius + obstacle_radius).
+* Shaping: -``shaping_coef`` (0.01) times the mean over agents of the centre distance to the
+  nearest pool that is non-empty after this step's mining (the nearest pool of all once every pool
+  is empty). The episode terminates when every pool is empty.
+* Observations: x = [pos, vel, vector to each pool centre (pool order fixed at reset), vector to
+  the nearest obstacle centre] (M = K + 3); h = [each pool's remaining fraction, in-pool flag
+  (inside a non-empty pool, i.e. mining), centre distance to the nearest obstacle] (D = K + 2).
+  With no obstacles the obstacle vector is zero and its distance the arena diameter. The flat
+  vector is [pos, vel, k nearest neighbours' relative pos, relative vel, pool vectors, obstacle
+  vector] and scalars [h, neighbour valid flags]; the global state holds every position, velocity,
+  pool and obstacle centre (vectors) and the remaining fractions, in-pool flags and obstacle
+  distances (scalars).
+* Metrics per step: ``mined`` (units), ``agent_collisions`` (pairs), ``obstacle_collisions``
+  (agents), ``pool_dist`` (the shaping distance: behaviour metric of paper Table 3, read at steps
+  50/100/200) and ``remaining`` (fraction of all units left).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from hepn_jax.envs import geometry as geo
+from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
+from hepn_jax.envs.rendezvous import _RANK_GATHER_MAX_N, ranked_neighbours
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectionConfig(WorldConfig):
+    """Resource Collection constants (this project's design); every number is a default."""
+
+    num_pools: int = 3
+    pool_radius: float = 5.0
+    pool_capacity: float = 800.0
+    num_obstacles: int = 3
+    obstacle_radius: float = 4.0
+    agent_radius: float = 1.0
+    mine_rate: float = 1.0               # units an agent removes per step from a non-empty pool
+    mine_reward: float = 1.0             # team reward per unit mined
+    collision_penalty: float = 1.0       # per overlapping agent pair per step
+    obstacle_penalty: float = 1.0        # per agent overlapping an obstacle per step
+    shaping_coef: float = 0.01           # times the mean distance to the nearest non-empty pool
+    placement_gap: float = 2.0           # clearance between any two placed discs
+    placement_candidates: int = 64       # rejection-sampling candidates per disc
+    placement_max_fill: float = 0.5      # max excluded fraction of the arena for any disc
+
+    @property
+    def disc_radii(self) -> tuple[float, ...]:
+        """Radii of the placed discs in placement order: pools, then obstacles."""
+        return (self.pool_radius,) * self.num_pools + (self.obstacle_radius,) * self.num_obstacles
+
+    def validate(self) -> "CollectionConfig":
+        super().validate()
+        if not isinstance(self.num_pools, int) or self.num_pools < 1:
+            _fail("num_pools", self.num_pools, "an integer >= 1")
+        if not isinstance(self.num_obstacles, int) or self.num_obstacles < 0:
+            _fail("num_obstacles", self.num_obstacles, "an integer >= 0")
+        for name in ("pool_radius", "pool_capacity", "obstacle_radius", "agent_radius",
+                     "mine_rate"):
+            if not getattr(self, name) > 0:
+                _fail(name, getattr(self, name), "a number > 0")
+        for name in ("mine_reward", "collision_penalty", "obstacle_penalty", "shaping_coef",
+                     "placement_gap"):
+            if not getattr(self, name) >= 0:
+                _fail(name, getattr(self, name), "a number >= 0")
+        if not isinstance(self.placement_candidates, int) or self.placement_candidates < 1:
+            _fail("placement_candidates", self.placement_candidates, "an integer >= 1")
+        if not 0 < self.placement_max_fill < 1:
+            _fail("placement_max_fill", self.placement_max_fill, "0 < placement_max_fill < 1")
+        for name in ("pool_radius", "obstacle_radius"):
+            if getattr(self, name) >= self.arena_size:
+                _fail(name, getattr(self, name), f"a number < arena_size={self.arena_size}")
+        self._check_placement()
+        return self
+
+    def _check_placement(self) -> None:
+        radii, n = self.disc_radii, self.dim
+        ball = math.pi ** (n / 2) / math.gamma(n / 2 + 1)
+        for j, r in enumerate(radii):
+            free = self.arena_size - r
+            region = ball * free ** n if self.arena == "disk" else (2 * free) ** n
+            blocked = sum(ball * (radii[i] + r + self.placement_gap) ** n for i in range(j))
+            if blocked > self.placement_max_fill * region:
+                raise ValueError(
+                    f"invalid config: num_pools={self.num_pools}, num_obstacles="
+                    f"{self.num_obstacles} (pool_radius={self.pool_radius}, obstacle_radius="
+                    f"{self.obstacle_radius}, placement_gap={self.placement_gap}) cannot be "
+                    f"placed without overlap in the {self.arena} arena of arena_size="
+                    f"{self.arena_size}: disc {j} would see {blocked / region:.0%} of its "
+                    f"region excluded; allowed: at most placement_max_fill="
+                    f"{self.placement_max_fill} (use fewer or smaller discs or a larger arena)")
+
+
+@struct.dataclass
+class CollectionWorld:
+    """Everything dynamic in one Resource Collection env.
+
+    pos, vel (N, n): agents; pools (K, n): pool centres; remaining (K,): units left per pool;
+    obstacles (O, n): obstacle centres; t: int32 step counter.
+    """
+
+    pos: jax.Array
+    vel: jax.Array
+    pools: jax.Array
+    remaining: jax.Array
+    obstacles: jax.Array
+    t: jax.Array
+
+    def transform(self, q: jax.Array) -> "CollectionWorld":
+        """The world with the orthogonal map ``q`` applied to every vector."""
+        return self.replace(pos=self.pos @ q.T, vel=self.vel @ q.T, pools=self.pools @ q.T,
+                            obstacles=self.obstacles @ q.T)
+
+
+def place_discs(key: jax.Array, radii: tuple[float, ...], gap: float, arena: str, size: float,
+                dim: int, candidates: int) -> jax.Array:
+    """Centres (E, dim) of discs with ``radii``, inside the arena and ``gap`` apart (see module)."""
+    radii_arr = jnp.asarray(radii, jnp.float32)
+    count = len(radii)
+
+    def place(carry, inp):
+        centres, placed = carry
+        j, k = inp
+        r = radii_arr[j]
+        cand = geo.sample_in_arena(k, (candidates,), dim, arena, size, margin=r)
+        dist = geo.safe_norm(cand[:, None, :] - centres[None, :, :])           # (C, E)
+        clear = jnp.where(placed[None, :], dist - radii_arr[None, :] - r - gap, jnp.inf)
+        worst = jnp.min(clear, axis=1)
+        ok = worst >= 0
+        pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(worst))
+        return (centres.at[j].set(cand[pick]), placed.at[j].set(True)), None
+
+    init = (jnp.zeros((count, dim), jnp.float32), jnp.zeros((count,), bool))
+    (centres, _), _ = jax.lax.scan(place, init, (jnp.arange(count), jax.random.split(key, count)))
+    return centres
+
+
+class Collection(SwarmEnv):
+    """Resource Collection task; ``pipeline_state`` is a :class:`CollectionWorld`."""
+
+    config_cls = CollectionConfig
+    metric_names = ("mined", "agent_collisions", "obstacle_collisions", "pool_dist", "remaining")
+
+    def _init_world(self, key: jax.Array) -> CollectionWorld:
+        c = self.config
+        ka, kd = jax.random.split(key)
+        pos = geo.sample_in_arena(ka, (c.num_agents,), c.dim, c.arena, c.arena_size)
+        discs = place_discs(kd, c.disc_radii, c.placement_gap, c.arena, c.arena_size, c.dim,
+                            c.placement_candidates)
+        return CollectionWorld(
+            pos=pos, vel=jnp.zeros_like(pos), pools=discs[:c.num_pools],
+            remaining=jnp.full((c.num_pools,), c.pool_capacity, jnp.float32),
+            obstacles=discs[c.num_pools:], t=jnp.zeros((), jnp.int32))
+
+    def _pool_geometry(self, world: CollectionWorld):
+        """Vectors (N, K, n) and distances (N, K) from agents to pool centres, inside flags."""
+        c = self.config
+        to_pool = geo.displacement(world.pos[:, None, :], world.pools[None, :, :], c.arena,
+                                   c.arena_size)
+        d_pool = geo.safe_norm(to_pool)
+        return to_pool, d_pool, d_pool < c.pool_radius
+
+    def _obstacle_geometry(self, world: CollectionWorld):
+        """Vector (N, n) and distance (N,) to the nearest obstacle centre, and overlap flags."""
+        c = self.config
+        if c.num_obstacles == 0:
+            zeros = jnp.zeros_like(world.pos)
+            diameter = 2.0 * c.arena_size * (1.0 if c.arena == "disk" else math.sqrt(c.dim))
+            return zeros, jnp.full(zeros.shape[:1], diameter), jnp.zeros(zeros.shape[:1], bool)
+        to_obs = geo.displacement(world.pos[:, None, :], world.obstacles[None, :, :], c.arena,
+                                  c.arena_size)
+        d_obs = geo.safe_norm(to_obs)                                           # (N, O)
+        nearest = jax.nn.one_hot(jnp.argmin(d_obs, axis=1), c.num_obstacles, dtype=d_obs.dtype)
+        vec = jnp.einsum("io,ion->in", nearest, to_obs)
+        dist = jnp.min(d_obs, axis=1)
+        return vec, dist, dist < c.agent_radius + c.obstacle_radius
+
+    @staticmethod
+    def _nearest_pool_dist(d_pool: jax.Array, remaining: jax.Array) -> jax.Array:
+        """(N,) distance to the nearest non-empty pool, or to the nearest pool if all are empty."""
+        full = remaining > 0
+        to_full = jnp.min(jnp.where(full[None, :], d_pool, jnp.inf), axis=1)
+        return jnp.where(jnp.any(full), to_full, jnp.min(d_pool, axis=1))
+
+    def _step_world(self, world: CollectionWorld, action: jax.Array):
+        c = self.config
+        pos, vel = geo.integrate(world.pos, world.vel, action.astype(jnp.float32), arena=c.arena,
+                                 size=c.arena_size, dt=c.dt, substeps=c.substeps,
+                                 damping=c.damping, accel=c.accel, max_speed=c.max_speed)
+        moved = world.replace(pos=pos, vel=vel, t=world.t + 1)
+        _, d_pool, inside = self._pool_geometry(moved)
+        count = jnp.sum(inside, axis=0).astype(jnp.float32)                    # (K,)
+        mined = jnp.minimum(count * c.mine_rate, world.remaining)
+        remaining = jnp.maximum(world.remaining - mined, 0.0)
+        moved = moved.replace(remaining=remaining)
+        _, dist = geo.pairwise(pos, c.arena, c.arena_size)
+        close = (dist < 2.0 * c.agent_radius) & ~jnp.eye(c.num_agents, dtype=bool)
+        pairs = 0.5 * jnp.sum(close.astype(jnp.float32))
+        _, _, hit = self._obstacle_geometry(moved)
+        hits = jnp.sum(hit.astype(jnp.float32))
+        pool_dist = jnp.mean(self._nearest_pool_dist(d_pool, remaining))
+        total = jnp.sum(mined)
+        reward = (c.mine_reward * total - c.collision_penalty * pairs
+                  - c.obstacle_penalty * hits - c.shaping_coef * pool_dist)
+        metrics = {"mined": total, "agent_collisions": pairs, "obstacle_collisions": hits,
+                   "pool_dist": pool_dist,
+                   "remaining": jnp.sum(remaining) / (c.num_pools * c.pool_capacity)}
+        return moved, reward, jnp.all(remaining <= 0), metrics
+
+    def _observe(self, world: CollectionWorld) -> Obs:
+        c = self.config
+        n_agents, k = c.num_agents, c.k_neighbours
+        pos, vel = world.pos, world.vel
+        diff, dist = geo.pairwise(pos, c.arena, c.arena_size)
+        adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
+        if n_agents <= _RANK_GATHER_MAX_N:
+            sel, rel_pos, valid = ranked_neighbours(diff, dist, adj, k)
+            rel_pos = rel_pos * valid[..., None]
+            nb_vel = jnp.einsum("ikj,jd->ikd", sel, vel)
+        else:
+            idx, rel_pos, valid = geo.nearest_neighbours(diff, dist, adj, k)
+            nb_vel = vel[idx]
+        rel_vel = (nb_vel - vel[:, None, :]) * valid[..., None]
+        to_pool, _, inside = self._pool_geometry(world)
+        to_obs, d_obs, _ = self._obstacle_geometry(world)
+        full = world.remaining > 0
+        in_pool = jnp.any(inside & full[None, :], axis=1).astype(pos.dtype)
+        frac = world.remaining / c.pool_capacity
+        h = jnp.concatenate([jnp.broadcast_to(frac, (n_agents, c.num_pools)), in_pool[:, None],
+                             d_obs[:, None]], axis=-1)
+        x = jnp.concatenate([pos[..., None], vel[..., None], jnp.swapaxes(to_pool, 1, 2),
+                             to_obs[..., None]], axis=-1)
+        flat_vec = jnp.concatenate([pos[:, None], vel[:, None], rel_pos, rel_vel, to_pool,
+                                    to_obs[:, None]], axis=1)
+        flat_scalar = jnp.concatenate([h, valid], axis=-1)
+        state_vec = jnp.concatenate([pos, vel, world.pools, world.obstacles], axis=0)
+        state_scalar = jnp.concatenate([frac, in_pool, d_obs])
+        return Obs(x=x, h=h, adj=adj, flat_vec=flat_vec, flat_scalar=flat_scalar,
+                   state_vec=state_vec, state_scalar=state_scalar)

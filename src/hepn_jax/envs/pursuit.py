@@ -1,0 +1,251 @@
+"""Pursuit (Hüttenrauch et al., JMLR 2019): N pursuers chase one faster Voronoi-escape evader.
+
+Rules (spec: envs.md, "Pursuit"): each step the evader moves first, ``evader_speed`` (2) units
+along :func:`evader_direction` computed from the pursuers' positions *before* their move, and is
+projected back into the arena (wrapped on the torus); then the pursuers integrate their actions.
+The shared reward is -min(d_min, R) / R with d_min the evader's distance to its closest pursuer
+after both moves and R the evader sensing radius (``reward_norm="sense"``) or the arena diameter
+(``reward_norm="global"``). d_min < ``capture_radius`` (1) terminates the episode.
+
+Choices made where the spec and paper are silent:
+
+* Voronoi escape as fixed-shape algebra (no Voronoi library): the evader's edge with its closest
+  pursuer p lies on the perpendicular bisector of e and p, parametrised m + t eta_v (m the
+  midpoint). Every other candidate g gives the half-plane "closer to e than to g", i.e. one linear
+  bound on t; the arena gives two more (disk: a line-circle intersection; square: the four walls,
+  which is exactly what mirroring e across the walls does in the original). The end points are
+  a = m + t_lo eta_v and b = m + t_hi eta_v; l, L, alpha_h and alpha_v follow the spec literally.
+  Mirror images of the pursuers (used by the original) never trim the edge inside the arena, so
+  they are left out.
+* Torus: all vectors are minimum-image; the arena "boundary" of the evader's cell is the square of
+  half side ``arena_size`` centred on the evader, i.e. the half-planes of its own periodic images.
+* A candidate that coincides with p (within 1e-4) adds no half-plane (it has the same bisector);
+  a pursuer exactly on the evader (|xi| < 1e-6) gives the zero direction instead of NaN (such a
+  pursuer has captured the evader anyway). Ties in the candidate ranking go to the lower index.
+* ``h`` = [evader-visible flag, min(distance to evader, pursuer sensing radius)]: the distance is
+  capped like the original's normalised (1, 0, 0) "unseen" reading, so it leaks nothing.
+* Initial state: pursuers and evader uniform in the arena, velocities zero (as the original, the
+  evader may start close to a pursuer).
+* The global state holds every pursuer position and velocity, the evader position (vectors) and
+  every pursuer's ``h`` (scalars). Metrics per step: ``captures`` (1 on the capturing step),
+  ``d_min`` (= nearest pursuer-to-evader distance), ``d_max`` (farthest), ``d_mean`` (mean): the
+  behaviour metric of paper Table 3 averages these over an episode.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from hepn_jax.envs import geometry as geo
+from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
+from hepn_jax.envs.rendezvous import _RANK_GATHER_MAX_N, ranked_neighbours
+
+_COINCIDENT = 1e-4    # candidates this close to p share its bisector: no extra half-plane
+_ON_EVADER = 1e-6     # |xi| below this: no direction (p sits on the evader)
+REWARD_NORMS = ("sense", "global")
+
+
+@dataclasses.dataclass(frozen=True)
+class PursuitConfig(WorldConfig):
+    """Pursuit constants; every number is a default (spec: envs.md, "Pursuit")."""
+
+    evader_speed: float = 2.0            # units per env step (pursuers' top speed is 1)
+    evader_sense_radius: float = 20.0    # the evader reacts to pursuers strictly closer than this
+    pursuer_sense_radius: float = 20.0   # pursuers see the evader strictly closer than this
+    capture_radius: float = 1.0
+    max_candidates: int = 10             # the evader uses at most this many nearest pursuers
+    reward_norm: str = "sense"           # "sense": R = evader_sense_radius; "global": diameter
+
+    allowed_arenas = ("disk", "square", "torus")
+
+    @property
+    def reward_radius(self) -> float:
+        """The reward normaliser R: the evader sensing radius or the arena's diameter."""
+        if self.reward_norm == "sense":
+            return float(self.evader_sense_radius)
+        return arena_diameter(self.arena, self.arena_size, self.dim)
+
+    def validate(self) -> "PursuitConfig":
+        super().validate()
+        if self.dim != 2:
+            _fail("dim", self.dim, "2 (the Voronoi-escape evader is planar)")
+        for name in ("evader_speed", "evader_sense_radius", "pursuer_sense_radius",
+                     "capture_radius"):
+            if not getattr(self, name) > 0:
+                _fail(name, getattr(self, name), "a number > 0")
+        if not isinstance(self.max_candidates, int) or self.max_candidates < 1:
+            _fail("max_candidates", self.max_candidates, "an integer >= 1")
+        if self.reward_norm not in REWARD_NORMS:
+            _fail("reward_norm", self.reward_norm, " | ".join(REWARD_NORMS))
+        return self
+
+
+def arena_diameter(arena: str, size: float, dim: int = 2) -> float:
+    """Largest distance between two points of the arena (minimum-image distance on the torus)."""
+    if arena == "disk":
+        return 2.0 * size
+    if arena == "square":
+        return 2.0 * size * math.sqrt(dim)
+    if arena == "torus":
+        return size * math.sqrt(dim)
+    raise ValueError(f"invalid arena={arena!r}; allowed: {' | '.join(geo.ARENAS)}")
+
+
+@struct.dataclass
+class PursuitWorld:
+    """Everything dynamic in one Pursuit env.
+
+    pos, vel (N, 2): pursuers; evader (2,): evader position; evader_vel (2,): the evader's last
+    displacement per step (zero when it stood still); t: int32 step counter.
+    """
+
+    pos: jax.Array
+    vel: jax.Array
+    evader: jax.Array
+    evader_vel: jax.Array
+    t: jax.Array
+
+    def transform(self, q: jax.Array) -> "PursuitWorld":
+        """The world with the orthogonal map ``q`` applied to every vector."""
+        return self.replace(pos=self.pos @ q.T, vel=self.vel @ q.T, evader=q @ self.evader,
+                            evader_vel=q @ self.evader_vel)
+
+
+def _interval(slope: jax.Array, rhs: jax.Array, active: jax.Array):
+    """Bounds on t from the linear constraints slope * t <= rhs (inactive/zero-slope rows: none)."""
+    up = active & (slope > 0)
+    lo = active & (slope < 0)
+    t_hi = jnp.min(jnp.where(up, rhs / jnp.where(up, slope, 1.0), jnp.inf))
+    t_lo = jnp.max(jnp.where(lo, rhs / jnp.where(lo, slope, 1.0), -jnp.inf))
+    return t_lo, t_hi
+
+
+def _arena_interval(evader, m, eta_v, arena: str, size: float):
+    """Bounds on t keeping the bisector point m + t eta_v (relative to the evader) in the arena."""
+    if arena == "disk":
+        w = evader + m                       # world-frame midpoint, inside the disk
+        b = jnp.dot(w, eta_v)
+        c = jnp.dot(w, w) - size * size
+        root = jnp.sqrt(jnp.maximum(b * b - c, 0.0))
+        return -b - root, -b + root
+    w = evader + m if arena == "square" else m   # torus: box centred on the evader
+    slope = jnp.concatenate([eta_v, -eta_v])
+    rhs = jnp.concatenate([size - w, size + w])
+    return _interval(slope, rhs, jnp.ones_like(slope, dtype=bool))
+
+
+def evader_direction(evader: jax.Array, pursuers: jax.Array, sense_radius: float = 20.0,
+                     arena: str = "disk", size: float = 50.0,
+                     max_candidates: int = 10) -> jax.Array:
+    """Unit Voronoi-escape direction (2,) of the evader, or zeros when no pursuer is in range.
+
+    ``evader`` (2,) and ``pursuers`` (N, 2) are world-frame positions; ``size`` is the disk
+    radius or half side of the square/torus. Candidates are the pursuers strictly closer than
+    ``sense_radius``, at most the ``max_candidates`` nearest. Pure and fixed-shape (vmap it).
+    """
+    if arena not in geo.ARENAS:
+        raise ValueError(f"invalid arena={arena!r}; allowed: {' | '.join(geo.ARENAS)}")
+    evader = jnp.asarray(evader)
+    pursuers = jnp.asarray(pursuers)
+    n_p = pursuers.shape[0]
+    rel = geo.displacement(evader[None, :], pursuers, arena, size)       # (N, 2) g - e
+    sq = jnp.sum(rel * rel, axis=-1)
+    dist = geo.safe_norm(rel)
+    cand = dist < sense_radius
+    idx = jnp.arange(n_p)
+    if n_p > max_candidates:
+        closer = (dist[None, :] < dist[:, None]) | (
+            (dist[None, :] == dist[:, None]) & (idx[None, :] < idx[:, None]))
+        cand = cand & (jnp.sum(closer, axis=-1) < max_candidates)
+    ip = jnp.argmin(dist)
+    xi, r = rel[ip], dist[ip]
+    eta_h = xi / jnp.maximum(r, _ON_EVADER)
+    eta_v = jnp.stack([-eta_h[1], eta_h[0]])                            # eta_h turned by +90 deg
+    m = 0.5 * xi
+    # Half-plane of candidate g, relative to e: x . g <= |g|^2 / 2, at x = m + t eta_v.
+    others = cand & (idx != ip) & (geo.safe_norm(rel - xi) > _COINCIDENT)
+    t_lo, t_hi = _interval(rel @ eta_v, 0.5 * sq - rel @ m, others)
+    b_lo, b_hi = _arena_interval(evader, m, eta_v, arena, size)
+    t_lo, t_hi = jnp.maximum(t_lo, b_lo), jnp.minimum(t_hi, b_hi)
+    # Spec step 3-4 with a = m + t_lo eta_v, b = m + t_hi eta_v, so (b - a) . eta_v = t_hi - t_lo.
+    ab = t_hi - t_lo
+    big_l = jnp.abs(ab)
+    on_edge = (t_lo <= 0.0) & (t_hi >= 0.0)
+    small_l = jnp.where(on_edge, jnp.where(ab > 0, jnp.abs(t_lo), jnp.abs(t_hi)),
+                        jnp.where(ab > 0, 0.0, big_l))
+    alpha_h = -0.5 * big_l
+    alpha_v = (small_l ** 2 - (big_l - small_l) ** 2) / (2.0 * jnp.maximum(r, _ON_EVADER))
+    d = alpha_h * eta_h - alpha_v * eta_v
+    norm = jnp.sqrt(alpha_h ** 2 + alpha_v ** 2)
+    ok = jnp.any(cand) & (r >= _ON_EVADER) & (norm > 0)
+    return jnp.where(ok, d / jnp.where(ok, norm, 1.0), 0.0)
+
+
+class Pursuit(SwarmEnv):
+    """Pursuit task; ``pipeline_state`` is a :class:`PursuitWorld`."""
+
+    config_cls = PursuitConfig
+    metric_names = ("captures", "d_min", "d_max", "d_mean")
+
+    def _evader_dist(self, evader, pos):
+        c = self.config
+        rel = geo.displacement(pos, evader[None, :], c.arena, c.arena_size)   # (N, 2) e - x_i
+        return rel, geo.safe_norm(rel)
+
+    def _init_world(self, key: jax.Array) -> PursuitWorld:
+        c = self.config
+        kp, ke = jax.random.split(key)
+        pos = geo.sample_in_arena(kp, (c.num_agents,), c.dim, c.arena, c.arena_size)
+        evader = geo.sample_in_arena(ke, (), c.dim, c.arena, c.arena_size)
+        return PursuitWorld(pos=pos, vel=jnp.zeros_like(pos), evader=evader,
+                            evader_vel=jnp.zeros_like(evader), t=jnp.zeros((), jnp.int32))
+
+    def _step_world(self, world: PursuitWorld, action: jax.Array):
+        c = self.config
+        direction = evader_direction(world.evader, world.pos, c.evader_sense_radius, c.arena,
+                                     c.arena_size, c.max_candidates)
+        step = c.evader_speed * direction
+        evader, _ = geo.apply_boundary(world.evader + step, step, c.arena, c.arena_size)
+        pos, vel = geo.integrate(world.pos, world.vel, action.astype(jnp.float32), arena=c.arena,
+                                 size=c.arena_size, dt=c.dt, substeps=c.substeps,
+                                 damping=c.damping, accel=c.accel, max_speed=c.max_speed)
+        moved = geo.displacement(world.evader, evader, c.arena, c.arena_size)
+        world = PursuitWorld(pos=pos, vel=vel, evader=evader, evader_vel=moved, t=world.t + 1)
+        _, dist = self._evader_dist(evader, pos)
+        d_min = jnp.min(dist)
+        big_r = c.reward_radius
+        reward = -jnp.minimum(d_min, big_r) / big_r
+        captured = d_min < c.capture_radius
+        metrics = {"captures": captured.astype(jnp.float32), "d_min": d_min,
+                   "d_max": jnp.max(dist), "d_mean": jnp.mean(dist)}
+        return world, reward, captured, metrics
+
+    def _observe(self, world: PursuitWorld) -> Obs:
+        c = self.config
+        k = c.k_neighbours
+        pos, vel = world.pos, world.vel
+        diff, dist = geo.pairwise(pos, c.arena, c.arena_size)
+        adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
+        if c.num_agents <= _RANK_GATHER_MAX_N:
+            sel, rel_pos, valid = ranked_neighbours(diff, dist, adj, k)
+            rel_pos = rel_pos * valid[..., None]
+            nb_vel = jnp.einsum("ikj,jd->ikd", sel, vel)
+        else:
+            idx, rel_pos, valid = geo.nearest_neighbours(diff, dist, adj, k)
+            nb_vel = vel[idx]
+        rel_vel = (nb_vel - vel[:, None, :]) * valid[..., None]
+        to_e, d_e = self._evader_dist(world.evader, pos)
+        seen = (d_e < c.pursuer_sense_radius).astype(pos.dtype)
+        to_e = to_e * seen[:, None]
+        h = jnp.stack([seen, jnp.minimum(d_e, c.pursuer_sense_radius)], axis=-1)
+        x = jnp.stack([pos, vel, to_e], axis=-1)
+        flat_vec = jnp.concatenate([pos[:, None], vel[:, None], rel_pos, rel_vel, to_e[:, None]],
+                                   axis=1)
+        flat_scalar = jnp.concatenate([h, valid], axis=-1)
+        state_vec = jnp.concatenate([pos, vel, world.evader[None, :]], axis=0)
+        return Obs(x=x, h=h, adj=adj, flat_vec=flat_vec, flat_scalar=flat_scalar,
+                   state_vec=state_vec, state_scalar=h.reshape(-1))

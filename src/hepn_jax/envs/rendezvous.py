@@ -1,0 +1,137 @@
+"""Rendezvous (Hüttenrauch et al., JMLR 2019): N agents gather without a given meeting point.
+
+Rules (spec: envs.md, "Rendezvous"): the shared reward is minus the mean over unordered pairs of
+min(d_ij, R) / R, R = comm radius, minus ``action_penalty`` (0.001) times the mean squared action
+component; no early termination. Works in n = 2 and n = 3 on the disk and square arenas.
+
+Choices made where the spec and paper are silent:
+
+* The action penalty uses the *applied* action, i.e. after norm squashing, as the original
+  penalised its clipped action; the penalty is thus invariant and bounded by ``action_penalty/n``.
+* The comm-radius graph (or the ``comm_global`` graph) also decides which neighbours count in
+  ``h`` and which rows of the flat observation are valid.
+* Relative velocity in the flat observation is neighbour velocity minus own velocity.
+* The global state holds every position and velocity (vectors) and every agent's ``h`` (scalars).
+* Metrics are per-step: ``pairwise_distance_sum`` (the behaviour metric of paper Table 3, read at
+  steps 50/100/200 by the evaluation), ``mean_pairwise_distance``, ``max_pairwise_distance``,
+  ``mean_neighbour_fraction`` and ``mean_speed``.
+
+Speed: for N <= ``_RANK_GATHER_MAX_N`` agents the k nearest neighbours are found by ranking every
+row with N^2 comparisons and gathering with a one-hot contraction, which XLA fuses into a few loops
+and is several times faster on CPU than ``lax.top_k`` at small N; larger swarms use
+:func:`geometry.nearest_neighbours` (``lax.top_k``). Both give the same order (ties by index).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from hepn_jax.envs import geometry as geo
+from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
+
+_RANK_GATHER_MAX_N = 16
+
+
+@dataclasses.dataclass(frozen=True)
+class RendezvousConfig(WorldConfig):
+    """Rendezvous constants; every number is a default (spec: envs.md)."""
+
+    action_penalty: float = 0.001
+
+    def validate(self) -> "RendezvousConfig":
+        super().validate()
+        if not self.action_penalty >= 0:
+            _fail("action_penalty", self.action_penalty, "a number >= 0")
+        return self
+
+
+@struct.dataclass
+class RendezvousWorld:
+    """Everything dynamic in one Rendezvous env: positions, velocities (N, n) and the step ``t``."""
+
+    pos: jax.Array
+    vel: jax.Array
+    t: jax.Array
+
+
+def ranked_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int):
+    """Same contract as :func:`geometry.nearest_neighbours`, built from comparisons (small N).
+
+    Returns a one-hot selection ``sel`` (N, k, N) besides ``rel`` (N, k, n) and ``valid`` (N, k)
+    so callers can gather further per-agent quantities with one contraction.
+    """
+    n = dist.shape[0]
+    eye = jnp.eye(n, dtype=bool)
+    # Self last, graph neighbours first by distance, non-neighbours after them (ties by index).
+    key = jnp.where(eye, jnp.inf, jnp.where(adj > 0, dist, jnp.inf))
+    order = jnp.arange(n)
+    before = (key[:, None, :] < key[:, :, None]) | (
+        (key[:, None, :] == key[:, :, None]) & (order[None, None, :] < order[None, :, None]))
+    before = before & ~eye[:, None, :]
+    rank = jnp.sum(before, axis=-1) + jnp.where(eye, n, 0)            # (N, N): rank of j for i
+    sel = (rank[:, None, :] == jnp.arange(k)[None, :, None]).astype(dist.dtype)  # (N, k, N)
+    valid = jnp.einsum("ikj,ij->ik", sel, adj)
+    rel = jnp.einsum("ikj,ijd->ikd", sel, diff)
+    return sel, rel, valid
+
+
+class Rendezvous(SwarmEnv):
+    """Rendezvous task; ``pipeline_state`` is a :class:`RendezvousWorld`."""
+
+    config_cls = RendezvousConfig
+    metric_names = ("pairwise_distance_sum", "mean_pairwise_distance", "max_pairwise_distance",
+                    "mean_neighbour_fraction", "mean_speed")
+
+    def _init_world(self, key: jax.Array) -> RendezvousWorld:
+        c = self.config
+        pos = geo.sample_in_arena(key, (c.num_agents,), c.dim, c.arena, c.arena_size)
+        return RendezvousWorld(pos=pos, vel=jnp.zeros_like(pos), t=jnp.zeros((), jnp.int32))
+
+    def _step_world(self, world: RendezvousWorld, action: jax.Array):
+        c = self.config
+        action = action.astype(jnp.float32)
+        pos, vel = geo.integrate(world.pos, world.vel, action, arena=c.arena, size=c.arena_size,
+                                 dt=c.dt, substeps=c.substeps, damping=c.damping, accel=c.accel,
+                                 max_speed=c.max_speed)
+        world = RendezvousWorld(pos=pos, vel=vel, t=world.t + 1)
+        _, dist = geo.pairwise(pos, c.arena, c.arena_size)
+        n_agents = c.num_agents
+        pairs = n_agents * (n_agents - 1) / 2.0
+        capped = jnp.minimum(dist, c.comm_radius) / c.comm_radius
+        u = geo.squash_action(action)
+        reward = -0.5 * jnp.sum(capped) / pairs - c.action_penalty * jnp.mean(u * u)
+        adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
+        total = 0.5 * jnp.sum(dist)
+        metrics = {
+            "pairwise_distance_sum": total,
+            "mean_pairwise_distance": total / pairs,
+            "max_pairwise_distance": jnp.max(dist),
+            "mean_neighbour_fraction": jnp.sum(adj) / (n_agents * (n_agents - 1)),
+            "mean_speed": jnp.mean(geo.safe_norm(vel)),
+        }
+        return world, reward, jnp.zeros((), bool), metrics
+
+    def _observe(self, world: RendezvousWorld) -> Obs:
+        c = self.config
+        n_agents, k = c.num_agents, c.k_neighbours
+        pos, vel = world.pos, world.vel
+        diff, dist = geo.pairwise(pos, c.arena, c.arena_size)
+        adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
+        if n_agents <= _RANK_GATHER_MAX_N:
+            sel, rel_pos, valid = ranked_neighbours(diff, dist, adj, k)
+            nb_vel = jnp.einsum("ikj,jd->ikd", sel, vel)
+        else:
+            idx, rel_pos, valid = geo.nearest_neighbours(diff, dist, adj, k)
+            nb_vel = vel[idx]
+        rel_vel = (nb_vel - vel[:, None, :]) * valid[..., None]
+        speed = geo.safe_norm(vel)
+        frac = jnp.sum(adj, axis=-1) / (n_agents - 1)
+        h = jnp.stack([speed, frac], axis=-1)
+        x = jnp.stack([pos, vel], axis=-1)
+        flat_vec = jnp.concatenate([pos[:, None], vel[:, None], rel_pos, rel_vel], axis=1)
+        flat_scalar = jnp.concatenate([h, valid], axis=-1)
+        return Obs(x=x, h=h, adj=adj, flat_vec=flat_vec, flat_scalar=flat_scalar,
+                   state_vec=jnp.concatenate([pos, vel], axis=0), state_scalar=h.reshape(-1))

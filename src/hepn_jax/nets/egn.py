@@ -1,0 +1,161 @@
+"""The Equivariant Graph Network (EGN) layer of paper Section 3.4, on ONE graph.
+
+    m_ij = phi_e( ||x_i - x_j||^2 column-wise, h_i, h_j )
+    h_i' = phi_h( h_i, sum_j A_ij m_ij )
+    x_i' = x_i phi_x(h_i) + (1 / |N(i)|) sum_j A_ij (x_i - x_j) phi_m(m_ij)
+
+``x`` is (N, n, M) (M world-frame column vectors per agent), ``h`` is (N, D), ``adj`` is (N, N)
+and may be weighted (the high-level graph P^T A P); |N(i)| is the weighted degree sum_j A_ij.
+
+Choices made where the paper and spec are silent:
+
+* phi_e is a two-layer MLP with a linear output, Linear(E) -> act -> Linear(F). Its first layer
+  is split as W_a h_i + W_b h_j + W_c d_ij, so W_a h and W_b h are node-wise projections broadcast
+  over the edges and the only edge-sized tensor is the E-wide hidden ``s_ij``. Because phi_e's
+  output is linear, sum_j A_ij m_ij = W_2 (sum_j A_ij s_ij) + b_2 deg_i exactly, and phi_m's first
+  (linear) layer composes with W_2: m_ij itself (width F) is never materialised. This is the same
+  function, reassociated; it is what keeps the layer memory-cheap.
+* phi_m is Linear(F -> M) (``coord_hidden=0``, default) or Linear(F -> C) -> act -> Linear(C -> M)
+  (``coord_hidden=C``). phi_x is Linear(width) -> act -> Linear(M), its output bias initialised to
+  1 (identity matrix in ``mixing='matrix'``) so a fresh layer starts near x' = x.
+* phi_h is Linear(width) -> act -> Linear(width) on [h_i, sum_j A_ij m_ij], with a residual
+  connection when the input width equals ``width``.
+* ``mixing='scalar'``: phi_x and phi_m give one scalar per column (M' = M). ``mixing='matrix'``:
+  they give an M x M' matrix applied on the right of x (M' = ``out_channels``). Both are
+  O(n)-equivariant, since Q acts on the left.
+* ``log_invariants=True`` feeds log1p(d_ij) instead of d_ij to phi_e (a fixed invariant first
+  layer, so equivariance is untouched); raw world-unit squared distances reach 1e4.
+* Isolated agents: the 1/|N(i)| factor uses max(deg, eps), and the sum it divides is then 0, so
+  the update is x_i phi_x(h_i). Squared distances have no square root, so coincident agents give
+  finite values and gradients.
+* The edge stage (everything of size N x N x E) runs under ``jax.checkpoint`` by default
+  (``remat_edges``): the backward pass recomputes s_ij from the node projections instead of
+  storing it, trading cheap element-wise work for memory traffic.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "silu": nn.silu, "relu": nn.relu, "tanh": jnp.tanh, "gelu": nn.gelu, "elu": nn.elu,
+}
+MIXINGS = ("scalar", "matrix")
+
+
+def activation(name: str) -> Callable[[jax.Array], jax.Array]:
+    if name not in ACTIVATIONS:
+        raise ValueError(f"invalid config: activation={name!r}; allowed: {' | '.join(ACTIVATIONS)}")
+    return ACTIVATIONS[name]
+
+
+def column_sq_dists(x: jax.Array) -> jax.Array:
+    """(N, n, M) -> (N, N, M): ||x_i[:, m] - x_j[:, m]||^2 for every pair and column."""
+    diff = x[:, None] - x[None, :]
+    return jnp.sum(diff * diff, axis=-2)
+
+
+def inverse_degree(adj: jax.Array, eps: float) -> jax.Array:
+    """1 / max(sum_j A_ij, eps), shape (N,): finite for isolated agents."""
+    return 1.0 / jnp.maximum(jnp.sum(adj, axis=-1), eps)
+
+
+def _edge_stage(act, coord_hidden: int, a, b, c, d, adj, wm, bm, w2m, b2m):
+    """Everything edge-sized, fused: returns node-level sums only.
+
+    a (N, E) incl. bias, b (N, E), c (M, E), d (N, N, M), adj (N, N);
+    phi_m maps s (E) -> k outputs via wm (E, C|k), bm, and (if coord_hidden) w2m (C, k), b2m.
+    Returns S (N, E) = sum_j A_ij s_ij and (N, N, k) A_ij phi_m(m_ij), reduced by the caller.
+    """
+    pre = a[:, None, :] + b[None, :, :]
+    for m in range(d.shape[-1]):          # M is 2-5: broadcast FMAs instead of a rank-M matmul
+        pre = pre + d[:, :, m, None] * c[m]
+    s = act(pre)                                              # (N, N, E)
+    s_sum = jnp.sum(adj[:, :, None] * s, axis=1)              # (N, E)
+    phi = s @ wm + bm
+    if coord_hidden:
+        phi = act(phi) @ w2m + b2m                            # (N, N, k)
+    return s_sum, adj[:, :, None] * phi
+
+
+class EGNLayer(nn.Module):
+    """One EGN layer on one graph: ``(x, h, adj) -> (x', h')``; see the module docstring."""
+
+    width: int = 64
+    edge_width: int = 32
+    message_width: int = 64
+    coord_hidden: int = 0
+    mixing: str = "scalar"
+    out_channels: int | None = None
+    activation: str = "silu"
+    log_invariants: bool = True
+    remat_edges: bool = True
+    degree_eps: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x: jax.Array, h: jax.Array, adj: jax.Array):
+        act = activation(self.activation)
+        if self.mixing not in MIXINGS:
+            raise ValueError(f"invalid config: mixing={self.mixing!r}; allowed: {' | '.join(MIXINGS)}")
+        _, _, m_in = x.shape
+        m_out = m_in if self.out_channels is None else self.out_channels
+        if self.mixing == "scalar" and m_out != m_in:
+            raise ValueError(f"invalid config: out_channels={self.out_channels!r}; allowed: None or "
+                             f"{m_in} with mixing='scalar' (use mixing='matrix' to change M)")
+        k = m_in if self.mixing == "scalar" else m_in * m_out
+        e, f, init = self.edge_width, self.message_width, nn.initializers.lecun_normal()
+        adj = adj.astype(x.dtype)
+
+        # phi_e, layer 1 as node-wise projections; layer 2 (w2, b2) applied after aggregation.
+        a = nn.Dense(e, name="e_src")(h)
+        b = nn.Dense(e, use_bias=False, name="e_dst")(h)
+        c = self.param("e_dist", init, (m_in, e))
+        w2 = self.param("e_out", init, (e, f))
+        b2 = self.param("e_out_bias", nn.initializers.zeros, (f,))
+        # phi_m's first linear layer composed with phi_e's output layer.
+        hid = self.coord_hidden if self.coord_hidden else k
+        u1 = self.param("m_in", init, (f, hid))
+        c1 = self.param("m_in_bias", nn.initializers.zeros, (hid,))
+        wm, bm = w2 @ u1, b2 @ u1 + c1
+        if self.coord_hidden:
+            w2m = self.param("m_out", init, (hid, k))
+            b2m = self.param("m_out_bias", nn.initializers.zeros, (k,))
+        else:
+            w2m = b2m = None
+
+        d = column_sq_dists(x)
+        if self.log_invariants:
+            d = jnp.log1p(d)
+        stage = lambda *args: _edge_stage(act, self.coord_hidden, *args)  # noqa: E731
+        if self.remat_edges:
+            stage = jax.checkpoint(stage)
+        s_sum, a_phi = stage(a, b, c, d, adj, wm, bm, w2m, b2m)
+
+        deg = jnp.sum(adj, axis=-1)
+        inv_deg = 1.0 / jnp.maximum(deg, self.degree_eps)
+        msg = s_sum @ w2 + deg[:, None] * b2                    # sum_j A_ij m_ij, (N, F)
+
+        # x update: x_i phi_x(h_i) + (1/deg) sum_j A_ij (x_i - x_j) phi_m(m_ij).
+        gx = nn.Dense(self.width, name="x_hidden")(h)
+        if self.mixing == "scalar":
+            gx = nn.Dense(k, bias_init=nn.initializers.ones, name="x_out")(act(gx))   # (N, M)
+            r = jnp.sum(a_phi, axis=1)                                                # (N, M)
+            agg = x * r[:, None, :] - jnp.einsum("ijm,jam->iam", a_phi, x)
+            x_new = x * gx[:, None, :] + agg * inv_deg[:, None, None]
+        else:
+            eye = jnp.eye(m_in, m_out, dtype=x.dtype).reshape(-1)
+            gx = nn.Dense(k, bias_init=lambda *_: eye, name="x_out")(act(gx))
+            gx = gx.reshape(-1, m_in, m_out)
+            phi = a_phi.reshape(a_phi.shape[:2] + (m_in, m_out))
+            r = jnp.sum(phi, axis=1)                                                  # (N, M, M')
+            agg = jnp.einsum("iam,imk->iak", x, r) - jnp.einsum("jam,ijmk->iak", x, phi)
+            x_new = jnp.einsum("iam,imk->iak", x, gx) + agg * inv_deg[:, None, None]
+
+        # h update with a residual.
+        u = nn.Dense(self.width, name="h_hidden")(jnp.concatenate([h, msg], axis=-1))
+        u = nn.Dense(self.width, name="h_out")(act(u))
+        h_new = h + u if h.shape[-1] == self.width else u
+        return x_new, h_new

@@ -1,0 +1,74 @@
+"""The MAPPO MLP actor: one shared MLP applied to each agent's flat observation.
+
+Follows the on-policy reference implementation (marlbenchmark/on-policy, ``MLPBase`` and
+``DiagGaussian``): LayerNorm on the input, ``layers`` blocks of [Dense(hidden), ReLU, LayerNorm],
+then a Dense read-out of the action mean. Weights are orthogonal (gain sqrt(2) for the ReLU
+blocks, 0.01 for the action read-out as in the reference Gaussian head), biases zero. Parameters
+are shared by all agents (one MLP applied row-wise), so the module is permutation-equivariant over
+agents but, acting on raw world-frame coordinates, not rotation-equivariant.
+
+The flat observation's length depends on the neighbour table size k = min(N - 1, 10), so an MLP
+trained at one N applies at another only when k is the same (N >= 11 everywhere).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from hepn_jax.envs.base import Obs
+
+ACTIVATIONS: dict[str, Callable] = {"relu": nn.relu, "tanh": jnp.tanh, "silu": nn.silu}
+
+# Orthogonal-init gains of the reference code: calculate_gain('relu') for hidden layers, 0.01
+# for the Gaussian mean read-out, 1 for the critic's value read-out.
+HIDDEN_GAIN = math.sqrt(2.0)
+ACTION_GAIN = 0.01
+
+
+def dense(features: int, gain: float, name: str | None = None) -> nn.Dense:
+    """Dense layer with orthogonal kernel (given gain) and zero bias."""
+    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain),
+                    bias_init=nn.initializers.zeros, name=name)
+
+
+class MLPCore(nn.Module):
+    """Row-wise MLP: LayerNorm(input) -> [Dense, act, LayerNorm] x layers -> Dense(out).
+
+    Acts on the last axis, so any leading axes (agents, envs) share the parameters.
+    """
+
+    out: int
+    hidden: int = 64
+    layers: int = 2
+    activation: str = "relu"
+    out_gain: float = ACTION_GAIN
+    input_norm: bool = True
+
+    @nn.compact
+    def __call__(self, z: jax.Array) -> jax.Array:
+        act = ACTIVATIONS[self.activation]
+        if self.input_norm:
+            z = nn.LayerNorm(name="input_norm")(z)
+        for i in range(self.layers):
+            z = dense(self.hidden, HIDDEN_GAIN, name=f"dense_{i}")(z)
+            z = nn.LayerNorm(name=f"norm_{i}")(act(z))
+        return dense(self.out, self.out_gain, name="out")(z)
+
+
+class MLPActor(nn.Module):
+    """MAPPO actor on ``obs.flat`` (N, F) -> mean (N, n); no auxiliary losses."""
+
+    hidden: int = 64
+    layers: int = 2
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, obs: Obs):
+        n = obs.flat_vec.shape[-1]
+        mean = MLPCore(out=n, hidden=self.hidden, layers=self.layers,
+                       activation=self.activation, name="mlp")(obs.flat)
+        return mean, {}

@@ -1,0 +1,214 @@
+"""Typed training configuration: the static :class:`TrainConfig` and the traced :class:`HParams`.
+
+``TrainConfig`` fixes everything that decides a shape or a code path (task, method, number of
+agents, batch sizes, schedule); changing it recompiles. ``HParams`` holds the scalars the compiled
+program takes as inputs (learning rate, loss coefficients, ...), so one program serves a vmapped
+sweep over them. Both validate before anything is traced and round-trip through JSON.
+
+Defaults follow the on-policy MAPPO reference (Yu et al. 2022): Adam eps 1e-5, lr 7e-4, 10 epochs,
+1 minibatch, clip 0.2, entropy 0.01, Huber value loss (delta 10) with value clipping, value and
+advantage normalisation, grad-norm clip 10, gamma 0.99, lambda 0.95, 200-step episodes. Choices
+the paper and the reference leave open here: 16 envs x 200-step rollouts per update (one episode
+per env and update), 64,000 env steps (20 updates: a run of minutes on a laptop CPU; the
+experiments set their own budgets), one optimiser per network (actor and critic are clipped separately, as in
+the reference), no learning-rate decay.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+TASKS = ("rendezvous", "pursuit", "collection")
+METHODS = ("hepn", "epn", "hpn", "gpn", "mlp", "esp", "graphsage", "gcs")
+HIERARCHICAL = ("hepn", "hpn")          # methods with K clusters (K < N)
+CLUSTER_KEYS = ("num_clusters",)        # the net-config name(s) of K
+
+
+def _fail(field: str, value: Any, allowed: str) -> None:
+    raise ValueError(f"invalid config: {field}={value!r}; allowed: {allowed}")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static training configuration (hashable; every field is a shape or a code path)."""
+
+    task: str = "rendezvous"
+    method: str = "hepn"
+    num_agents: int = 10
+    env: dict = dataclasses.field(default_factory=dict)      # extra kwargs of envs.make
+    net: dict = dataclasses.field(default_factory=dict)      # extra kwargs of nets.make
+    critic: dict = dataclasses.field(default_factory=dict)   # extra kwargs of nets.make_critic
+    num_envs: int = 16
+    rollout_length: int = 200
+    episode_length: int = 200
+    num_epochs: int = 10
+    num_minibatches: int = 1
+    total_steps: int = 64_000         # env steps (one env step = N agent steps); quick default
+    chunk_updates: int = 5            # updates per jitted call of the host loop
+    value_norm: bool = True
+    adv_norm: bool = True
+    huber_delta: float = 10.0
+    adam_eps: float = 1e-5
+    eval_every: int = 10              # updates between evaluations (rounded to whole chunks)
+    eval_envs: int = 8
+    eval_length: int = 300            # behaviour evaluation runs 300 steps (spec envs.md)
+    eval_metric_steps: tuple = (50, 100, 200)
+    checkpoint_every: int = 10        # updates between checkpoints (rounded to whole chunks)
+    keep_checkpoints: int = 2
+
+    # --- derived sizes --------------------------------------------------------------------------
+    @property
+    def batch_steps(self) -> int:
+        """Env steps per update."""
+        return self.num_envs * self.rollout_length
+
+    @property
+    def minibatch_size(self) -> int:
+        """Env steps (each with its N agents) per minibatch."""
+        return self.batch_steps // self.num_minibatches
+
+    @property
+    def num_updates(self) -> int:
+        """Updates: total_steps / batch_steps, rounded up to whole chunks."""
+        u = max(1, math.ceil(self.total_steps / self.batch_steps))
+        c = self.chunk
+        return c * math.ceil(u / c)
+
+    @property
+    def chunk(self) -> int:
+        u = max(1, math.ceil(self.total_steps / self.batch_steps))
+        return min(self.chunk_updates, u)
+
+    @property
+    def num_clusters(self):
+        """K of a hierarchical method: the net config's value, else the network default."""
+        for k in CLUSTER_KEYS:
+            if k in self.net:
+                return self.net[k]
+        if self.method not in HIERARCHICAL:
+            return None
+        from hepn_jax import nets
+        return nets.defaults(self.method).get(CLUSTER_KEYS[0])
+
+    def validate(self) -> "TrainConfig":
+        if self.task not in TASKS:
+            _fail("task", self.task, " | ".join(TASKS))
+        if self.method not in METHODS:
+            _fail("method", self.method, " | ".join(METHODS))
+        if not _is_int(self.num_agents) or self.num_agents < 2:
+            _fail("num_agents", self.num_agents, "an integer >= 2")
+        for name in ("num_envs", "rollout_length", "episode_length", "num_epochs",
+                     "num_minibatches", "total_steps", "chunk_updates", "eval_every", "eval_envs",
+                     "eval_length", "checkpoint_every", "keep_checkpoints"):
+            if not _is_int(getattr(self, name)) or getattr(self, name) < 1:
+                _fail(name, getattr(self, name), "an integer >= 1")
+        for name in ("env", "net", "critic"):
+            if not isinstance(getattr(self, name), dict):
+                _fail(name, getattr(self, name), "a dict of keyword arguments")
+        if self.batch_steps % self.num_minibatches:
+            _fail("num_minibatches", self.num_minibatches,
+                  f"a divisor of num_envs * rollout_length = {self.batch_steps}")
+        k = self.num_clusters
+        if self.method in HIERARCHICAL and k is not None and (not _is_int(k) or not 1 <= k < self.num_agents):
+            _fail("net.num_clusters", k, f"an integer with 1 <= K < num_agents = {self.num_agents}")
+        if not self.huber_delta > 0:
+            _fail("huber_delta", self.huber_delta, "a number > 0")
+        if not self.adam_eps > 0:
+            _fail("adam_eps", self.adam_eps, "a number > 0")
+        steps = tuple(self.eval_metric_steps)
+        if any((not _is_int(s)) or s < 1 or s > self.eval_length for s in steps):
+            _fail("eval_metric_steps", steps, f"integers in [1, eval_length={self.eval_length}]")
+        return self
+
+    # --- JSON ---------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["eval_metric_steps"] = list(self.eval_metric_steps)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            _fail("TrainConfig keys", unknown, ", ".join(sorted(names)))
+        d = dict(d)
+        if "eval_metric_steps" in d:
+            d["eval_metric_steps"] = tuple(d["eval_metric_steps"])
+        return cls(**d).validate()
+
+    def __hash__(self):  # dict fields: hash the JSON form so a config can key a compile cache
+        return hash(json.dumps(self.to_dict(), sort_keys=True, default=str))
+
+
+@dataclasses.dataclass(frozen=True)
+class HParams:
+    """Traced training scalars: inputs of the compiled program (vmappable in a sweep)."""
+
+    lr: float = 7e-4
+    critic_lr: float = 7e-4
+    ent_coef: float = 0.01
+    vf_coef: float = 1.0
+    clip_eps: float = 0.2
+    value_clip_eps: float = 0.2
+    max_grad_norm: float = 10.0
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    partition_coef: float = 0.0      # HEPN/EPN/HPN partition loss beta (paper Fig. 5 sweeps it)
+    esp_coef: float = 0.1            # ESP symmetry-consistency weight
+    gcs_coef: float = 1.0            # GCS generator score-function weight
+    gcs_acyclic_coef: float = 1.0    # GCS acyclicity penalty weight (when the generator uses one)
+
+    def validate(self) -> "HParams":
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                _fail(f.name, v, "a finite number")
+            if v < 0:
+                _fail(f.name, v, "a number >= 0")
+        for name in ("lr", "critic_lr", "clip_eps", "value_clip_eps", "max_grad_norm"):
+            if not getattr(self, name) > 0:
+                _fail(name, getattr(self, name), "a number > 0")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, name) <= 1:
+                _fail(name, getattr(self, name), "a number in [0, 1]")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HParams":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            _fail("HParams keys", unknown, ", ".join(sorted(names)))
+        return cls(**d).validate()
+
+    def as_arrays(self):
+        """A dict of float32 scalars: the traced input of ``train`` / ``update_chunk``."""
+        import jax.numpy as jnp
+        return {k: jnp.asarray(v, jnp.float32) for k, v in self.to_dict().items()}
+
+
+def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | None = None) -> None:
+    hp = [h.to_dict() for h in hparams] if isinstance(hparams, (list, tuple)) else hparams.to_dict()
+    payload = {"config": config.to_dict(), "hparams": hp, **(extra or {})}
+    with open(path, "w") as f:
+        json.dump(payload, f, indent=2, sort_keys=True)
+
+
+def load_json(path):
+    """(TrainConfig, HParams or list of HParams, the whole dict) from a saved ``config.json``."""
+    with open(path) as f:
+        payload = json.load(f)
+    config = TrainConfig.from_dict(payload["config"])
+    hp = payload["hparams"]
+    hparams = [HParams.from_dict(h) for h in hp] if isinstance(hp, list) else HParams.from_dict(hp)
+    return config, hparams, payload

@@ -1,0 +1,81 @@
+"""Export a trained actor so it runs without the training code, and roll it out into a GIF.
+
+``export_actor(folder, config, actor_params)`` writes ``actor.json`` (method, network config,
+task, N, env config) and ``actor.msgpack`` (the parameters, flax msgpack). ``load_actor(folder)``
+rebuilds the network with ``hepn_jax.nets.make`` and returns an :class:`Actor` whose
+``act(obs)`` gives the deterministic (mean) world-frame actions (N, n) for one env's ``Obs`` (or
+(B, N, n) for a batch); the environment squashes them by norm as in training. The msgpack holds
+plain nested dicts, which Linen's ``apply`` takes directly, so no parameter template is needed.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+
+def export_actor(folder: str, config, actor_params) -> str:
+    os.makedirs(folder, exist_ok=True)
+    params = jax.tree.map(np.asarray, jax.device_get(actor_params))
+    with open(os.path.join(folder, "actor.msgpack"), "wb") as f:
+        f.write(serialization.msgpack_serialize(params))
+    spec = {"method": config.method, "net": config.net, "task": config.task,
+            "num_agents": config.num_agents, "env": config.env, "format": 1}
+    with open(os.path.join(folder, "actor.json"), "w") as f:
+        json.dump(spec, f, indent=2, sort_keys=True)
+    return folder
+
+
+class Actor:
+    """A loaded policy: ``act(obs)`` -> mean actions; ``make_env()`` builds its task."""
+
+    def __init__(self, spec: dict, params):
+        from hepn_jax import nets
+        self.spec = spec
+        self.params = jax.tree.map(jnp.asarray, params)
+        self.policy = nets.make(spec["method"], **spec["net"])
+        one = lambda p, o: self.policy.mean(p, o)[0]
+        self._one = jax.jit(one)
+        self._batch = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+
+    def act(self, obs):
+        """(N, n) mean actions for one env's Obs, (B, N, n) for a batched Obs."""
+        return self._batch(self.params, obs) if obs.adj.ndim == 3 else self._one(self.params, obs)
+
+    def make_env(self, **overrides):
+        from hepn_jax import envs
+        kw = {**self.spec["env"], **overrides}
+        n = kw.pop("num_agents", self.spec["num_agents"])
+        return envs.make(self.spec["task"], num_agents=n, **kw)
+
+
+def load_actor(folder: str) -> Actor:
+    with open(os.path.join(folder, "actor.json")) as f:
+        spec = json.load(f)
+    with open(os.path.join(folder, "actor.msgpack"), "rb") as f:
+        params = serialization.msgpack_restore(f.read())
+    return Actor(spec, params)
+
+
+def rollout(actor: Actor, env, key, steps: int):
+    """Deterministic episode of ``steps`` steps: (stacked env states (T+1 leading), rewards (T,))."""
+    def step(state, _):
+        nxt = env.step(state, actor.policy.mean(actor.params, state.obs)[0])
+        return nxt, (nxt, nxt.reward)
+
+    first = env.reset(key)
+    _, (states, rewards) = jax.jit(lambda s: jax.lax.scan(step, s, None, length=steps))(first)
+    states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, states)
+    return jax.device_get(states), np.asarray(rewards)
+
+
+def render_gif(actor: Actor, path: str, steps: int = 200, seed: int = 0, env=None) -> str:
+    """Roll ``actor`` out deterministically and write an animated GIF with the envs renderer."""
+    from hepn_jax.envs import render
+    env = env or actor.make_env()
+    states, _ = rollout(actor, env, jax.random.PRNGKey(seed), steps)
+    return render.render_gif(env, states, path)

@@ -1,0 +1,110 @@
+"""MAPPO's numerical pieces as pure functions: GAE, value normalisation, the clipped losses.
+
+Choices where the on-policy MAPPO reference is silent or impractical on device:
+
+* GAE bootstraps from ``V(final_obs)`` at a time-limit truncation and from nothing at a
+  termination; ``final_obs`` equals the next observation where the episode did not end, so one
+  critic value of ``final_obs`` per step serves every case.
+* ``ValueNorm`` is the reference's running mean / mean-square normaliser with a debiasing term
+  (beta 0.99999, variance floor 1e-2), not PopArt. The reference updates it once per minibatch
+  with the minibatch's returns; here it is updated once per update with the whole batch's returns
+  (the same data, so only the effective beta differs slightly).
+* Advantages are normalised over the whole batch (all steps and envs) before the epochs.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+VALUE_NORM_BETA = 0.99999
+VALUE_NORM_EPS = 1e-5
+VALUE_NORM_MIN_VAR = 1e-2
+
+
+@struct.dataclass
+class ValueNormState:
+    mean: jax.Array
+    mean_sq: jax.Array
+    debias: jax.Array
+
+
+def value_norm_init() -> ValueNormState:
+    z = jnp.zeros((), jnp.float32)
+    return ValueNormState(mean=z, mean_sq=z, debias=z)
+
+
+def value_norm_update(s: ValueNormState, x: jax.Array, beta: float = VALUE_NORM_BETA) -> ValueNormState:
+    w = jnp.float32(beta)
+    return ValueNormState(mean=s.mean * w + jnp.mean(x) * (1 - w),
+                          mean_sq=s.mean_sq * w + jnp.mean(jnp.square(x)) * (1 - w),
+                          debias=s.debias * w + (1 - w))
+
+
+def value_norm_stats(s: ValueNormState):
+    d = jnp.maximum(s.debias, VALUE_NORM_EPS)
+    mean = s.mean / d
+    var = jnp.maximum(s.mean_sq / d - jnp.square(mean), VALUE_NORM_MIN_VAR)
+    return mean, jnp.sqrt(var)
+
+
+def value_norm_normalize(s: ValueNormState, x: jax.Array) -> jax.Array:
+    mean, std = value_norm_stats(s)
+    return (x - mean) / std
+
+
+def value_norm_denormalize(s: ValueNormState, x: jax.Array) -> jax.Array:
+    mean, std = value_norm_stats(s)
+    return x * std + mean
+
+
+def gae(rewards, values, next_values, dones, truncations, gamma, lam):
+    """Generalised advantage estimation over a time-major rollout (T, ...).
+
+    ``values[t]`` = V(s_t); ``next_values[t]`` = V(final_obs_t) (the next state of the same
+    episode); ``dones[t]`` = 1 where the episode ended at step t, ``truncations[t]`` = 1 where it
+    ended by the time limit. A truncated step bootstraps from ``next_values``, a terminated one
+    does not, and no advantage flows across an episode boundary. Returns (advantages, returns).
+    """
+    terminated = dones * (1.0 - truncations)
+    deltas = rewards + gamma * (1.0 - terminated) * next_values - values
+    decay = gamma * lam * (1.0 - dones)
+
+    def body(carry, x):
+        delta, k = x
+        carry = delta + k * carry
+        return carry, carry
+
+    _, adv = jax.lax.scan(body, jnp.zeros_like(deltas[0]), (deltas, decay), reverse=True, unroll=8)
+    return adv, adv + values
+
+
+def normalize_advantages(adv: jax.Array) -> jax.Array:
+    return (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
+
+
+def huber(x: jax.Array, delta) -> jax.Array:
+    a = jnp.abs(x)
+    return jnp.where(a <= delta, 0.5 * jnp.square(x), delta * (a - 0.5 * delta))
+
+
+def policy_loss(log_prob, old_log_prob, adv, clip_eps):
+    """PPO clipped surrogate (to minimise) and the clip fraction; ``adv`` broadcasts to log_prob."""
+    ratio = jnp.exp(log_prob - old_log_prob)
+    surr = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * adv)
+    clipped = jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32))
+    approx_kl = jnp.mean((ratio - 1.0) - (log_prob - old_log_prob))
+    return -jnp.mean(surr), clipped, approx_kl
+
+
+def value_loss(value, old_value, target, clip_eps, delta):
+    """Reference MAPPO value loss: max of clipped and unclipped Huber errors (normalised scale)."""
+    clipped = old_value + jnp.clip(value - old_value, -clip_eps, clip_eps)
+    return jnp.mean(jnp.maximum(huber(target - clipped, delta), huber(target - value, delta)))
+
+
+def clip_by_global_norm(grads, max_norm):
+    """Scale ``grads`` to global norm <= ``max_norm`` (a traced scalar); returns (grads, norm)."""
+    norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+    scale = jnp.minimum(1.0, max_norm / jnp.maximum(norm, 1e-12))
+    return jax.tree.map(lambda g: g * scale, grads), norm

@@ -1,0 +1,139 @@
+"""Sweeps over seeds x partition-loss coefficients: one vmapped program, sharded or split.
+
+* :func:`make_sweep` is ``jit(vmap(train))`` over a member axis (one compiled program trains every
+  seed and coefficient); ``shard=True`` places the member axis over all devices with
+  ``jax.sharding`` (on CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` makes 2).
+* :func:`run_sweep` trains the grid through the :class:`Runner` (progress, metrics, evaluation,
+  checkpoints) in one of three modes: ``single`` (one process, one device), ``shard`` (one
+  process, the member axis sharded over the devices it sees) or ``processes`` (the grid split over
+  P worker processes, each pinned to one core, results merged). ``auto`` picks ``processes`` when
+  there are >= 2 members and >= 2 cores: on the 2-core development machine that was the fastest
+  (experiments/bench_train.py measures the three; table in experiments/results/bench_train.md).
+
+Member order: coefficient-major, ``member = coef_index * len(seeds) + seed_index``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+MODES = ("auto", "single", "shard", "processes")
+
+
+def sweep_members(seeds, coefs, base=None):
+    """[(seed, HParams with partition_coef=c)] in coefficient-major order."""
+    from hepn_jax.train.config import HParams
+    base = base or HParams()
+    return [(int(s), dataclasses.replace(base, partition_coef=float(c)).validate())
+            for c in coefs for s in seeds]
+
+
+def make_sweep(config, shard: bool = False):
+    """``fn(keys (M, 2), hparams {name: (M,)}) -> (states, metrics)``: vmapped ``train``, jitted."""
+    import jax
+    import numpy as np
+    from hepn_jax.train.trainer import make_train
+    fn = make_train(config).members_train
+    if not shard or len(jax.devices()) < 2:
+        return fn
+    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("members",))
+    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("members"))
+
+    def sharded(keys, hparams):
+        if keys.shape[0] % len(jax.devices()):
+            raise ValueError(f"invalid config: members={keys.shape[0]}; allowed: a multiple of "
+                             f"the {len(jax.devices())} devices when sharding")
+        return fn(jax.device_put(keys, spec), jax.device_put(hparams, spec))
+    return sharded
+
+
+def _merge(out_dir: str, parts: list[str], sizes: list[int]):
+    """Concatenate the parts' metrics/eval files with global member indices."""
+    from hepn_jax.train.runner import MetricsWriter, read_rows
+    for name in ("metrics", "eval"):
+        writer = MetricsWriter(out_dir, name)
+        writer.truncate(-1)
+        offset = 0
+        rows = []
+        for part, size in zip(parts, sizes):
+            path = os.path.join(part, f"{name}.jsonl")
+            if os.path.exists(path):
+                rows += [{**r, "member": r["member"] + offset} for r in read_rows(path)]
+            offset += size
+        rows.sort(key=lambda r: (r["update"], r["member"]))
+        writer.write(rows)
+
+
+def run_sweep(config, members, out_dir: str, mode: str = "auto", processes: int = 2,
+              progress: bool = True, resume: bool = False) -> dict:
+    """Train ``members`` (list of (seed, HParams)) for ``config`` into ``out_dir``."""
+    from hepn_jax.train.config import save_json
+    if mode not in MODES:
+        raise ValueError(f"invalid config: mode={mode!r}; allowed: {' | '.join(MODES)}")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if mode == "auto":
+        mode = "processes" if len(members) >= 2 and (cores or 1) >= 2 else "single"
+    config.validate()
+    os.makedirs(out_dir, exist_ok=True)
+    if mode in ("single", "shard"):
+        from hepn_jax.train.runner import Runner
+        runner = Runner(config, members, out_dir, resume=resume, progress=progress,
+                        shard=(mode == "shard"))
+        return {**runner.run(), "mode": mode, "devices": len(__import__("jax").devices())}
+    p = max(1, min(processes, len(members)))
+    bounds = [round(i * len(members) / p) for i in range(p + 1)]
+    groups = [members[bounds[i]:bounds[i + 1]] for i in range(p)]
+    parts = [os.path.join(out_dir, f"part{i}") for i in range(p)]
+    save_json(os.path.join(out_dir, "config.json"), config, [h for _, h in members],
+              {"seeds": [s for s, _ in members], "mode": mode, "parts": parts})
+    procs = []
+    for i, (part, group) in enumerate(zip(parts, groups)):
+        os.makedirs(part, exist_ok=True)
+        if not resume:
+            save_json(os.path.join(part, "config.json"), config, [h for _, h in group],
+                      {"seeds": [s for s, _ in group]})
+        cmd = [sys.executable, "-m", "hepn_jax.train.sweep", "--worker", part,
+               "--core", str(i % max(cores, 1))]
+        if resume:
+            cmd.append("--resume")
+        if progress and i == 0:
+            cmd.append("--progress")
+        procs.append(subprocess.Popen(cmd))
+    codes = [proc.wait() for proc in procs]
+    if any(codes):
+        raise RuntimeError(f"sweep worker(s) failed with exit codes {codes}; see {parts}")
+    _merge(out_dir, parts, [len(g) for g in groups])
+    summaries = []
+    for part in parts:
+        with open(os.path.join(part, "summary.json")) as f:
+            summaries.append(json.load(f))
+    total_rate = sum(s["steps_per_s"] for s in summaries)
+    return {**summaries[0], "members": len(members), "steps_per_s": total_rate, "mode": mode,
+            "processes": p}
+
+
+def _worker(part: str, core: int, resume: bool, progress: bool):
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {core})
+    from hepn_jax.train.config import load_json
+    from hepn_jax.train.runner import Runner
+    config, hparams, payload = load_json(os.path.join(part, "config.json"))
+    runner = Runner(config, list(zip(payload["seeds"], hparams)), part, resume=resume,
+                    progress=progress)
+    summary = runner.run()
+    with open(os.path.join(part, "summary.json"), "w") as f:
+        json.dump(summary, f)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description="internal: one sweep worker process")
+    ap.add_argument("--worker", required=True)
+    ap.add_argument("--core", type=int, default=0)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--progress", action="store_true")
+    a = ap.parse_args()
+    _worker(a.worker, a.core, a.resume, a.progress)

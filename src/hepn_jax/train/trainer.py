@@ -1,0 +1,386 @@
+"""The on-device MAPPO program: ``make_train(config) -> Trainer`` with ``init``/``update_chunk``/``train``.
+
+One update = a rollout of ``rollout_length`` steps over ``num_envs`` vmapped envs (all agents of
+all envs form one batch for the shared actor; the centralised critic runs once per env because
+the reward is a team reward), GAE, and ``num_epochs`` x ``num_minibatches`` PPO steps, all nested
+in ``lax.scan``; ``update_chunk`` scans ``chunk`` updates, ``train`` scans every chunk, so one
+jitted call runs many updates with no host round-trip. Every method goes through the same code:
+a method is its network (``nets.make``) plus the policy's ``extra_loss`` (partition loss, GCS
+score function) plus, for ESP, augmentation of every sample by the symmetry group (the group's
+element 0 is the identity; old log-probs and values of the transformed copies are recomputed
+with the pre-update parameters) and the consistency loss weighted by ``esp_coef``.
+
+Choices made where the reference is silent: a minibatch is a set of env steps (each with all N
+agents, so graph networks see whole graphs); with one minibatch the batch is not shuffled; the
+extra losses see the normalised advantages broadcast to the agents of their env.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from hepn_jax.nets.api import gaussian_entropy, gaussian_log_prob
+from hepn_jax.train import ppo
+from hepn_jax.train.config import HParams, TrainConfig
+
+
+@struct.dataclass
+class RunnerState:
+    """Everything a run carries between updates (checkpointed whole)."""
+
+    actor_params: Any
+    critic_params: Any
+    actor_opt: Any
+    critic_opt: Any
+    value_norm: ppo.ValueNormState
+    env_state: Any
+    key: jax.Array
+    update: jax.Array          # int32 updates done
+    ep_return: jax.Array       # (B,) return of the running episode
+    last_return: jax.Array     # (B,) return of the last finished episode
+    has_return: jax.Array      # (B,) 1 once an episode finished
+
+
+@struct.dataclass
+class Transition:
+    obs: Any
+    action: jax.Array
+    log_prob: jax.Array
+    extras: Any
+    value: jax.Array           # V(s_t), normalised scale
+    next_value: jax.Array      # V(final_obs_t), normalised scale
+    reward: jax.Array
+    done: jax.Array
+    truncation: jax.Array
+
+
+def build_env(config: TrainConfig):
+    from hepn_jax import envs
+    return envs.make(config.task, num_agents=config.num_agents, **config.env)
+
+
+def build_policy(config: TrainConfig):
+    from hepn_jax import nets
+    return nets.make(config.method, **config.net)
+
+
+def build_critic(config: TrainConfig):
+    from hepn_jax import nets
+    return nets.make_critic(**config.critic)
+
+
+def _vmap_b(f, in_axes):
+    return jax.vmap(f, in_axes=in_axes)
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """Compiled-once training functions of one static config (build with :func:`make_train`).
+
+    ``init(key, hparams) -> RunnerState``; ``update_chunk(state, hparams) -> (state, metrics)``
+    with metrics stacked over ``config.chunk`` updates; ``train(key, hparams) -> (state,
+    metrics)`` over ``config.num_updates``; ``evaluate(actor_params, key) -> dict`` runs
+    deterministic (mean-action) episodes. ``hparams`` is a dict of float32 scalars
+    (:meth:`HParams.as_arrays`). All pure, none jitted here (callers jit or vmap them).
+    """
+
+    config: TrainConfig
+    env: Any
+    wrapper: Any
+    policy: Any
+    critic: Any
+    esp: bool
+
+    # --- setup ---------------------------------------------------------------------------------
+    def init(self, key, hparams) -> RunnerState:
+        del hparams
+        c = self.config
+        k_actor, k_critic, k_env, k_run = jax.random.split(key, 4)
+        obs0 = self.env.reset(k_env).obs
+        actor_params = self.policy.init(k_actor, obs0)
+        critic_params = self.critic.init(k_critic, obs0)
+        adam = optax.scale_by_adam(eps=c.adam_eps)
+        env_state = self.wrapper.reset(jax.random.split(k_env, c.num_envs))
+        z = jnp.zeros((c.num_envs,), jnp.float32)
+        return RunnerState(actor_params=actor_params, critic_params=critic_params,
+                           actor_opt=adam.init(actor_params), critic_opt=adam.init(critic_params),
+                           value_norm=ppo.value_norm_init(), env_state=env_state, key=k_run,
+                           update=jnp.zeros((), jnp.int32), ep_return=z, last_return=z, has_return=z)
+
+    # --- rollout -------------------------------------------------------------------------------
+    def _critic_b(self, params, obs):
+        return _vmap_b(self.critic.apply, (None, 0))(params, obs)
+
+    def _rollout(self, state: RunnerState):
+        c = self.config
+
+        def step(carry, _):
+            env_state, key, ep_ret, last_ret, has_ret = carry
+            key, k_act = jax.random.split(key)
+            obs = env_state.obs
+            action, log_prob, extras = _vmap_b(self.policy.sample, (None, 0, 0))(
+                state.actor_params, obs, jax.random.split(k_act, c.num_envs))
+            value = self._critic_b(state.critic_params, obs)
+            env_state = self.wrapper.step(env_state, action)
+            next_value = self._critic_b(state.critic_params, env_state.info["final_obs"])
+            done, trunc = env_state.done, env_state.info["truncation"]
+            ep_ret = ep_ret + env_state.reward
+            last_ret = jnp.where(done > 0, ep_ret, last_ret)
+            has_ret = jnp.maximum(has_ret, done)
+            ep_ret = jnp.where(done > 0, 0.0, ep_ret)
+            tr = Transition(obs=obs, action=action, log_prob=log_prob, extras=extras, value=value,
+                            next_value=next_value, reward=env_state.reward, done=done,
+                            truncation=trunc)
+            env_means = {k: jnp.mean(v) for k, v in env_state.metrics.items()}
+            return (env_state, key, ep_ret, last_ret, has_ret), (tr, env_means)
+
+        carry = (state.env_state, state.key, state.ep_return, state.last_return, state.has_return)
+        carry, (traj, env_means) = jax.lax.scan(step, carry, None, length=c.rollout_length)
+        env_state, key, ep_ret, last_ret, has_ret = carry
+        state = state.replace(env_state=env_state, key=key, ep_return=ep_ret,
+                              last_return=last_ret, has_return=has_ret)
+        return state, traj, jax.tree.map(jnp.mean, env_means)
+
+    # --- losses --------------------------------------------------------------------------------
+    def _group(self, key):
+        """ESP group (G, n, n) with the identity first."""
+        dim = self.env.config.dim
+        g = self.policy.group_elements(dim, key=key)
+        eye = jnp.eye(dim, dtype=g.dtype)
+        if self.policy.group == "random":
+            g = jnp.concatenate([eye[None], g], axis=0)
+        return g
+
+    def _actor_terms(self, actor_params, mb, group):
+        """Per-sample log-probs (G, b, N), entropy, aux/extras-loss inputs for a minibatch."""
+        if not self.esp:
+            lp, ent, aux = _vmap_b(self.policy.evaluate, (None, 0, 0, 0))(
+                actor_params, mb.obs, mb.action, mb.extras)
+            return lp[None], jnp.mean(ent), aux, None
+
+        def one(q):
+            obs_q, act_q = mb.obs.transform(q), mb.action @ q.T
+            mean, _ = _vmap_b(self.policy.mean, (None, 0))(actor_params, obs_q)
+            return gaussian_log_prob(act_q, mean, actor_params["log_std"]), mean
+
+        lp, means = jax.vmap(one)(group)                      # (G, b, N), (G, b, N, n)
+        rotated = jnp.einsum("bnj,gij->gbni", means[0], group)  # g mu(o)
+        cons = jnp.mean(jnp.sum(jnp.square(means - rotated), axis=-1))
+        ent = gaussian_entropy(actor_params["log_std"], mb.action.shape[-1])
+        return lp, ent, {}, cons
+
+    def _values(self, critic_params, obs, group):
+        if not self.esp:
+            return self._critic_b(critic_params, obs)[None]
+        return jax.vmap(lambda q: self._critic_b(critic_params, obs.transform(q)))(group)
+
+    def _loss(self, params, mb, group, hp):
+        actor_params, critic_params = params
+        lp, ent, aux, cons = self._actor_terms(actor_params, mb, group)
+        adv = mb.adv[None, :, None]                                   # (1, b, 1) -> agents
+        pg, clip_frac, kl = ppo.policy_loss(lp, mb.old_log_prob, adv, hp["clip_eps"])
+        actor_loss = pg - hp["ent_coef"] * ent
+        metrics = {"policy_loss": pg, "entropy": ent, "clip_frac": clip_frac, "approx_kl": kl}
+        if not self.esp:
+            n_agents = mb.action.shape[-2]
+            adv_agents = jnp.broadcast_to(mb.adv[:, None], mb.adv.shape + (n_agents,))
+            extra, extra_m = _vmap_b(self.policy.extra_loss, (0, 0, None))(aux, adv_agents, hp)
+            actor_loss = actor_loss + jnp.mean(extra)
+            metrics.update({k: jnp.mean(v) for k, v in extra_m.items()})
+            metrics["extra_loss"] = jnp.mean(extra)
+        values = self._values(critic_params, mb.obs, group)           # (G, b)
+        vloss = ppo.value_loss(values, mb.old_value, mb.target[None], hp["value_clip_eps"],
+                               self.config.huber_delta)
+        critic_loss = hp["vf_coef"] * vloss
+        metrics["value_loss"] = vloss
+        if self.esp:
+            vcons = jnp.mean(jnp.square(values - values[:1]))
+            actor_loss = actor_loss + hp["esp_coef"] * cons
+            critic_loss = critic_loss + hp["esp_coef"] * vcons
+            metrics.update({"esp_actor_consistency": cons, "esp_critic_consistency": vcons})
+        return actor_loss + critic_loss, metrics
+
+    # --- one update ----------------------------------------------------------------------------
+    def _sgd_step(self, state: RunnerState, mb, group, hp):
+        c = self.config
+        grads, metrics = jax.grad(self._loss, has_aux=True)(
+            (state.actor_params, state.critic_params), mb, group, hp)
+        g_actor, n_actor = ppo.clip_by_global_norm(grads[0], hp["max_grad_norm"])
+        g_critic, n_critic = ppo.clip_by_global_norm(grads[1], hp["max_grad_norm"])
+        adam = optax.scale_by_adam(eps=c.adam_eps)
+        u_actor, actor_opt = adam.update(g_actor, state.actor_opt)
+        u_critic, critic_opt = adam.update(g_critic, state.critic_opt)
+        actor_params = optax.apply_updates(state.actor_params,
+                                           jax.tree.map(lambda u: -hp["lr"] * u, u_actor))
+        critic_params = optax.apply_updates(state.critic_params,
+                                            jax.tree.map(lambda u: -hp["critic_lr"] * u, u_critic))
+        metrics = {**metrics, "grad_norm_actor": n_actor, "grad_norm_critic": n_critic}
+        return state.replace(actor_params=actor_params, critic_params=critic_params,
+                             actor_opt=actor_opt, critic_opt=critic_opt), metrics
+
+    def update(self, state: RunnerState, hp):
+        """One MAPPO update (rollout + GAE + epochs); returns (state, scalar metrics)."""
+        c = self.config
+        state, traj, env_means = self._rollout(state)
+        vn = state.value_norm
+        denorm = (lambda v: ppo.value_norm_denormalize(vn, v)) if c.value_norm else (lambda v: v)
+        adv, ret = ppo.gae(traj.reward, denorm(traj.value), denorm(traj.next_value), traj.done,
+                           traj.truncation, hp["gamma"], hp["gae_lambda"])
+        if c.value_norm:
+            vn = ppo.value_norm_update(vn, ret)
+            target = ppo.value_norm_normalize(vn, ret)
+        else:
+            target = ret
+        adv_n = ppo.normalize_advantages(adv) if c.adv_norm else adv
+        key, k_perm, k_group = jax.random.split(state.key, 3)
+        state = state.replace(key=key, value_norm=vn)
+        group = self._group(k_group) if self.esp else None
+
+        flat = lambda x: x.reshape((c.batch_steps,) + x.shape[2:])
+        batch = {"obs": traj.obs, "action": traj.action, "extras": traj.extras,
+                 "adv": adv_n, "target": target}
+        batch = jax.tree.map(flat, batch)
+        if self.esp:   # old log-probs / values of every group copy under the pre-update params
+            old_lp, _, _, _ = self._actor_terms(state.actor_params, _MB(**batch), group)
+            old_v = self._values(state.critic_params, batch["obs"], group)
+        else:
+            old_lp, old_v = flat(traj.log_prob)[None], flat(traj.value)[None]
+        batch["old_log_prob"] = jnp.moveaxis(old_lp, 0, 1)    # sample axis first for shuffling
+        batch["old_value"] = jnp.moveaxis(old_v, 0, 1)
+
+        def epoch(carry, k):
+            st = carry
+            if c.num_minibatches == 1:
+                mbs = jax.tree.map(lambda x: x[None], batch)
+            else:
+                perm = jax.random.permutation(k, c.batch_steps)
+                mbs = jax.tree.map(lambda x: x[perm].reshape((c.num_minibatches, c.minibatch_size)
+                                                             + x.shape[1:]), batch)
+
+            def minibatch(st, mb):
+                mb = _MB(**{**mb, "old_log_prob": jnp.moveaxis(mb["old_log_prob"], 1, 0),
+                            "old_value": jnp.moveaxis(mb["old_value"], 1, 0)})
+                return self._sgd_step(st, mb, group, hp)
+
+            return jax.lax.scan(minibatch, st, mbs)
+
+        state, sgd_metrics = jax.lax.scan(epoch, state, jax.random.split(k_perm, c.num_epochs))
+        state = state.replace(update=state.update + 1)
+        finished = jnp.sum(state.has_return)
+        mean_std = ppo.value_norm_stats(vn)
+        metrics = {
+            "update": state.update,
+            "env_steps": state.update.astype(jnp.float32) * c.batch_steps,
+            "episode_return": jnp.where(finished > 0, jnp.sum(state.last_return * state.has_return)
+                                        / jnp.maximum(finished, 1.0), jnp.nan),
+            "reward_mean": jnp.mean(traj.reward),
+            "episodes_done": jnp.sum(traj.done),
+            "adv_mean_raw": jnp.mean(adv),
+            "return_mean": jnp.mean(ret),
+            "value_norm_mean": mean_std[0], "value_norm_std": mean_std[1],
+            "log_std": jnp.asarray(state.actor_params["log_std"], jnp.float32),
+            "param_norm": jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in
+                                       jax.tree.leaves((state.actor_params, state.critic_params)))),
+            **jax.tree.map(jnp.mean, sgd_metrics),
+            **{f"env/{k}": v for k, v in env_means.items()},
+        }
+        return state, metrics
+
+    def update_chunk(self, state: RunnerState, hparams):
+        return jax.lax.scan(lambda s, _: self.update(s, hparams), state, None,
+                            length=self.config.chunk)
+
+    def train(self, key, hparams):
+        c = self.config
+        state = self.init(key, hparams)
+        state, metrics = jax.lax.scan(lambda s, _: self.update_chunk(s, hparams), state, None,
+                                      length=c.num_updates // c.chunk)
+        return state, jax.tree.map(lambda x: x.reshape((c.num_updates,) + x.shape[2:]), metrics)
+
+    # --- compiled forms, cached per trainer (so every Runner of one config shares them) -------
+    @functools.cached_property
+    def members_init(self):
+        """``jit(vmap(init))`` over a leading member axis of keys and hparams."""
+        return jax.jit(jax.vmap(self.init))
+
+    @functools.cached_property
+    def members_chunk(self):
+        """``jit(vmap(update_chunk))``; the input state is donated."""
+        return jax.jit(jax.vmap(self.update_chunk), donate_argnums=0)
+
+    @functools.cached_property
+    def members_evaluate(self):
+        return jax.jit(jax.vmap(self.evaluate))
+
+    @functools.cached_property
+    def members_train(self):
+        """``jit(vmap(train))``: the whole sweep as one program."""
+        return jax.jit(jax.vmap(self.train))
+
+    # --- evaluation ----------------------------------------------------------------------------
+    def evaluate(self, actor_params, key):
+        """Deterministic episodes of ``eval_length`` steps on ``eval_envs`` fresh envs.
+
+        Returns ``eval_return`` (team reward summed over the first ``episode_length`` steps, up
+        to a termination), the task metrics at ``eval_metric_steps`` and their episode means.
+        """
+        c = self.config
+        env_state = jax.vmap(self.env.reset)(jax.random.split(key, c.eval_envs))
+        horizon = min(c.episode_length, c.eval_length)
+
+        def step(carry, t):
+            env_state, alive = carry
+            mean, _ = _vmap_b(self.policy.mean, (None, 0))(actor_params, env_state.obs)
+            env_state = jax.vmap(self.env.step)(env_state, mean)
+            counted = alive * (t < horizon)
+            out = (env_state.reward * counted, env_state.metrics, alive)
+            return (env_state, alive * (1.0 - env_state.done)), out
+
+        alive0 = jnp.ones((c.eval_envs,), jnp.float32)
+        (_, alive_end), (rew, mets, alive) = jax.lax.scan(step, (env_state, alive0),
+                                                          jnp.arange(c.eval_length))
+        out = {"eval_return": jnp.mean(jnp.sum(rew, axis=0)),
+               "eval_terminated": jnp.mean(1.0 - alive_end)}
+        for name, v in mets.items():             # v: (T, E); step s is index s - 1
+            for s in c.eval_metric_steps:
+                out[f"eval/{name}@{s}"] = jnp.mean(v[s - 1])
+            out[f"eval/{name}_mean"] = jnp.sum(v * alive) / jnp.maximum(jnp.sum(alive), 1.0)
+        return out
+
+
+@struct.dataclass
+class _MB:
+    obs: Any
+    action: jax.Array
+    extras: Any
+    adv: jax.Array
+    target: jax.Array
+    old_log_prob: Any = None
+    old_value: Any = None
+
+
+@functools.lru_cache(maxsize=32)
+def make_train(config: TrainConfig) -> Trainer:
+    """Validate ``config`` (before any tracing) and build the :class:`Trainer` for it."""
+    config = config.validate()
+    from hepn_jax.envs.wrappers import TrainingWrapper
+    env = build_env(config)
+    policy = build_policy(config)
+    critic = build_critic(config)
+    wrapper = TrainingWrapper(env, episode_length=config.episode_length)
+    esp = hasattr(policy, "group_elements") and config.method == "esp"
+    return Trainer(config=config, env=env, wrapper=wrapper, policy=policy, critic=critic, esp=esp)
+
+
+def check_hparams(hparams) -> dict:
+    """HParams (or a dict) -> validated dict of float32 arrays for the compiled functions."""
+    if isinstance(hparams, HParams):
+        return hparams.validate().as_arrays()
+    return HParams.from_dict({k: float(np.asarray(v)) for k, v in hparams.items()}).as_arrays()

@@ -1,0 +1,370 @@
+"""Baselines and the network registry: MLP, GraphSAGE/GPN, ESP, GCS, the critic and nets.make."""
+from __future__ import annotations
+
+import functools
+import itertools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hepn_jax import nets
+from hepn_jax.envs.base import Obs
+from hepn_jax.nets import esp, gcs
+from hepn_jax.nets.api import Policy
+
+NS = (2, 5, 10, 30, 100)
+GRAPH_METHODS = ("graphsage", "gpn", "hepn", "epn", "hpn")
+NON_EQUIVARIANT = ("mlp", "esp", "graphsage", "gpn", "gcs", "hpn")
+
+
+# --- observations ------------------------------------------------------------------------------
+def make_obs(key, num, dim=2, m=3, d=4, p_edge=0.4, zero=False) -> Obs:
+    """A random structured observation; flat sizes depend on N like the tasks' (k = min(N-1, 10))."""
+    k = min(num - 1, 10)
+    ks = jax.random.split(key, 8)
+    adj = jnp.triu((jax.random.uniform(ks[0], (num, num)) < p_edge).astype(jnp.float32), 1)
+    adj = adj + adj.T
+    if num > 2:                                           # agent 0 isolated
+        adj = adj.at[0].set(0.0).at[:, 0].set(0.0)
+    obs = Obs(x=10 * jax.random.normal(ks[1], (num, dim, m)), h=jax.random.normal(ks[2], (num, d)),
+              adj=adj, flat_vec=10 * jax.random.normal(ks[3], (num, 2 * k + 2, dim)),
+              flat_scalar=jax.random.normal(ks[4], (num, k + 3)),
+              state_vec=10 * jax.random.normal(ks[5], (num + 1, dim)),
+              state_scalar=jax.random.normal(ks[6], (3,)))
+    return jax.tree.map(jnp.zeros_like, obs) if zero else obs
+
+
+def orthogonal(key, dim, det):
+    q, r = jnp.linalg.qr(jax.random.normal(key, (dim, dim)))
+    q = q * jnp.sign(jnp.diagonal(r))
+    return q if jnp.sign(jnp.linalg.det(q)) == det else q.at[:, 0].multiply(-1.0)
+
+
+def permute(obs: Obs, perm) -> Obs:
+    return obs.replace(x=obs.x[perm], h=obs.h[perm], adj=obs.adj[perm][:, perm],
+                       flat_vec=obs.flat_vec[perm], flat_scalar=obs.flat_scalar[perm])
+
+
+def method_config(method, num):
+    return {"num_clusters": min(3, num - 1)} if method in ("hepn", "hpn") else {}
+
+
+@functools.lru_cache(maxsize=None)
+def policy_of(method, num=10):
+    return nets.make(method, **method_config(method, num))
+
+
+@functools.lru_cache(maxsize=None)
+def jitted_mean(method, num=10):
+    policy = policy_of(method, num)
+    return jax.jit(lambda params, obs: policy.mean(params, obs)[0])
+
+
+@functools.lru_cache(maxsize=None)
+def params_of(method, num=10, dim=2):
+    return jax.jit(policy_of(method, num).init)(jax.random.PRNGKey(1), make_obs(jax.random.PRNGKey(0), num, dim))
+
+
+class LinearEquivariant(nn.Module):
+    """a_i = x_i w + (x_i - mean of neighbours' x) v: exactly O(n)-equivariant (harness check)."""
+
+    @nn.compact
+    def __call__(self, obs):
+        m = obs.x.shape[-1]
+        w = self.param("w", nn.initializers.normal(1.0), (m,))
+        v = self.param("v", nn.initializers.normal(1.0), (m,))
+        deg = jnp.maximum(jnp.sum(obs.adj, -1), 1.0)[:, None, None]
+        rel = obs.x - jnp.einsum("ij,jam->iam", obs.adj, obs.x) / deg
+        return obs.x @ w + rel @ v, {}
+
+
+def rotation_error(mean_fn, params, obs, q):
+    a, a_q = mean_fn(params, obs), mean_fn(params, obs.transform(q))
+    return float(jnp.linalg.norm(a_q - a @ q.T) / jnp.linalg.norm(a))
+
+
+# --- equivariance ------------------------------------------------------------------------------
+@pytest.mark.parametrize("dim,det", [(2, 1), (2, -1), (3, 1), (3, -1)])
+def test_harness_accepts_an_equivariant_network(dim, det):
+    policy = Policy("lin", LinearEquivariant())
+    obs = make_obs(jax.random.PRNGKey(3), 7, dim)
+    params = policy.init(jax.random.PRNGKey(4), obs)
+    q = orthogonal(jax.random.PRNGKey(5), dim, det)
+    err = rotation_error(lambda p, o: policy.mean(p, o)[0], params, obs, q)
+    assert err < 1e-5
+
+
+@pytest.mark.parametrize("method", NON_EQUIVARIANT)
+def test_baselines_are_not_rotation_equivariant(method):
+    obs = make_obs(jax.random.PRNGKey(6), 10)
+    for det in (1, -1):
+        q = orthogonal(jax.random.PRNGKey(7 + det), 2, det)
+        err = rotation_error(jitted_mean(method), params_of(method), obs, q)
+        assert err > 1e-2, (method, det, err)           # tolerance of the equivariant nets: 1e-4
+
+
+@pytest.mark.parametrize("method", ("mlp",) + GRAPH_METHODS)
+def test_permutation_equivariance(method):
+    obs = make_obs(jax.random.PRNGKey(8), 10)
+    perm = jax.random.permutation(jax.random.PRNGKey(9), 10)
+    fn, params = jitted_mean(method), params_of(method)
+    a, a_p = fn(params, obs), fn(params, permute(obs, perm))
+    np.testing.assert_allclose(a_p, a[perm], rtol=1e-4, atol=1e-6)
+    assert not np.allclose(a_p, a, atol=1e-6)           # the permutation really moved agents
+
+
+@pytest.mark.parametrize("method", GRAPH_METHODS)
+def test_graph_params_transfer_from_10_to_30_agents(method):
+    obs30 = make_obs(jax.random.PRNGKey(10), 30)
+    mean = jax.jit(lambda p, o: policy_of(method, 10).mean(p, o)[0])(params_of(method, 10), obs30)
+    assert mean.shape == (30, 2) and bool(jnp.all(jnp.isfinite(mean)))
+
+
+def test_flat_feature_sage_is_tied_to_the_neighbour_table_size():
+    policy = nets.make("graphsage", features="flat")
+    params = policy.init(jax.random.PRNGKey(0), make_obs(jax.random.PRNGKey(0), 10))
+    with pytest.raises(Exception):
+        policy.mean(params, make_obs(jax.random.PRNGKey(1), 30))
+
+
+# --- GraphSAGE ---------------------------------------------------------------------------------
+def test_sage_mean_aggregator_and_isolated_agents():
+    from hepn_jax.nets.graphsage import l2_normalise, neighbour_mean
+    adj = jnp.array([[0, 1, 1], [1, 0, 0], [1, 0, 0]], jnp.float32)
+    adj4 = jnp.pad(adj, ((0, 1), (0, 1)))                 # agent 3 isolated
+    z = jnp.arange(8.0).reshape(4, 2)
+    got = neighbour_mean(adj4, z)
+    np.testing.assert_allclose(got, [[3.0, 4.0], [0.0, 1.0], [0.0, 1.0], [0.0, 0.0]])
+    unit = l2_normalise(jnp.array([[3.0, 4.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(unit, [[0.6, 0.8], [0.0, 0.0]], atol=1e-6)
+    g = jax.grad(lambda v: jnp.sum(l2_normalise(v)))(jnp.zeros((2, 3)))
+    assert bool(jnp.all(jnp.isfinite(g)))
+
+
+# --- ESP ---------------------------------------------------------------------------------------
+def test_group_elements():
+    c4 = np.asarray(esp.group_elements(2))
+    assert c4.shape == (4, 2, 2)
+    np.testing.assert_allclose(c4[0], np.eye(2))
+    np.testing.assert_allclose(c4[1] @ np.array([1.0, 0.0]), [0.0, 1.0], atol=1e-7)
+    d4 = np.asarray(esp.group_elements(2, "d4"))
+    for g in (c4, d4):                                  # orthogonal and closed under products
+        np.testing.assert_allclose(np.einsum("gab,gcb->gac", g, g), np.broadcast_to(np.eye(2), g.shape), atol=1e-6)
+        flat = {tuple(np.round(m, 5).ravel()) for m in g}
+        assert len(flat) == len(g)
+        assert all(tuple(np.round(a @ b, 5).ravel()) in flat for a in g for b in g)
+    assert sorted(np.round(np.linalg.det(d4)).tolist()) == [-1.0] * 4 + [1.0] * 4
+    c4_3 = np.asarray(esp.group_elements(3))
+    np.testing.assert_allclose(c4_3[:, 2], np.broadcast_to([0.0, 0.0, 1.0], (4, 3)))
+    for dim in (2, 3):
+        r = np.asarray(esp.group_elements(dim, "random", key=jax.random.PRNGKey(0), size=6))
+        assert r.shape == (6, dim, dim)
+        np.testing.assert_allclose(np.einsum("gab,gcb->gac", r, r), np.broadcast_to(np.eye(dim), r.shape), atol=1e-5)
+        np.testing.assert_allclose(np.linalg.det(r), np.ones(6), atol=1e-5)
+    with pytest.raises(ValueError, match="kind"):
+        esp.group_elements(2, "c8")
+    with pytest.raises(ValueError, match="key"):
+        esp.group_elements(2, "random")
+    with pytest.raises(ValueError, match="dim"):
+        esp.group_elements(4)
+
+
+def test_apply_group_rotates_vectors_and_keeps_scalars():
+    obs = make_obs(jax.random.PRNGKey(0), 5)
+    action = jax.random.normal(jax.random.PRNGKey(1), (5, 2))
+    q = esp.group_elements(2)[1]                          # +90 degrees: (u, v) -> (-v, u)
+    rot = lambda v: jnp.stack([-v[..., 1], v[..., 0]], -1)
+    obs_q, act_q = esp.apply_group(q, obs, action)
+    np.testing.assert_allclose(act_q, rot(action), atol=1e-6)
+    np.testing.assert_allclose(obs_q.flat_vec, rot(obs.flat_vec), atol=1e-5)
+    np.testing.assert_allclose(obs_q.state_vec, rot(obs.state_vec), atol=1e-5)
+    np.testing.assert_allclose(jnp.swapaxes(obs_q.x, 1, 2), rot(jnp.swapaxes(obs.x, 1, 2)), atol=1e-5)
+    for field in ("h", "adj", "flat_scalar", "state_scalar"):
+        np.testing.assert_array_equal(getattr(obs_q, field), getattr(obs, field))
+
+
+class NormCritic:
+    """An invariant critic: V = sum of |state vectors|^2 + sum of state scalars."""
+
+    def apply(self, params, obs):
+        return params * jnp.sum(jnp.square(obs.state_vec)) + jnp.sum(obs.state_scalar)
+
+
+def test_consistency_loss_zero_for_equivariant_positive_for_mlp():
+    obs = make_obs(jax.random.PRNGKey(2), 6)
+    group = esp.group_elements(2, "d4")
+    lin = Policy("lin", LinearEquivariant())
+    lin_params = lin.init(jax.random.PRNGKey(3), obs)
+    actor, critic = esp.consistency_loss(lin, lin_params, obs, group, NormCritic(), 0.5)
+    assert float(actor) < 1e-8 and float(critic) < 1e-6
+    mlp = nets.make("esp")
+    critic_net = nets.make_critic()
+    cp = critic_net.init(jax.random.PRNGKey(4), obs)
+    actor, critic = esp.consistency_loss(mlp, params_of("esp", 6), obs, group, critic_net, cp)
+    assert float(actor) > 1e-6 and float(critic) > 1e-6
+    a1, c1 = esp.consistency_loss(mlp, params_of("esp", 6), obs, group[0])    # identity
+    assert float(a1) == 0.0 and float(c1) == 0.0
+    with pytest.raises(ValueError, match="critic_params"):
+        esp.consistency_loss(mlp, params_of("esp", 6), obs, group, critic_net)
+
+
+# --- GCS ---------------------------------------------------------------------------------------
+def is_acyclic(edges: np.ndarray) -> bool:
+    """Kahn's algorithm."""
+    indeg, alive = edges.sum(0).astype(int), np.ones(len(edges), bool)
+    for _ in range(len(edges)):
+        roots = np.flatnonzero(alive & (indeg == 0))
+        if roots.size == 0:
+            return not alive.any()
+        alive[roots] = False
+        indeg = indeg - edges[roots].sum(0).astype(int)
+    return not alive.any()
+
+
+@pytest.mark.parametrize("num", (6, 30))
+def test_gcs_graphs_are_acyclic_and_sampling_matches_evaluation(num):
+    policy = policy_of("gcs", num)
+    params = params_of("gcs", num)
+    obs = make_obs(jax.random.PRNGKey(11), num)
+    keys = jax.random.split(jax.random.PRNGKey(12), 64)
+
+    @jax.jit
+    def draws(params, keys):
+        act, lp, ex = jax.vmap(policy.sample, (None, None, 0))(params, obs, keys)
+        lp2, _, _ = jax.vmap(policy.evaluate, (None, None, 0, 0))(params, obs, act, ex)
+        return ex, lp, lp2
+
+    ex, lp, lp2 = draws(params, keys)
+    edges, order = np.asarray(ex["edges"]), np.asarray(ex["order"])
+    assert edges.dtype == bool and order.dtype == np.int32
+    density = edges.sum((1, 2)) / (num * (num - 1) / 2)
+    assert 0.2 < density.mean() < 0.8                     # nontrivial graphs
+    assert len({o.tobytes() for o in order}) > 32         # the order is sampled
+    for e, o in zip(edges, order):
+        assert is_acyclic(e) and not e.diagonal().any()
+        rank = np.argsort(o)
+        assert np.all(rank[:, None] < rank[None, :], where=e)   # order is topological
+    np.testing.assert_allclose(lp, lp2, rtol=1e-5, atol=1e-4)   # teacher forcing reproduces sampling
+
+
+def test_gcs_action_depends_only_on_parents():
+    num = 8
+    policy, params = policy_of("gcs", num), params_of("gcs", num)
+    obs = make_obs(jax.random.PRNGKey(13), num)
+    action, _, ex = jax.jit(policy.sample)(params, obs, jax.random.PRNGKey(14))
+    edges = ex["edges"]
+
+    @jax.jit
+    def change(k):                                        # |mean_i(a + perturbation of agent k) - mean_i(a)|
+        base = policy.conditional_mean(params, obs, action, edges)
+        moved = policy.conditional_mean(params, obs, action.at[k].add(3.0), edges)
+        return jnp.max(jnp.abs(moved - base), axis=-1)
+
+    delta = np.asarray(jax.vmap(change)(jnp.arange(num)))  # delta[k, i]
+    parent = np.asarray(edges)
+    assert parent.any() and (~parent).any()
+    assert np.all(delta[~parent] == 0.0)
+    assert np.all(delta[parent] > 1e-5)
+
+
+def test_gcs_generator_gets_gradients_from_extra_loss():
+    num = 6
+    policy, params = policy_of("gcs", num), params_of("gcs", num)
+    obs = make_obs(jax.random.PRNGKey(15), num)
+    action, _, ex = policy.sample(params, obs, jax.random.PRNGKey(16))
+    adv = jnp.linspace(-1.0, 2.0, num)
+
+    def loss(p):
+        return policy.extra_loss(policy.evaluate(p, obs, action, ex)[2], adv, {"gcs_coef": 0.5})[0]
+
+    grads = jax.grad(loss)(params)["net"]["params"]
+    gen = {"/".join(str(k.key) for k in path): float(jnp.sum(jnp.abs(g)))
+           for path, g in jax.tree_util.tree_leaves_with_path(grads["generator"])}
+    assert gen["score/kernel"] > 0 and gen["edge_out/kernel"] > 0 and gen["enc_0/kernel"] > 0
+    assert all(float(jnp.sum(jnp.abs(g))) == 0.0 for g in jax.tree.leaves(grads["actor"]))
+    zero = jax.grad(lambda p: policy.extra_loss(policy.evaluate(p, obs, action, ex)[2], adv * 0, {})[0])(params)
+    assert all(float(jnp.sum(jnp.abs(g))) == 0.0 for g in jax.tree.leaves(zero))
+
+
+def test_plackett_luce_is_a_distribution():
+    scores = jnp.array([0.3, -1.0, 2.0, 0.5])
+    total = sum(float(jnp.exp(gcs.plackett_luce_log_prob(scores, jnp.array(p))))
+                for p in itertools.permutations(range(4)))
+    assert abs(total - 1.0) < 1e-5
+
+
+@pytest.mark.parametrize("kind", ("notears", "poly"))
+def test_acyclicity_penalty(kind):
+    tri = jnp.where(jnp.triu(jnp.ones((5, 5)), 1) > 0, 30.0, -30.0)    # W ~ strictly upper
+    assert abs(float(gcs.acyclicity_penalty(tri, kind))) < 1e-4
+    assert float(gcs.acyclicity_penalty(jnp.zeros((5, 5)), kind)) > 0.1
+    policy = nets.make("gcs", acyclicity=kind, acyclic_coef=2.0)
+    obs = make_obs(jax.random.PRNGKey(17), 5)
+    params = policy.init(jax.random.PRNGKey(0), obs)
+    action, _, ex = policy.sample(params, obs, jax.random.PRNGKey(1))
+    aux = policy.evaluate(params, obs, action, ex)[2]
+    loss, metrics = policy.extra_loss(aux, jnp.zeros(5), {})
+    np.testing.assert_allclose(loss, 2.0 * metrics["gcs_acyclicity"], rtol=1e-6)
+
+
+# --- make(): shapes, NaN, configs -------------------------------------------------------------
+def _run_policy(policy, critic, obs_batch, key):
+    """init on env 0, then vmapped mean/sample/evaluate/extra_loss/critic and their gradients."""
+    params = policy.init(key, jax.tree.map(lambda v: v[0], obs_batch))
+    cparams = critic.init(key, jax.tree.map(lambda v: v[0], obs_batch))
+    b = obs_batch.adj.shape[0]
+    keys = jax.random.split(key, b)
+    mean, _ = jax.vmap(policy.mean, (None, 0))(params, obs_batch)
+    act, lp, ex = jax.vmap(policy.sample, (None, 0, 0))(params, obs_batch, keys)
+
+    def loss(p):
+        lp2, ent, aux = jax.vmap(policy.evaluate, (None, 0, 0, 0))(p, obs_batch, act, ex)
+        extra, _ = jax.vmap(policy.extra_loss, (0, 0, None))(aux, jnp.ones_like(lp2),
+                                                                 {"partition_coef": 0.1})
+        return jnp.sum(lp2) + jnp.sum(ent) + jnp.sum(extra), (lp2, ent, extra)
+
+    grads, (lp2, ent, extra) = jax.grad(loss, has_aux=True)(params)
+    value = jax.vmap(critic.apply, (None, 0))(cparams, obs_batch)
+    finite = [jnp.all(jnp.isfinite(t)) for t in jax.tree.leaves((mean, act, lp, lp2, ent, extra, value, grads))]
+    return {"mean": mean.shape, "action": act.shape, "log_prob": lp.shape, "eval": lp2.shape,
+            "entropy": ent.shape, "extra": extra.shape, "value": value.shape}, jnp.all(jnp.stack(finite))
+
+
+@pytest.mark.parametrize("method", nets.METHODS)
+def test_make_every_method_shapes_and_finite(method):
+    critic = nets.make_critic()
+    for num in NS:
+        policy = nets.make(method, **method_config(method, num))
+        obs = jax.tree.map(lambda a, z: jnp.stack([a, z]), make_obs(jax.random.PRNGKey(num), num),
+                           make_obs(jax.random.PRNGKey(0), num, zero=True))   # env 1: all zeros
+        shapes, finite = jax.jit(functools.partial(_run_policy, policy, critic))(obs, jax.random.PRNGKey(1))
+        assert bool(finite), (method, num)
+        want = {"mean": (2, num, 2), "action": (2, num, 2), "log_prob": (2, num), "eval": (2, num),
+                "entropy": (2, num), "extra": (2,), "value": (2,)}
+        assert {k: tuple(v) for k, v in shapes.items()} == want, (method, num)
+
+
+def test_make_rejects_bad_methods_and_configs():
+    with pytest.raises(ValueError, match="method.*hepn.*gcs"):
+        nets.make("transformer")
+    cases = [("mlp", {"widht": 3}, "widht"), ("mlp", {"hidden": 0}, "hidden"),
+             ("mlp", {"layers": 1.5}, "layers"), ("graphsage", {"features": "edges"}, "features"),
+             ("gpn", {"normalise": 1}, "normalise"), ("esp", {"group": "c8"}, "group"),
+             ("esp", {"consistency_coef": -0.1}, "consistency_coef"),
+             ("gcs", {"acyclicity": "dagma"}, "acyclicity"), ("gcs", {"gcs_coef": float("nan")}, "gcs_coef"),
+             ("mlp", {"init_log_std": "x"}, "init_log_std"), ("hepn", {"bogus": 1}, "bogus"),
+             ("hepn", {"num_clusters": 0}, "num_clusters"), ("hpn", {"pooling": "max"}, "pooling"),
+             ("epn", {"hierarchical": True}, "hierarchical")]
+    for method, config, field in cases:
+        with pytest.raises(ValueError, match=field):
+            nets.make(method, **config)
+    with pytest.raises(ValueError, match="hidden"):
+        nets.make_critic(hidden=-1)
+    with pytest.raises(ValueError, match="depth"):
+        nets.make_critic(depth=2)
+    assert nets.defaults("gcs")["gcs_coef"] == nets.make("gcs").gcs_coef
+    assert nets.defaults("esp")["group"] == nets.make("esp").group == "c4"
+    assert nets.make("mlp", init_log_std=0.0).init_log_std == 0.0

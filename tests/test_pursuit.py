@@ -1,0 +1,184 @@
+"""Pursuit: dynamics, reward, metrics and observations against plain NumPy re-computations."""
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hepn_jax.envs.pursuit import Pursuit, PursuitConfig, PursuitWorld, evader_direction
+from test_evader import oracle
+
+CONFIGS = {  # name: overrides; small N, the rank path (N > 10) and the top_k path (N > 16)
+    "disk": dict(num_agents=6),
+    "torus": dict(num_agents=12, arena="torus", reward_norm="global"),
+    "square": dict(num_agents=20, arena="square", comm_radius=30.0),
+}
+
+
+@functools.lru_cache(maxsize=None)
+def env_fns(name):
+    env = Pursuit(**CONFIGS[name])
+    return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+# ----------------------------------------------------------------------------- numpy reference
+def np_wrap(d, c):
+    return d - 2 * c.arena_size * np.round(d / (2 * c.arena_size)) if c.arena == "torus" else d
+
+
+def np_boundary(x, v, c):
+    x, v = x.copy(), v.copy()
+    if c.arena == "disk":
+        r = np.linalg.norm(x, axis=-1, keepdims=True)
+        out = r > c.arena_size
+        nrm = x / np.maximum(r, 1e-12)
+        x = np.where(out, nrm * c.arena_size, x)
+        vo = np.sum(v * nrm, -1, keepdims=True)
+        v = np.where(out & (vo > 0), v - vo * nrm, v)
+    elif c.arena == "square":
+        hi, lo = x > c.arena_size, x < -c.arena_size
+        x = np.clip(x, -c.arena_size, c.arena_size)
+        v = np.where((hi & (v > 0)) | (lo & (v < 0)), 0.0, v)
+    else:
+        x = np.mod(x + c.arena_size, 2 * c.arena_size) - c.arena_size
+    return x, v
+
+
+def np_integrate(x, v, a, c):
+    na = np.linalg.norm(a, axis=-1, keepdims=True)
+    u = a * np.minimum(1.0, 1.0 / np.maximum(na, 1e-12))
+    for _ in range(c.substeps):
+        v = (1 - c.damping) * v + c.accel * u * c.dt
+        s = np.linalg.norm(v, axis=-1, keepdims=True)
+        v = v * np.minimum(1.0, c.max_speed / np.maximum(s, 1e-12))
+        x, v = np_boundary(x + v * c.dt, v, c)
+    return x, v
+
+
+def np_world(state):
+    w = state.pipeline_state
+    return {k: np.asarray(getattr(w, k), np.float64) for k in ("pos", "vel", "evader")}
+
+
+# ----------------------------------------------------------------------------------- tests
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_rollout_matches_numpy(name):
+    env, reset, step = env_fns(name)
+    c = env.config
+    rng = np.random.default_rng(0)
+    state = reset(jax.random.PRNGKey(3))
+    # start close so the evader is in range and moves
+    w = state.pipeline_state
+    state = state.replace(pipeline_state=w.replace(evader=w.pos[0] + jnp.array([6.0, -3.0])))
+    moved = 0
+    for _ in range(12):
+        old = np_world(state)
+        action = rng.normal(size=(c.num_agents, 2)).astype(np.float32) * 1.5
+        state = step(state, jnp.asarray(action))
+        new = np_world(state)
+        d = oracle(old["evader"], old["pos"], c.arena, c.arena_size, c.evader_sense_radius,
+                   c.max_candidates)
+        moved += np.any(d != 0)
+        want_e, _ = np_boundary(old["evader"] + c.evader_speed * d, np.zeros(2), c)
+        np.testing.assert_allclose(new["evader"], want_e, atol=1e-3)
+        want_x, want_v = np_integrate(old["pos"], old["vel"], action.astype(np.float64), c)
+        np.testing.assert_allclose(new["pos"], want_x, atol=1e-3)
+        np.testing.assert_allclose(new["vel"], want_v, atol=1e-3)
+        dist = np.linalg.norm(np_wrap(new["evader"] - new["pos"], c), axis=-1)
+        big_r = c.evader_sense_radius if c.reward_norm == "sense" else {
+            "disk": 2 * c.arena_size, "square": 2 * math.sqrt(2) * c.arena_size,
+            "torus": math.sqrt(2) * c.arena_size}[c.arena]
+        np.testing.assert_allclose(float(state.reward), -min(dist.min(), big_r) / big_r,
+                                   rtol=1e-4, atol=1e-6)
+        m = state.metrics
+        np.testing.assert_allclose([m["d_min"], m["d_max"], m["d_mean"]],
+                                   [dist.min(), dist.max(), dist.mean()], rtol=1e-4)
+        assert float(m["captures"]) == float(dist.min() < 1.0) == float(state.done)
+    assert moved >= 3
+    check_obs(state, c)
+
+
+def check_obs(state, c):
+    w, o = np_world(state), state.obs
+    pos, vel = w["pos"], w["vel"]
+    to_e = np_wrap(w["evader"] - pos, c)
+    d_e = np.linalg.norm(to_e, axis=-1)
+    seen = d_e < c.pursuer_sense_radius
+    np.testing.assert_allclose(o.x[..., 0], pos, atol=1e-5)
+    np.testing.assert_allclose(o.x[..., 1], vel, atol=1e-5)
+    np.testing.assert_allclose(o.x[..., 2], to_e * seen[:, None], atol=1e-4)
+    np.testing.assert_allclose(o.h, np.stack([seen, np.minimum(d_e, c.pursuer_sense_radius)], 1),
+                               atol=1e-4)
+    diff = np_wrap(pos[None, :, :] - pos[:, None, :], c)
+    dist = np.linalg.norm(diff, axis=-1)
+    adj = (dist < c.comm_radius) & ~np.eye(c.num_agents, dtype=bool)
+    np.testing.assert_array_equal(np.asarray(o.adj), adj.astype(np.float32))
+    k = c.k_neighbours
+    for i in range(c.num_agents):
+        nbrs = [j for j in np.argsort(np.where(adj[i], dist[i], np.inf), kind="stable")
+                if adj[i, j]][:k]
+        rel = np.zeros((k, 2))
+        rel[:len(nbrs)] = diff[i, nbrs]
+        np.testing.assert_allclose(o.flat_vec[i, 2:2 + k], rel, atol=1e-4)
+        np.testing.assert_allclose(o.flat_scalar[i, 2:], np.arange(k) < len(nbrs))
+    np.testing.assert_allclose(o.flat_vec[:, -1], o.x[..., 2], atol=1e-6)
+    assert o.state.shape == ((2 * c.num_agents + 1) * 2 + 2 * c.num_agents,)
+
+
+def _custom_state(env, reset, pos, evader):
+    state = reset(jax.random.PRNGKey(0))
+    pos = jnp.asarray(pos, jnp.float32)
+    world = PursuitWorld(pos=pos, vel=jnp.zeros_like(pos), evader=jnp.asarray(evader, jnp.float32),
+                         evader_vel=jnp.zeros(2), t=jnp.zeros((), jnp.int32))
+    return state.replace(pipeline_state=world)
+
+
+def test_capture_terminates_and_is_counted():
+    env, reset, step = env_fns("disk")
+    # evader between a pursuer at 0.6 and one at -2.2: it flees 2 units into the second one
+    pos = [[0.6, 0.0], [-2.2, 0.0], [30.0, 30.0], [-30.0, 30.0], [30.0, -30.0], [-30.0, -30.0]]
+    state = step(_custom_state(env, reset, pos, [0.0, 0.0]), jnp.zeros((6, 2)))
+    np.testing.assert_allclose(np.asarray(state.pipeline_state.evader), [-2.0, 0.0], atol=1e-5)
+    assert float(state.done) == 1.0 and float(state.metrics["captures"]) == 1.0
+    np.testing.assert_allclose(float(state.metrics["d_min"]), 0.2, atol=1e-5)
+    np.testing.assert_allclose(float(state.reward), -0.2 / 20.0, atol=1e-6)
+    far = step(_custom_state(env, reset, pos[2:] + [[40.0, 0.0], [-40.0, 0.0]], [0.0, 0.0]),
+               jnp.zeros((6, 2)))
+    assert float(far.done) == 0.0 and float(far.metrics["captures"]) == 0.0
+
+
+def test_coincident_pursuers_give_no_nan():
+    env, reset, step = env_fns("disk")
+    on_evader = step(_custom_state(env, reset, [[1.0, 2.0]] * 6, [1.0, 2.0]), jnp.zeros((6, 2)))
+    assert float(on_evader.done) == 1.0
+    np.testing.assert_allclose(np.asarray(on_evader.pipeline_state.evader), [1.0, 2.0])
+    stacked = step(_custom_state(env, reset, [[4.0, 0.0]] * 6, [0.0, 0.0]), jnp.ones((6, 2)))
+    np.testing.assert_allclose(np.asarray(stacked.pipeline_state.evader), [-2.0, 0.0], atol=1e-5)
+    for s in (on_evader, stacked):
+        for leaf in jax.tree.leaves((s.obs, s.reward, s.metrics, s.pipeline_state)):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+def test_evader_still_when_no_pursuer_in_range():
+    d = evader_direction(jnp.zeros(2), jnp.array([[20.0, 0.0], [0.0, -25.0]]))
+    np.testing.assert_array_equal(np.asarray(d), [0.0, 0.0])
+
+
+@pytest.mark.parametrize("field,value", [
+    ("dim", 3), ("arena", "hex"), ("reward_norm", "diameter"), ("evader_speed", 0.0),
+    ("evader_sense_radius", -1.0), ("pursuer_sense_radius", 0.0), ("capture_radius", 0.0),
+    ("max_candidates", 0), ("num_agents", 1)])
+def test_invalid_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        Pursuit(**{field: value})
+
+
+def test_reward_normalisers():
+    assert PursuitConfig().reward_radius == 20.0
+    assert PursuitConfig(reward_norm="global").reward_radius == 100.0
+    assert PursuitConfig(reward_norm="global", arena="square").reward_radius == pytest.approx(
+        100 * math.sqrt(2))
+    with pytest.raises(ValueError, match="evader_direction|arena"):
+        evader_direction(jnp.zeros(2), jnp.ones((3, 2)), arena="hex")

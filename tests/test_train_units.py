@@ -1,0 +1,133 @@
+"""Trainer pieces without compiling a training program: configs, GAE, value norm, losses, CLI."""
+import dataclasses
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hepn_jax.train import ppo
+from hepn_jax.train.config import HParams, TrainConfig, load_json, save_json
+from hepn_jax.train.trainer import make_train
+
+SMALL = TrainConfig(task="rendezvous", method="mlp", num_agents=3, num_envs=4, rollout_length=10,
+                    episode_length=10, total_steps=40, eval_length=10, eval_metric_steps=(5, 10))
+
+
+@pytest.mark.parametrize("change, field", [
+    (dict(task="soccer"), "task"),
+    (dict(method="transformer"), "method"),
+    (dict(num_agents=1), "num_agents"),
+    (dict(method="hepn", net={"num_clusters": 3}), "num_clusters"),
+    (dict(method="hepn", num_agents=3), "num_clusters"),          # the network default K=3 >= N
+    (dict(num_minibatches=3), "num_minibatches"),                # 4 * 10 = 40 is not divisible by 3
+    (dict(num_envs=0), "num_envs"),
+    (dict(eval_metric_steps=(5, 11)), "eval_metric_steps"),
+])
+def test_bad_config_rejected_before_compile(change, field):
+    with pytest.raises(ValueError, match=field):
+        make_train(dataclasses.replace(SMALL, **change))
+
+
+@pytest.mark.parametrize("change, field", [
+    (dict(partition_coef=-0.1), "partition_coef"),
+    (dict(ent_coef=-1.0), "ent_coef"),
+    (dict(lr=0.0), "lr"),
+    (dict(gamma=1.5), "gamma"),
+    (dict(esp_coef=float("nan")), "esp_coef"),
+])
+def test_bad_hparams_rejected(change, field):
+    with pytest.raises(ValueError, match=field):
+        HParams(**change).validate()
+
+
+def test_unknown_network_field_rejected_before_compile():
+    with pytest.raises(ValueError, match="widht"):
+        make_train(dataclasses.replace(SMALL, net={"widht": 3}))
+
+
+def test_config_json_roundtrip(tmp_path):
+    cfg = dataclasses.replace(SMALL, net={"hidden": 32}, eval_metric_steps=(3, 7))
+    hp = [HParams(partition_coef=0.05), HParams(lr=1e-3)]
+    save_json(tmp_path / "c.json", cfg, hp, {"seeds": [0, 1]})
+    cfg2, hp2, payload = load_json(tmp_path / "c.json")
+    assert cfg2 == cfg and hash(cfg2) == hash(cfg)
+    assert hp2 == hp and payload["seeds"] == [0, 1]
+    with pytest.raises(ValueError, match="bogus"):
+        TrainConfig.from_dict({**cfg.to_dict(), "bogus": 1})
+
+
+def _gae_reference(r, v, nv, done, trunc, gamma, lam):
+    t_len = len(r)
+    adv = np.zeros(t_len)
+    running = 0.0
+    for t in reversed(range(t_len)):
+        term = done[t] and not trunc[t]
+        delta = r[t] + gamma * (0.0 if term else nv[t]) - v[t]
+        running = delta + (0.0 if done[t] else gamma * lam * running)
+        adv[t] = running
+    return adv
+
+
+def test_gae_truncation_bootstraps_termination_does_not():
+    rng = np.random.default_rng(0)
+    t_len = 12
+    r, v, nv = rng.normal(size=(3, t_len))
+    done = np.zeros(t_len); trunc = np.zeros(t_len)
+    done[3] = 1.0                      # termination
+    done[8] = 1.0; trunc[8] = 1.0      # time limit
+    adv, ret = ppo.gae(*(jnp.asarray(a, jnp.float32) for a in (r, v, nv, done, trunc)), 0.9, 0.8)
+    ref = _gae_reference(r, v, nv, done, trunc, 0.9, 0.8)
+    np.testing.assert_allclose(np.asarray(adv), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ret), ref + v, rtol=1e-5, atol=1e-6)
+    # the truncated step bootstraps from V(final_obs); the terminated one ignores it
+    assert np.isclose(adv[8], r[8] + 0.9 * nv[8] - v[8], atol=1e-6)
+    assert np.isclose(adv[3], r[3] - v[3], atol=1e-6)
+
+
+def test_value_norm_tracks_and_inverts():
+    s = ppo.value_norm_init()
+    x = jnp.asarray(np.random.default_rng(1).normal(5.0, 3.0, 4000), jnp.float32)
+    for _ in range(3):
+        s = ppo.value_norm_update(s, x)
+    mean, std = ppo.value_norm_stats(s)
+    assert abs(float(mean) - 5.0) < 0.2 and abs(float(std) - 3.0) < 0.2
+    np.testing.assert_allclose(ppo.value_norm_denormalize(s, ppo.value_norm_normalize(s, x)), x,
+                               rtol=1e-5, atol=1e-4)
+
+
+def test_value_loss_huber_and_clipping():
+    assert float(ppo.huber(jnp.asarray(20.0), 10.0)) == pytest.approx(150.0)   # linear part
+    assert float(ppo.huber(jnp.asarray(2.0), 10.0)) == pytest.approx(2.0)      # quadratic part
+    # the value moved 1.0 away from old 0 towards target 1: clipped at 0.2 -> the clipped error
+    # (0.8) dominates the max and gives 0.32; without clipping the loss would be 0
+    loss = ppo.value_loss(jnp.asarray([1.0]), jnp.asarray([0.0]), jnp.asarray([1.0]), 0.2, 10.0)
+    assert float(loss) == pytest.approx(0.5 * 0.8 ** 2)
+
+
+def test_policy_loss_clips_ratio():
+    lp_old = jnp.zeros(4)
+    lp = jnp.log(jnp.asarray([0.5, 1.0, 1.5, 2.0]))
+    loss, frac, _ = ppo.policy_loss(lp, lp_old, jnp.ones(4), 0.2)
+    assert float(loss) == pytest.approx(-(0.5 + 1.0 + 1.2 + 1.2) / 4)
+    assert float(frac) == pytest.approx(0.75)
+
+
+def test_cli_help_lists_every_option_and_default(capsys):
+    from hepn_jax.cli import main
+    for argv in (["--help"], ["train", "--help"], ["sweep", "--help"], ["resume", "--help"]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 0
+    out = capsys.readouterr().out
+    for f in dataclasses.fields(TrainConfig) + dataclasses.fields(HParams):
+        assert "--" + f.name.replace("_", "-") in out, f.name
+    assert "default: 0.0007" in out and "--coefs" in out and "run_dir" in out
+
+
+def test_cli_rejects_bad_input(capsys):
+    from hepn_jax.cli import main
+    assert main(["train", "--task", "soccer", "--no-gif"]) == 2
+    assert "task" in capsys.readouterr().err
+    assert main(["train", "--partition-coef", "-1"]) == 2
+    assert "partition_coef" in capsys.readouterr().err
