@@ -48,7 +48,8 @@ def oracle(e, pursuers, arena, size=SIZE, sense=SENSE, k=K):
     else:
         pts = np.vstack([e, e + rel[cand]])
     if arena == "disk":
-        ring = 1e4 * np.stack([np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], 1)
+        ang = np.arange(8) * np.pi / 4        # far ring: bounds every cell, trims nothing inside
+        ring = 1e4 * np.stack([np.cos(ang), np.sin(ang)], 1)
         gens = np.vstack([pts, ring])
     else:
         lo, hi = -size, size
@@ -208,7 +209,14 @@ def test_equivariant_under_random_orthogonal_maps_on_disk():
     np.testing.assert_allclose(moved, np.einsum("bij,bj->bi", qs, got), atol=1e-4)
 
 
+single = jax.jit(evader_direction, static_argnames=("arena", "max_candidates"))
+
+
 def test_single_pursuer_flees_straight_away_in_open_space():
-    d = evader_direction(jnp.zeros(2), jnp.array([[3.0, 4.0], [40.0, 0.0]]), arena="disk",
-                         size=SIZE)
+    d = single(jnp.zeros(2), jnp.array([[3.0, 4.0], [40.0, 0.0]]), arena="disk", size=SIZE)
     np.testing.assert_allclose(np.asarray(d), [-0.6, -0.8], atol=1e-6)
+
+
+def test_still_when_no_pursuer_strictly_inside_the_sensing_radius():
+    d = single(jnp.zeros(2), jnp.array([[20.0, 0.0], [0.0, -25.0]]), arena="disk", size=SIZE)
+    np.testing.assert_array_equal(np.asarray(d), [0.0, 0.0])

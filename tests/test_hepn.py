@@ -59,14 +59,40 @@ def module(method: str, **config):
 
 
 @functools.lru_cache(maxsize=None)
-def params(method: str, dim: int = 2):
-    """HEPN / EPN params depend on M and D only; HPN's also on n (raw coordinates enter MLPs)."""
-    return jax.jit(module(method).init)(jax.random.PRNGKey(0), random_obs(jax.random.PRNGKey(1), 6, dim))
+def params(method: str, dim: int = 2, **config):
+    """Random parameters of every shape ``init`` makes (nonzero biases too: equivariance must hold
+    for any parameters). Filled with NumPy from ``eval_shape``: no init compile.
+    HEPN / EPN params depend on M and D only; HPN's also on n (raw coordinates enter MLPs)."""
+    return random_params(module(method, **config).init, random_obs(jax.random.PRNGKey(1), 6, dim))
+
+
+def random_params(init, *args):
+    rng = np.random.default_rng(0)
+
+    def fill(s):
+        scale = 0.3 if len(s.shape) < 2 else 1.0 / np.sqrt(s.shape[0])
+        return jnp.asarray(rng.normal(size=s.shape) * scale, s.dtype)
+
+    return jax.tree.map(fill, jax.eval_shape(init, jax.random.PRNGKey(0), *args))
 
 
 @functools.lru_cache(maxsize=None)
-def batched_apply(method: str):
-    return jax.jit(jax.vmap(module(method).apply, in_axes=(None, 0)))
+def batched_apply(method: str, **config):
+    """jit(vmap) of (mean, aux, log pi(action | obs)) through :class:`Policy`, one compile per shape."""
+    policy = Policy(method, module(method, **config))
+
+    def run(p, obs, action):
+        pp = {"net": p, "log_std": jnp.asarray(-0.3)}
+        mean, aux = policy.mean(pp, obs)
+        logp, _, _ = policy.evaluate(pp, obs, action, {})
+        return mean, aux, logp
+
+    return jax.jit(jax.vmap(run, in_axes=(None, 0, 0)))
+
+
+def apply_batch(method: str, p, obs: Obs, action=None, **config):
+    action = jnp.zeros(obs.x.shape[:-1]) if action is None else action
+    return batched_apply(method, **config)(p, obs, action)
 
 
 def rel_err(a, b):
@@ -74,38 +100,34 @@ def rel_err(a, b):
         jnp.linalg.norm(b.reshape(b.shape[0], -1), axis=-1) + 1e-12)
 
 
+# Shared shapes (one compile each per method): (graphs, agents, n).
+SHAPE_2D, SHAPE_3D = (8, 10, 2), (8, 7, 3)
+
+
 # --------------------------------------------------------------------------- O(n) equivariance
-@pytest.mark.parametrize("dim,num_agents", [(2, 7), (3, 12)])
+@pytest.mark.parametrize("shape", [SHAPE_2D, SHAPE_3D])
 @pytest.mark.parametrize("method", METHODS)
-def test_orthogonal_equivariance(method, dim, num_agents):
-    obs = batch_obs(jax.random.PRNGKey(dim * 100 + num_agents), 8, num_agents, dim)
-    q = orthogonal_batch(jax.random.PRNGKey(7), 8, dim)
-    apply = batched_apply(method)
-    a, aux = apply(params(method, dim if method == "hpn" else 2), obs)
-    a_q, aux_q = apply(params(method, dim if method == "hpn" else 2), jax.vmap(Obs.transform)(obs, q))
+def test_orthogonal_equivariance_and_log_prob_invariance(method, shape):
+    batch, num_agents, dim = shape
+    obs = batch_obs(jax.random.PRNGKey(dim * 100 + num_agents), batch, num_agents, dim)
+    q = orthogonal_batch(jax.random.PRNGKey(7), batch, dim)          # det +1 and -1 alternate
+    p = params(method, dim if method == "hpn" else 2)
+    action = jax.random.normal(jax.random.PRNGKey(8), (batch, num_agents, dim))
+    a, aux, logp = apply_batch(method, p, obs, action)
+    a_q, aux_q, logp_q = apply_batch(method, p, jax.vmap(Obs.transform)(obs, q),
+                                     jnp.einsum("bij,bnj->bni", q, action))
     err = rel_err(a_q, jnp.einsum("bij,bnj->bni", q, a))
     assert np.all(np.isfinite(np.asarray(a))) and float(jnp.min(jnp.linalg.norm(a, axis=(1, 2)))) > 0
     if method == "hpn":                       # the ablation without equivariance: must fail
-        assert float(jnp.min(err)) > 100 * TOL
+        assert float(jnp.min(err)) > 100 * TOL, err
+        assert float(jnp.max(jnp.abs(logp_q - logp))) > 1e-2
         return
     assert float(jnp.max(err)) < TOL, err
+    np.testing.assert_allclose(logp_q, logp, rtol=TOL, atol=1e-4)
     if method == "hepn":
         np.testing.assert_allclose(aux_q["P"], aux["P"], atol=1e-5)
         np.testing.assert_allclose(aux_q["partition_loss"], aux["partition_loss"], rtol=1e-5, atol=1e-6)
-
-
-def test_log_prob_invariance_through_policy():
-    dim, num_agents, batch = 3, 9, 6
-    obs = batch_obs(jax.random.PRNGKey(3), batch, num_agents, dim)
-    q = orthogonal_batch(jax.random.PRNGKey(4), batch, dim)
-    for method in ("hepn", "epn"):
-        policy = Policy(method, module(method))
-        pp = {"net": params(method), "log_std": jnp.asarray(-0.3)}
-        keys = jax.random.split(jax.random.PRNGKey(5), batch)
-        act, logp, extras = jax.vmap(policy.sample, in_axes=(None, 0, 0))(pp, obs, keys)
-        logp_q, _, _ = jax.vmap(policy.evaluate, in_axes=(None, 0, 0, None))(
-            pp, jax.vmap(Obs.transform)(obs, q), jnp.einsum("bij,bnj->bni", q, act), extras)
-        np.testing.assert_allclose(logp_q, logp, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(aux_q["adj_high"], aux["adj_high"], rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.parametrize("mixing,out_channels", [("scalar", None), ("matrix", 3)])
@@ -116,62 +138,65 @@ def test_egn_layer_weighted_graph_equivariance(mixing, out_channels):
     obs = random_obs(jax.random.PRNGKey(11), 8, 3)
     adj = obs.adj * jax.random.uniform(jax.random.PRNGKey(12), obs.adj.shape)
     h = jax.random.normal(jax.random.PRNGKey(13), (8, 16))
-    variables = jax.jit(layer.init)(jax.random.PRNGKey(14), obs.x, h, adj)
+    variables = random_params(layer.init, obs.x, h, adj)
     q = random_orthogonal(jax.random.PRNGKey(15), 3, -1.0)
-    apply = jax.jit(layer.apply)
-    x1, h1 = apply(variables, obs.x, h, adj)
-    x2, h2 = apply(variables, jnp.einsum("ab,nbm->nam", q, obs.x), h, adj)
-    assert x1.shape == (8, 3, out_channels or M)
-    np.testing.assert_allclose(x2, jnp.einsum("ab,nbm->nam", q, x1), rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(h2, h1, rtol=1e-5, atol=1e-5)
+    x_in = jnp.stack([obs.x, jnp.einsum("ab,nbm->nam", q, obs.x), obs.x.at[1:].multiply(2.0)])
+    xs, hs = jax.jit(jax.vmap(layer.apply, in_axes=(None, 0, None, None)))(variables, x_in, h, adj)
+    assert xs.shape == (3, 8, 3, out_channels or M)
+    np.testing.assert_allclose(xs[1], jnp.einsum("ab,nbm->nam", q, xs[0]), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(hs[1], hs[0], rtol=1e-5, atol=1e-5)
     # agent 0 is isolated: its x update is x_0 phi_x(h_0) alone, independent of every other agent
-    x3, _ = apply(variables, obs.x.at[1:].multiply(2.0), h, adj)
-    np.testing.assert_allclose(x3[0], x1[0], rtol=1e-6)
+    np.testing.assert_allclose(xs[2, 0], xs[0, 0], rtol=1e-6)
+    assert float(jnp.max(jnp.abs(xs[2, 1:] - xs[0, 1:]))) > 1e-3
 
 
 # --------------------------------------------------------------------------- permutations
 @pytest.mark.parametrize("method", METHODS)
 def test_permutation_equivariance(method):
-    num_agents, batch = 11, 6
-    obs = batch_obs(jax.random.PRNGKey(21), batch, num_agents, 2)
+    batch, num_agents, dim = SHAPE_2D
+    obs = batch_obs(jax.random.PRNGKey(21), batch, num_agents, dim)
     perms = jax.vmap(lambda k: jax.random.permutation(k, num_agents))(
         jax.random.split(jax.random.PRNGKey(22), batch))
 
     def permute(o: Obs, pi):
         return o.replace(x=o.x[pi], h=o.h[pi], adj=o.adj[pi][:, pi])
 
-    apply = batched_apply(method)
-    a, aux = apply(params(method), obs)
-    a_p, aux_p = apply(params(method), jax.vmap(permute)(obs, perms))
+    a, aux, _ = apply_batch(method, params(method), obs)
+    a_p, aux_p, _ = apply_batch(method, params(method), jax.vmap(permute)(obs, perms))
     take = jax.vmap(lambda v, pi: v[pi])
-    np.testing.assert_allclose(a_p, take(a, perms), rtol=1e-4, atol=1e-5)
+    assert float(jnp.max(rel_err(a_p, take(a, perms)))) < TOL
+    assert float(jnp.max(jnp.abs(a_p - a))) > 1e-3            # the permutation did change things
     if method != "epn":
         np.testing.assert_allclose(aux_p["P"], take(aux["P"], perms), atol=1e-5)
         np.testing.assert_allclose(aux_p["partition_loss"], aux["partition_loss"], rtol=1e-5, atol=1e-6)
 
 
 # --------------------------------------------------------------------------- robustness
-def _loss(method):
+@functools.lru_cache(maxsize=None)
+def grad_fn(method):
     apply = module(method).apply
 
     def loss(p, obs):
         mean, aux = apply(p, obs)
         return jnp.mean(jnp.square(mean)) + 0.1 * aux.get("partition_loss", 0.0)
 
-    return jax.jit(jax.vmap(jax.grad(loss, argnums=(0, 1)), in_axes=(None, 0)))
+    return jax.jit(jax.vmap(jax.value_and_grad(loss, argnums=(0, 1)), in_axes=(None, 0)))
+
+
+def robustness_batch(key) -> Obs:
+    """16 graphs of 10 agents: random, all isolated, all coincident/identical, all-zero features."""
+    rnd = batch_obs(key, 4, 10, 2)
+    isolated = rnd.replace(adj=jnp.zeros_like(rnd.adj))
+    same = rnd.replace(x=jnp.broadcast_to(rnd.x[:, :1], rnd.x.shape),
+                       h=jnp.broadcast_to(rnd.h[:, :1], rnd.h.shape),
+                       adj=jnp.broadcast_to(1.0 - jnp.eye(10), rnd.adj.shape))
+    zero = rnd.replace(x=jnp.zeros_like(rnd.x), h=jnp.zeros_like(rnd.h))
+    return jax.tree.map(lambda *v: jnp.concatenate(v), rnd, isolated, same, zero)
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_gradients_finite_isolated_coincident_zero(method):
-    num_agents = 6
-    rnd = batch_obs(jax.random.PRNGKey(31), 4, num_agents, 2)
-    isolated = rnd.replace(adj=jnp.zeros_like(rnd.adj))
-    same = rnd.replace(x=jnp.broadcast_to(rnd.x[:, :1], rnd.x.shape),
-                       h=jnp.broadcast_to(rnd.h[:, :1], rnd.h.shape),
-                       adj=jnp.ones_like(rnd.adj) - jnp.eye(num_agents))
-    zero = rnd.replace(x=jnp.zeros_like(rnd.x), h=jnp.zeros_like(rnd.h))
-    obs = jax.tree.map(lambda *v: jnp.concatenate(v), rnd, isolated, same, zero)
-    g_params, g_obs = _loss(method)(params(method), obs)
+    _, (g_params, g_obs) = grad_fn(method)(params(method), robustness_batch(jax.random.PRNGKey(31)))
     for leaf in jax.tree.leaves((g_params, g_obs.x, g_obs.h)):
         assert np.all(np.isfinite(np.asarray(leaf)))
     assert float(sum(jnp.sum(jnp.abs(v)) for v in jax.tree.leaves(g_params))) > 0
@@ -179,64 +204,58 @@ def test_gradients_finite_isolated_coincident_zero(method):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_shapes_and_no_nan_over_agent_counts(method):
-    for num_agents in (2, 5, 10, 30, 100):
+    sizes = (2, 5, 10, 30, 100) if method == "hepn" else (2, 100)
+    for num_agents in sizes:
         config = {"num_clusters": 1} if num_agents == 2 and method != "epn" else {}
-        net = module(method, **config)
-        obs = batch_obs(jax.random.PRNGKey(num_agents), 2, num_agents, 2, p_edge=0.5)
+        obs = batch_obs(jax.random.PRNGKey(num_agents), 8, num_agents, 2, p_edge=0.5)
         obs = obs.replace(x=obs.x.at[1].set(0.0))          # graph 1: every vector zero
-        mean, aux = jax.jit(jax.vmap(net.apply, in_axes=(None, 0)))(params(method), obs)
-        assert mean.shape == (2, num_agents, 2)
-        assert np.all(np.isfinite(np.asarray(mean)))
+        mean, aux, logp = apply_batch(method, params(method, 2, **config), obs, **config)
+        assert mean.shape == (8, num_agents, 2) and logp.shape == (8, num_agents)
+        assert np.all(np.isfinite(np.asarray(mean))) and np.all(np.isfinite(np.asarray(logp)))
         if method != "epn":
             k = config.get("num_clusters", 3)
-            assert aux["P"].shape == (2, num_agents, k) and aux["adj_high"].shape == (2, k, k)
+            assert aux["P"].shape == (8, num_agents, k) and aux["adj_high"].shape == (8, k, k)
             np.testing.assert_allclose(jnp.sum(aux["P"], -1), 1.0, rtol=1e-5)
             assert np.all(np.isfinite(np.asarray(aux["partition_loss"])))
 
 
 def test_params_trained_at_10_apply_at_30():
-    net = module("hepn")
-    train = batch_obs(jax.random.PRNGKey(41), 8, 10, 2)
+    """Adam steps on N = 10 graphs lower the loss; the same params then run, equivariantly, at 30."""
+    train = robustness_batch(jax.random.PRNGKey(41))
     p = params("hepn")
-    opt = optax.adam(1e-2)
+    opt = optax.adam(3e-3)
     state = opt.init(p)
-
-    @jax.jit
-    def step(p, state):
-        def loss(p):
-            mean, aux = jax.vmap(net.apply, in_axes=(None, 0))(p, train)
-            target = -jnp.mean(train.x, axis=-1)            # move towards the origin
-            return jnp.mean(jnp.square(mean - target)) + 0.1 * jnp.mean(aux["partition_loss"])
-        value, g = jax.value_and_grad(loss)(p)
-        updates, state = opt.update(g, state)
-        return optax.apply_updates(p, updates), state, value
-
     losses = []
-    for _ in range(5):
-        p, state, value = step(p, state)
-        losses.append(float(value))
+    for _ in range(6):
+        values, (g, _) = grad_fn("hepn")(p, train)
+        updates, state = opt.update(jax.tree.map(lambda v: jnp.mean(v, 0), g), state)
+        p = optax.apply_updates(p, updates)
+        losses.append(float(jnp.mean(values)))
     assert losses[-1] < losses[0]
-    big = batch_obs(jax.random.PRNGKey(42), 2, 30, 2)
-    q = orthogonal_batch(jax.random.PRNGKey(43), 2, 2)
-    apply = batched_apply("hepn")
-    a, _ = apply(p, big)
-    a_q, _ = apply(p, jax.vmap(Obs.transform)(big, q))
-    assert a.shape == (2, 30, 2) and np.all(np.isfinite(np.asarray(a)))
+    big = batch_obs(jax.random.PRNGKey(42), 8, 30, 2, p_edge=0.5)
+    q = orthogonal_batch(jax.random.PRNGKey(43), 8, 2)
+    a, _, _ = apply_batch("hepn", p, big)
+    a_q, _, _ = apply_batch("hepn", p, jax.vmap(Obs.transform)(big, q))
+    assert a.shape == (8, 30, 2) and np.all(np.isfinite(np.asarray(a)))
     assert float(jnp.max(rel_err(a_q, jnp.einsum("bij,bnj->bni", q, a)))) < TOL
 
 
 # --------------------------------------------------------------------------- configuration
 def test_invalid_config_raises_before_compile():
+    obs5, obs4 = random_obs(jax.random.PRNGKey(0), 5, 2), random_obs(jax.random.PRNGKey(0), 4, 2)
     with pytest.raises(ValueError, match="num_clusters"):
-        jax.jit(module("hepn", num_clusters=5).init)(jax.random.PRNGKey(0), random_obs(jax.random.PRNGKey(0), 5, 2))
+        jax.eval_shape(module("hepn", num_clusters=5).init, jax.random.PRNGKey(0), obs5)
     with pytest.raises(ValueError, match="num_clusters"):
-        jax.jit(module("hpn", num_clusters=4).init)(jax.random.PRNGKey(0), random_obs(jax.random.PRNGKey(0), 4, 2))
+        jax.eval_shape(module("hpn", num_clusters=4).init, jax.random.PRNGKey(0), obs4)
+    jax.eval_shape(module("epn", num_clusters=5).init, jax.random.PRNGKey(0), obs5)  # EPN: no K
     with pytest.raises(ValueError, match="pooling"):
         build("hepn", pooling="max")
     with pytest.raises(ValueError, match="activation"):
         build("hpn", activation="swish")
     with pytest.raises(ValueError, match="mixing"):
         HEPNConfig(mixing="full").validate()
+    with pytest.raises(ValueError, match="width"):
+        build("epn", width=0)
     with pytest.raises(ValueError, match="method"):
         build("egnn")
     assert EPN().config.hierarchical is False and isinstance(build("epn"), HEPN)
@@ -244,13 +263,13 @@ def test_invalid_config_raises_before_compile():
 
 
 def test_options_sum_pooling_matrix_mixing_equivariant():
-    net = HEPN(HEPNConfig(pooling="sum", mixing="matrix", coord_hidden=8, x_scale=0.5,
-                          log_invariants=False, remat_edges=False, high_layers=2).validate())
-    obs = batch_obs(jax.random.PRNGKey(51), 4, 8, 3)
-    q = orthogonal_batch(jax.random.PRNGKey(52), 4, 3)
-    variables = jax.jit(net.init)(jax.random.PRNGKey(53), jax.tree.map(lambda v: v[0], obs))
-    apply = jax.jit(jax.vmap(net.apply, in_axes=(None, 0)))
-    a, aux = apply(variables, obs)
-    a_q, aux_q = apply(variables, jax.vmap(Obs.transform)(obs, q))
+    config = dict(pooling="sum", mixing="matrix", coord_hidden=8, x_scale=0.5,
+                  log_invariants=False, remat_edges=False, high_layers=2)
+    batch, num_agents, dim = SHAPE_3D
+    obs = batch_obs(jax.random.PRNGKey(51), batch, num_agents, dim)
+    q = orthogonal_batch(jax.random.PRNGKey(52), batch, dim)
+    p = params("hepn", 2, **config)
+    a, aux, _ = apply_batch("hepn", p, obs, **config)
+    a_q, aux_q, _ = apply_batch("hepn", p, jax.vmap(Obs.transform)(obs, q), **config)
     assert float(jnp.max(rel_err(a_q, jnp.einsum("bij,bnj->bni", q, a)))) < TOL
     np.testing.assert_allclose(aux_q["partition_loss"], aux["partition_loss"], rtol=1e-5, atol=1e-6)

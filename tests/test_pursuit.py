@@ -1,5 +1,6 @@
 """Pursuit: dynamics, reward, metrics and observations against plain NumPy re-computations."""
 import functools
+import itertools
 import math
 
 import jax
@@ -161,11 +162,6 @@ def test_coincident_pursuers_give_no_nan():
             assert np.all(np.isfinite(np.asarray(leaf)))
 
 
-def test_evader_still_when_no_pursuer_in_range():
-    d = evader_direction(jnp.zeros(2), jnp.array([[20.0, 0.0], [0.0, -25.0]]))
-    np.testing.assert_array_equal(np.asarray(d), [0.0, 0.0])
-
-
 @pytest.mark.parametrize("field,value", [
     ("dim", 3), ("arena", "hex"), ("reward_norm", "diameter"), ("evader_speed", 0.0),
     ("evader_sense_radius", -1.0), ("pursuer_sense_radius", 0.0), ("capture_radius", 0.0),
@@ -182,3 +178,53 @@ def test_reward_normalisers():
         100 * math.sqrt(2))
     with pytest.raises(ValueError, match="evader_direction|arena"):
         evader_direction(jnp.zeros(2), jnp.ones((3, 2)), arena="hex")
+
+
+def square_group():
+    """The 8 symmetries of the square: signed permutation matrices."""
+    mats = []
+    for perm in ([0, 1], [1, 0]):
+        for signs in itertools.product([1.0, -1.0], repeat=2):
+            mats.append(np.eye(2)[perm] * np.array(signs)[:, None])
+    return [jnp.asarray(m, jnp.float32) for m in mats]
+
+
+def random_orthogonal(seed):
+    rng = np.random.default_rng(seed)
+    out = []
+    for det in (1, -1):
+        q, _ = np.linalg.qr(rng.normal(size=(2, 2)))
+        if np.sign(np.linalg.det(q)) != det:
+            q = q @ np.diag([1.0, -1.0])
+        out.append(jnp.asarray(q, jnp.float32))
+    return out
+
+
+def assert_step_equivariant(env, reset, step, qs, atol):
+    rng = np.random.default_rng(4)
+    state = reset(jax.random.PRNGKey(9))
+    w = state.pipeline_state
+    state = state.replace(pipeline_state=w.replace(evader=w.pos[1] + jnp.array([-5.0, 4.0])))
+    for _ in range(3):
+        state = step(state, jnp.asarray(rng.normal(size=(env.config.num_agents, 2)), jnp.float32))
+    action = jnp.asarray(rng.normal(size=(env.config.num_agents, 2)), jnp.float32)
+    base = step(state, action)
+    assert np.any(np.asarray(base.pipeline_state.evader_vel) != 0)     # the evader moved
+    for q in qs:
+        moved = state.replace(pipeline_state=state.pipeline_state.transform(q))
+        out = step(moved, action @ q.T)
+        want = base.pipeline_state.transform(q)
+        for a, b in zip(jax.tree.leaves(out.pipeline_state), jax.tree.leaves(want)):
+            np.testing.assert_allclose(a, b, atol=atol)
+        for a, b in zip(jax.tree.leaves(out.obs), jax.tree.leaves(base.obs.transform(q))):
+            np.testing.assert_allclose(a, b, atol=10 * atol)
+        np.testing.assert_allclose(out.reward, base.reward, atol=atol)
+        assert float(out.done) == float(base.done)
+
+
+def test_step_is_o2_equivariant_on_disk():
+    assert_step_equivariant(*env_fns("disk"), random_orthogonal(0), atol=1e-4)
+
+
+def test_step_is_equivariant_under_square_symmetries():
+    assert_step_equivariant(*env_fns("square"), square_group(), atol=1e-5)

@@ -32,16 +32,17 @@ def _add_dataclass(parser, cls, skip=()):
         if f.name in skip:
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        doc = f"{cls.__name__}.{f.name}"
         if isinstance(default, dict):
             group.add_argument(_flag(f.name), type=json.loads, default=default,
-                               help=f"JSON dict of {f.name} settings")
+                               help=f"{doc}: JSON dict of extra settings")
         elif isinstance(default, bool):
             group.add_argument(_flag(f.name), type=lambda s: s.lower() in ("1", "true", "yes"),
-                               default=default, metavar="BOOL")
+                               default=default, metavar="BOOL", help=doc)
         elif isinstance(default, tuple):
-            group.add_argument(_flag(f.name), type=int, nargs="+", default=list(default))
+            group.add_argument(_flag(f.name), type=int, nargs="+", default=list(default), help=doc)
         else:
-            group.add_argument(_flag(f.name), type=type(default), default=default)
+            group.add_argument(_flag(f.name), type=type(default), default=default, help=doc)
 
 
 def _common(parser):
@@ -76,9 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     rs = sub.add_parser("resume", help="continue a run from its last checkpoint", formatter_class=fmt)
     rs.add_argument("run_dir")
     rs.add_argument("--total-steps", type=int, default=None, help="new total (default: as saved)")
-    rs.add_argument("--no-progress", action="store_true")
-    rs.add_argument("--no-gif", action="store_true")
-    rs.add_argument("--gif-steps", type=int, default=200)
+    rs.add_argument("--no-progress", action="store_true", help="as for train")
+    rs.add_argument("--no-gif", action="store_true", help="as for train")
+    rs.add_argument("--gif-steps", type=int, default=200, help="steps in the episode GIF")
     ev = sub.add_parser("eval", help="deterministic evaluation of the last checkpoint",
                         formatter_class=fmt)
     ev.add_argument("run_dir")
@@ -86,8 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("run_dir")
     ex.add_argument("--member", type=int, default=0)
     ex.add_argument("--out", default=None, help="default RUN_DIR/actor")
-    ex.add_argument("--no-gif", action="store_true")
-    ex.add_argument("--gif-steps", type=int, default=200)
+    ex.add_argument("--no-gif", action="store_true", help="skip the GIF")
+    ex.add_argument("--gif-steps", type=int, default=200, help="steps in the episode GIF")
     pl = sub.add_parser("plot", help="learning curves of runs on one figure", formatter_class=fmt)
     pl.add_argument("run_dirs", nargs="+")
     pl.add_argument("--out", default="learning_curves.png")

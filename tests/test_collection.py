@@ -1,0 +1,205 @@
+"""Resource Collection: mining, collisions, shaping, placement and termination against NumPy."""
+import functools
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hepn_jax.envs.collection import Collection
+from test_pursuit import random_orthogonal, square_group
+
+CONFIGS = {
+    "disk": dict(num_agents=6),
+    # tiny pools empty within the rollout; N > 16 takes the top_k neighbour path
+    "square": dict(num_agents=18, arena="square", pool_capacity=6.0, comm_radius=30.0),
+}
+
+
+@functools.lru_cache(maxsize=None)
+def env_fns(name):
+    env = Collection(**CONFIGS[name])
+    return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+def np_reward(old, new, c):
+    """Independent re-computation of one step's reward terms from the worlds before and after."""
+    pos = np.asarray(new.pos, np.float64)
+    pools, rem = np.asarray(new.pools, np.float64), np.asarray(old.remaining, np.float64)
+    obstacles = np.asarray(new.obstacles, np.float64)
+    mined, rem_new = 0.0, rem.copy()
+    for k in range(c.num_pools):
+        inside = [i for i in range(c.num_agents)
+                  if np.linalg.norm(pos[i] - pools[k]) < c.pool_radius]
+        take = min(len(inside) * c.mine_rate, rem[k])
+        mined += take
+        rem_new[k] -= take
+    pairs = sum(np.linalg.norm(pos[i] - pos[j]) < 2 * c.agent_radius
+                for i, j in itertools.combinations(range(c.num_agents), 2))
+    hits = sum(any(np.linalg.norm(p - o) < c.agent_radius + c.obstacle_radius for o in obstacles)
+               for p in pos)
+    full = [k for k in range(c.num_pools) if rem_new[k] > 0] or list(range(c.num_pools))
+    near = np.mean([min(np.linalg.norm(p - pools[k]) for k in full) for p in pos])
+    reward = mined - pairs - hits - c.shaping_coef * near
+    return dict(reward=reward, mined=mined, remaining=rem_new, agent_collisions=pairs,
+                obstacle_collisions=hits, pool_dist=near)
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_rollout_matches_numpy_and_conserves_units(name):
+    env, reset, step = env_fns(name)
+    c = env.config
+    state = reset(jax.random.PRNGKey(1))
+    rng = np.random.default_rng(0)
+    total_mined, seen = 0.0, {"mined": 0.0, "agent_collisions": 0.0, "obstacle_collisions": 0.0}
+    for t in range(40):
+        old = state.pipeline_state
+        x = np.asarray(state.obs.x)
+        near = x[:, :, 2:2 + c.num_pools]              # vectors to every pool
+        target = near[np.arange(c.num_agents), :, np.argmin(np.linalg.norm(near, axis=1), 1)]
+        action = target + rng.normal(size=target.shape) * (2.0 if t % 3 else 0.2)
+        state = step(state, jnp.asarray(action, jnp.float32))
+        want = np_reward(old, state.pipeline_state, c)
+        np.testing.assert_allclose(float(state.reward), want["reward"], rtol=1e-4, atol=1e-4)
+        for key in ("mined", "agent_collisions", "obstacle_collisions", "pool_dist"):
+            np.testing.assert_allclose(float(state.metrics[key]), want[key], rtol=1e-4, atol=1e-5)
+            seen[key] = seen.get(key, 0.0) + float(state.metrics[key])
+        rem = np.asarray(state.pipeline_state.remaining)
+        np.testing.assert_allclose(rem, want["remaining"], atol=1e-4)
+        assert np.all(rem >= 0) and np.all(rem <= c.pool_capacity)
+        total_mined += float(state.metrics["mined"])
+        np.testing.assert_allclose(total_mined + rem.sum(), c.num_pools * c.pool_capacity,
+                                   rtol=1e-5)
+        assert float(state.done) == float(np.all(rem <= 0))
+        if state.done:
+            break
+    assert seen["mined"] > 0 and seen["agent_collisions"] + seen["obstacle_collisions"] > 0
+    assert bool(state.done) == (name == "square")        # the tiny pools were all mined out
+    check_obs(state, c)
+
+
+def check_obs(state, c):
+    w, o = state.pipeline_state, state.obs
+    pos, pools = np.asarray(w.pos), np.asarray(w.pools)
+    obst, rem = np.asarray(w.obstacles), np.asarray(w.remaining)
+    to_obs = obst[None] - pos[:, None]
+    d_obs = np.linalg.norm(to_obs, axis=-1)
+    nearest = to_obs[np.arange(c.num_agents), d_obs.argmin(1)]
+    want_x = np.concatenate([pos[..., None], np.asarray(w.vel)[..., None],
+                             np.swapaxes(pools[None] - pos[:, None], 1, 2), nearest[..., None]], -1)
+    np.testing.assert_allclose(o.x, want_x, atol=1e-4)
+    inside = np.linalg.norm(pools[None] - pos[:, None], axis=-1) < c.pool_radius
+    in_pool = np.any(inside & (rem > 0)[None], axis=1)
+    want_h = np.concatenate([np.tile(rem / c.pool_capacity, (c.num_agents, 1)),
+                             in_pool[:, None], d_obs.min(1)[:, None]], 1)
+    np.testing.assert_allclose(o.h, want_h, atol=1e-4)
+    k = c.k_neighbours
+    assert o.flat_vec.shape == (c.num_agents, 2 + 2 * k + c.num_pools + 1, 2)
+    assert o.state_vec.shape == (2 * c.num_agents + c.num_pools + c.num_obstacles, 2)
+
+
+def _crowd_state(env, reset, where, remaining):
+    state = reset(jax.random.PRNGKey(2))
+    w = state.pipeline_state
+    pos = jnp.broadcast_to(where, w.pos.shape)
+    return state.replace(pipeline_state=w.replace(
+        pos=pos, vel=jnp.zeros_like(pos), remaining=jnp.asarray(remaining, jnp.float32)))
+
+
+def test_crowded_pool_shares_what_remains_and_counts_pairs_once():
+    env, reset, step = env_fns("disk")
+    s0 = _crowd_state(env, reset, reset(jax.random.PRNGKey(2)).pipeline_state.pools[0],
+                      [2.5, 800.0, 800.0])
+    s1 = step(s0, jnp.zeros((6, 2)))
+    assert float(s1.metrics["mined"]) == pytest.approx(2.5)
+    np.testing.assert_array_equal(np.asarray(s1.pipeline_state.remaining), [0.0, 800.0, 800.0])
+    assert float(s1.metrics["agent_collisions"]) == 15.0            # C(6, 2), coincident agents
+    want = np_reward(s0.pipeline_state, s1.pipeline_state, env.config)
+    np.testing.assert_allclose(float(s1.reward), want["reward"], rtol=1e-5)
+    assert float(s1.done) == 0.0
+    s2 = step(s1, jnp.zeros((6, 2)))                                # the pool is now empty
+    assert float(s2.metrics["mined"]) == 0.0
+    assert np.all(np.asarray(s2.pipeline_state.remaining) >= 0)
+    for leaf in jax.tree.leaves((s1.obs, s2.obs, s1.metrics)):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert np.all(np.asarray(s2.obs.h)[:, 3] == 0.0)                # not mining: pool empty
+
+
+def test_emptying_the_last_pool_terminates():
+    env, reset, step = env_fns("disk")
+    s0 = _crowd_state(env, reset, reset(jax.random.PRNGKey(2)).pipeline_state.pools[1],
+                      [0.0, 4.0, 0.0])
+    s1 = step(s0, jnp.zeros((6, 2)))
+    assert float(s1.metrics["mined"]) == 4.0 and float(s1.done) == 1.0
+
+
+def test_lone_agent_mines_min_of_rate_and_remaining():
+    env, reset, step = env_fns("disk")
+    w = reset(jax.random.PRNGKey(2)).pipeline_state
+    pos = jnp.broadcast_to(w.obstacles[0], w.pos.shape).at[0].set(w.pools[2])
+    for remaining, mined, done in [(0.4, 0.4, 1.0), (800.0, 1.0, 0.0)]:
+        s0 = _crowd_state(env, reset, w.pools[2], [0.0, 0.0, remaining])
+        s0 = s0.replace(pipeline_state=s0.pipeline_state.replace(pos=pos))
+        s1 = step(s0, jnp.zeros((6, 2)))
+        assert float(s1.metrics["mined"]) == pytest.approx(mined)
+        assert float(s1.done) == done
+        assert float(s1.metrics["obstacle_collisions"]) == 5.0
+        assert float(s1.metrics["agent_collisions"]) == 10.0
+        want = np_reward(s0.pipeline_state, s1.pipeline_state, env.config)
+        np.testing.assert_allclose(float(s1.reward), want["reward"], rtol=1e-5)
+
+
+@pytest.mark.parametrize("arena", ["disk", "square"])
+def test_placement_inside_and_without_overlap(arena):
+    env = Collection(num_agents=4, arena=arena)
+    c = env.config
+    worlds = jax.jit(jax.vmap(env._init_world))(jax.random.split(jax.random.PRNGKey(5), 256))
+    discs = np.concatenate([np.asarray(worlds.pools), np.asarray(worlds.obstacles)], axis=1)
+    radii = np.asarray(c.disc_radii)
+    gaps = np.linalg.norm(discs[:, :, None] - discs[:, None, :], axis=-1) - radii[:, None] - radii
+    off = ~np.eye(len(radii), dtype=bool)
+    assert gaps[:, off].min() >= c.placement_gap - 1e-4
+    reach = (np.linalg.norm(discs, axis=-1) if arena == "disk" else np.abs(discs).max(-1)) + radii
+    assert reach.max() <= c.arena_size + 1e-4
+    assert np.unique(discs[:, 0, 0]).size == 256                      # fresh layouts per key
+
+
+def test_invalid_config_names_the_field():
+    with pytest.raises(ValueError, match="num_pools"):
+        Collection(num_pools=40)
+    with pytest.raises(ValueError, match="pool_radius"):
+        Collection(pool_radius=60.0)
+    with pytest.raises(ValueError, match="arena"):
+        Collection(arena="torus")
+    for field, value in [("num_obstacles", -1), ("pool_capacity", 0.0), ("agent_radius", 0.0),
+                         ("shaping_coef", -0.1), ("placement_candidates", 0),
+                         ("placement_max_fill", 1.0)]:
+        with pytest.raises(ValueError, match=field):
+            Collection(**{field: value})
+    Collection(num_pools=6, num_obstacles=0)                           # dense but feasible
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_step_is_equivariant(name):
+    """Disk: random rotation and reflection; square: its 8 symmetries (spec symmetry contract)."""
+    env, reset, step = env_fns(name)
+    qs = random_orthogonal(1) if name == "disk" else square_group()
+    rng = np.random.default_rng(6)
+    state = reset(jax.random.PRNGKey(4))
+    w = state.pipeline_state      # agents scattered around pool 0 so that some mine
+    pos = w.pools[0] + jnp.asarray(rng.normal(size=w.pos.shape) * 4.0, jnp.float32)
+    state = state.replace(pipeline_state=w.replace(pos=pos))
+    action = jnp.asarray(rng.normal(size=w.pos.shape), jnp.float32)
+    base = step(state, action)
+    assert float(base.metrics["mined"]) > 0
+    for q in qs:
+        out = step(state.replace(pipeline_state=state.pipeline_state.transform(q)), action @ q.T)
+        for a, b in zip(jax.tree.leaves(out.pipeline_state),
+                        jax.tree.leaves(base.pipeline_state.transform(q))):
+            np.testing.assert_allclose(a, b, atol=1e-4)
+        for a, b in zip(jax.tree.leaves(out.obs), jax.tree.leaves(base.obs.transform(q))):
+            np.testing.assert_allclose(a, b, atol=1e-4)
+        np.testing.assert_allclose(out.reward, base.reward, atol=1e-4)
+        for key in env.metric_names:
+            np.testing.assert_allclose(out.metrics[key], base.metrics[key], atol=1e-4)
