@@ -37,5 +37,8 @@ bench: $(STAMP)
 	$(PY) experiments/bench_nets.py
 	$(PY) experiments/bench_train.py
 
+reproduce: $(STAMP)
+	$(PY) experiments/reproduce.py $(STUDY) $(ARGS)
+
 clean:
 	rm -rf $(VENV) runs

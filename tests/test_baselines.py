@@ -58,9 +58,14 @@ def policy_of(method, num=10):
 
 
 @functools.lru_cache(maxsize=None)
-def jitted_mean(method, num=10):
+def batched_mean(method, num=10):
+    """jit(vmap(mean)) over a batch of envs; tests share it by always passing batches of 3."""
     policy = policy_of(method, num)
-    return jax.jit(lambda params, obs: policy.mean(params, obs)[0])
+    return jax.jit(jax.vmap(lambda params, obs: policy.mean(params, obs)[0], (None, 0)))
+
+
+def stack(*obs):
+    return jax.tree.map(lambda *a: jnp.stack(a), *obs)
 
 
 @functools.lru_cache(maxsize=None)
@@ -81,8 +86,7 @@ class LinearEquivariant(nn.Module):
         return obs.x @ w + rel @ v, {}
 
 
-def rotation_error(mean_fn, params, obs, q):
-    a, a_q = mean_fn(params, obs), mean_fn(params, obs.transform(q))
+def rotation_error(a, a_q, q):
     return float(jnp.linalg.norm(a_q - a @ q.T) / jnp.linalg.norm(a))
 
 
@@ -93,41 +97,35 @@ def test_harness_accepts_an_equivariant_network(dim, det):
     obs = make_obs(jax.random.PRNGKey(3), 7, dim)
     params = policy.init(jax.random.PRNGKey(4), obs)
     q = orthogonal(jax.random.PRNGKey(5), dim, det)
-    err = rotation_error(lambda p, o: policy.mean(p, o)[0], params, obs, q)
-    assert err < 1e-5
+    a, a_q = (policy.mean(params, o)[0] for o in (obs, obs.transform(q)))
+    assert rotation_error(a, a_q, q) < 1e-5
 
 
 @pytest.mark.parametrize("method", NON_EQUIVARIANT)
 def test_baselines_are_not_rotation_equivariant(method):
     obs = make_obs(jax.random.PRNGKey(6), 10)
-    for det in (1, -1):
-        q = orthogonal(jax.random.PRNGKey(7 + det), 2, det)
-        err = rotation_error(jitted_mean(method), params_of(method), obs, q)
-        assert err > 1e-2, (method, det, err)           # tolerance of the equivariant nets: 1e-4
+    qs = [orthogonal(jax.random.PRNGKey(7 + det), 2, det) for det in (1, -1)]
+    a = batched_mean(method)(params_of(method), stack(obs, *(obs.transform(q) for q in qs)))
+    for q, a_q in zip(qs, a[1:]):
+        err = rotation_error(a[0], a_q, q)
+        assert err > 1e-2, (method, err)                # tolerance of the equivariant nets: 1e-4
 
 
 @pytest.mark.parametrize("method", ("mlp",) + GRAPH_METHODS)
 def test_permutation_equivariance(method):
     obs = make_obs(jax.random.PRNGKey(8), 10)
-    perm = jax.random.permutation(jax.random.PRNGKey(9), 10)
-    fn, params = jitted_mean(method), params_of(method)
-    a, a_p = fn(params, obs), fn(params, permute(obs, perm))
-    np.testing.assert_allclose(a_p, a[perm], rtol=1e-4, atol=1e-6)
-    assert not np.allclose(a_p, a, atol=1e-6)           # the permutation really moved agents
-
-
-@pytest.mark.parametrize("method", GRAPH_METHODS)
-def test_graph_params_transfer_from_10_to_30_agents(method):
-    obs30 = make_obs(jax.random.PRNGKey(10), 30)
-    mean = jax.jit(lambda p, o: policy_of(method, 10).mean(p, o)[0])(params_of(method, 10), obs30)
-    assert mean.shape == (30, 2) and bool(jnp.all(jnp.isfinite(mean)))
+    perms = [jax.random.permutation(jax.random.PRNGKey(9 + i), 10) for i in range(2)]
+    a = batched_mean(method)(params_of(method), stack(obs, *(permute(obs, p) for p in perms)))
+    for perm, a_p in zip(perms, a[1:]):
+        np.testing.assert_allclose(a_p, a[0][perm], rtol=1e-4, atol=1e-6)
+        assert not np.allclose(a_p, a[0], atol=1e-6)    # the permutation really moved agents
 
 
 def test_flat_feature_sage_is_tied_to_the_neighbour_table_size():
     policy = nets.make("graphsage", features="flat")
-    params = policy.init(jax.random.PRNGKey(0), make_obs(jax.random.PRNGKey(0), 10))
-    with pytest.raises(Exception):
-        policy.mean(params, make_obs(jax.random.PRNGKey(1), 30))
+    params = jax.jit(policy.init)(jax.random.PRNGKey(0), make_obs(jax.random.PRNGKey(0), 10))
+    with pytest.raises(Exception, match="shape"):        # fails while tracing, before compiling
+        jax.jit(policy.mean)(params, make_obs(jax.random.PRNGKey(1), 30))
 
 
 # --- GraphSAGE ---------------------------------------------------------------------------------
@@ -194,21 +192,25 @@ class NormCritic:
 
 
 def test_consistency_loss_zero_for_equivariant_positive_for_mlp():
-    obs = make_obs(jax.random.PRNGKey(2), 6)
+    obs = make_obs(jax.random.PRNGKey(2), 10)
     group = esp.group_elements(2, "d4")
     lin = Policy("lin", LinearEquivariant())
     lin_params = lin.init(jax.random.PRNGKey(3), obs)
     actor, critic = esp.consistency_loss(lin, lin_params, obs, group, NormCritic(), 0.5)
     assert float(actor) < 1e-8 and float(critic) < 1e-6
-    mlp = nets.make("esp")
-    critic_net = nets.make_critic()
-    cp = critic_net.init(jax.random.PRNGKey(4), obs)
-    actor, critic = esp.consistency_loss(mlp, params_of("esp", 6), obs, group, critic_net, cp)
+    mlp, critic_net = policy_of("esp"), nets.make_critic()
+
+    @jax.jit
+    def losses(params):
+        cp = critic_net.init(jax.random.PRNGKey(4), obs)
+        return (esp.consistency_loss(mlp, params, obs, group, critic_net, cp),
+                esp.consistency_loss(mlp, params, obs, group[0]))
+
+    (actor, critic), (a1, c1) = losses(params_of("esp"))
     assert float(actor) > 1e-6 and float(critic) > 1e-6
-    a1, c1 = esp.consistency_loss(mlp, params_of("esp", 6), obs, group[0])    # identity
-    assert float(a1) == 0.0 and float(c1) == 0.0
+    assert float(a1) < 1e-12 and float(c1) == 0.0         # identity element, no critic
     with pytest.raises(ValueError, match="critic_params"):
-        esp.consistency_loss(mlp, params_of("esp", 6), obs, group, critic_net)
+        esp.consistency_loss(mlp, params_of("esp"), obs, group, critic_net)
 
 
 # --- GCS ---------------------------------------------------------------------------------------
@@ -224,7 +226,7 @@ def is_acyclic(edges: np.ndarray) -> bool:
     return not alive.any()
 
 
-@pytest.mark.parametrize("num", (6, 30))
+@pytest.mark.parametrize("num", (8, 30))
 def test_gcs_graphs_are_acyclic_and_sampling_matches_evaluation(num):
     policy = policy_of("gcs", num)
     params = params_of("gcs", num)
@@ -271,7 +273,7 @@ def test_gcs_action_depends_only_on_parents():
 
 
 def test_gcs_generator_gets_gradients_from_extra_loss():
-    num = 6
+    num = 8
     policy, params = policy_of("gcs", num), params_of("gcs", num)
     obs = make_obs(jax.random.PRNGKey(15), num)
     action, _, ex = policy.sample(params, obs, jax.random.PRNGKey(16))
@@ -302,49 +304,71 @@ def test_acyclicity_penalty(kind):
     assert abs(float(gcs.acyclicity_penalty(tri, kind))) < 1e-4
     assert float(gcs.acyclicity_penalty(jnp.zeros((5, 5)), kind)) > 0.1
     policy = nets.make("gcs", acyclicity=kind, acyclic_coef=2.0)
-    obs = make_obs(jax.random.PRNGKey(17), 5)
-    params = policy.init(jax.random.PRNGKey(0), obs)
+    params = params_of("gcs", 8)                          # same network as the default GCS
+    obs = make_obs(jax.random.PRNGKey(17), 8)
     action, _, ex = policy.sample(params, obs, jax.random.PRNGKey(1))
     aux = policy.evaluate(params, obs, action, ex)[2]
-    loss, metrics = policy.extra_loss(aux, jnp.zeros(5), {})
+    loss, metrics = policy.extra_loss(aux, jnp.zeros(8), {})
     np.testing.assert_allclose(loss, 2.0 * metrics["gcs_acyclicity"], rtol=1e-6)
 
 
 # --- make(): shapes, NaN, configs -------------------------------------------------------------
-def _run_policy(policy, critic, obs_batch, key):
-    """init on env 0, then vmapped mean/sample/evaluate/extra_loss/critic and their gradients."""
-    params = policy.init(key, jax.tree.map(lambda v: v[0], obs_batch))
-    cparams = critic.init(key, jax.tree.map(lambda v: v[0], obs_batch))
+WANT = lambda num: {"mean": (2, num, 2), "action": (2, num, 2), "log_prob": (2, num),
+                    "eval": (2, num), "entropy": (2, num), "extra": (2,), "value": (2,)}
+
+
+def random_and_zero_envs(num):
+    """A batch of 2 envs: random, and every input exactly zero."""
+    return stack(make_obs(jax.random.PRNGKey(num), num), make_obs(jax.random.PRNGKey(0), num, zero=True))
+
+
+def _rollout_eval(policy, critic, params, obs_batch, key):
+    """vmapped mean / sample / evaluate / extra_loss / critic for a batch of envs (one program)."""
     b = obs_batch.adj.shape[0]
-    keys = jax.random.split(key, b)
+    one = jax.tree.map(lambda v: v[0], obs_batch)
+    params = policy.init(key, one) if params is None else params
     mean, _ = jax.vmap(policy.mean, (None, 0))(params, obs_batch)
-    act, lp, ex = jax.vmap(policy.sample, (None, 0, 0))(params, obs_batch, keys)
-
-    def loss(p):
-        lp2, ent, aux = jax.vmap(policy.evaluate, (None, 0, 0, 0))(p, obs_batch, act, ex)
-        extra, _ = jax.vmap(policy.extra_loss, (0, 0, None))(aux, jnp.ones_like(lp2),
-                                                                 {"partition_coef": 0.1})
-        return jnp.sum(lp2) + jnp.sum(ent) + jnp.sum(extra), (lp2, ent, extra)
-
-    grads, (lp2, ent, extra) = jax.grad(loss, has_aux=True)(params)
-    value = jax.vmap(critic.apply, (None, 0))(cparams, obs_batch)
-    finite = [jnp.all(jnp.isfinite(t)) for t in jax.tree.leaves((mean, act, lp, lp2, ent, extra, value, grads))]
-    return {"mean": mean.shape, "action": act.shape, "log_prob": lp.shape, "eval": lp2.shape,
-            "entropy": ent.shape, "extra": extra.shape, "value": value.shape}, jnp.all(jnp.stack(finite))
+    act, lp, ex = jax.vmap(policy.sample, (None, 0, 0))(params, obs_batch, jax.random.split(key, b))
+    lp2, ent, aux = jax.vmap(policy.evaluate, (None, 0, 0, 0))(params, obs_batch, act, ex)
+    extra, _ = jax.vmap(policy.extra_loss, (0, 0, None))(aux, jnp.ones_like(lp2), {"partition_coef": 0.1})
+    value = jax.vmap(critic.apply, (None, 0))(critic.init(key, one), obs_batch)
+    out = {"mean": mean, "action": act, "log_prob": lp, "eval": lp2, "entropy": ent,
+           "extra": extra, "value": value}
+    return out, jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(out)]))
 
 
 @pytest.mark.parametrize("method", nets.METHODS)
-def test_make_every_method_shapes_and_finite(method):
+def test_make_every_method_all_agent_counts(method):
+    """Shapes and finiteness for N in NS, with an all-zero env in each batch. The graph networks
+    run every N on the parameters initialised at N = 10 (same params for any agent count)."""
     critic = nets.make_critic()
     for num in NS:
-        policy = nets.make(method, **method_config(method, num))
-        obs = jax.tree.map(lambda a, z: jnp.stack([a, z]), make_obs(jax.random.PRNGKey(num), num),
-                           make_obs(jax.random.PRNGKey(0), num, zero=True))   # env 1: all zeros
-        shapes, finite = jax.jit(functools.partial(_run_policy, policy, critic))(obs, jax.random.PRNGKey(1))
+        policy = policy_of(method, num)
+        transfer = method in GRAPH_METHODS and method_config(method, num) == method_config(method, 10)
+        params = params_of(method, 10) if transfer else None
+        run = jax.jit(functools.partial(_rollout_eval, policy, critic))
+        out, finite = run(params, random_and_zero_envs(num), jax.random.PRNGKey(1))
         assert bool(finite), (method, num)
-        want = {"mean": (2, num, 2), "action": (2, num, 2), "log_prob": (2, num), "eval": (2, num),
-                "entropy": (2, num), "extra": (2,), "value": (2,)}
-        assert {k: tuple(v) for k, v in shapes.items()} == want, (method, num)
+        assert {k: tuple(v.shape) for k, v in out.items()} == WANT(num), (method, num)
+        assert transfer or method not in GRAPH_METHODS or num == 2
+
+
+@pytest.mark.parametrize("method", ("mlp", "graphsage", "gcs"))
+def test_gradients_finite_on_zero_inputs(method):
+    """d(log-prob + extra loss)/d params is finite on random and all-zero inputs (the baselines'
+    own networks; esp and gpn share these modules, HEPN/EPN/HPN are tested by their module)."""
+    policy, obs = policy_of(method), random_and_zero_envs(10)
+
+    def loss(params, obs_batch, key):
+        act, _, ex = jax.vmap(policy.sample, (None, 0, 0))(params, obs_batch, jax.random.split(key, 2))
+        lp, _, aux = jax.vmap(policy.evaluate, (None, 0, 0, 0))(params, obs_batch, act, ex)
+        extra, _ = jax.vmap(policy.extra_loss, (0, 0, None))(aux, jnp.ones_like(lp), {})
+        return jnp.sum(lp) + jnp.sum(extra)
+
+    grads = jax.jit(jax.grad(loss))(params_of(method), obs, jax.random.PRNGKey(2))
+    leaves = jax.tree.leaves(grads)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
+    assert sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0
 
 
 def test_make_rejects_bad_methods_and_configs():

@@ -127,6 +127,11 @@ class SwarmEnv(Env):
     def __init__(self, config: WorldConfig | None = None, **overrides):
         config = config if config is not None else self.config_cls()
         if overrides:
+            allowed = [f.name for f in dataclasses.fields(config)]
+            unknown = sorted(set(overrides) - set(allowed))
+            if unknown:
+                raise ValueError(f"invalid config: unknown field(s) {', '.join(unknown)} for "
+                                 f"{type(self).__name__}; allowed: {', '.join(allowed)}")
             config = dataclasses.replace(config, **overrides)
         self.config = config.validate()
 

@@ -16,10 +16,9 @@ Choices made where the spec and paper are silent:
   steps 50/100/200 by the evaluation), ``mean_pairwise_distance``, ``max_pairwise_distance``,
   ``mean_neighbour_fraction`` and ``mean_speed``.
 
-Speed: for N <= ``_RANK_GATHER_MAX_N`` agents the k nearest neighbours are found by ranking every
-row with N^2 comparisons and gathering with a one-hot contraction, which XLA fuses into a few loops
-and is several times faster on CPU than ``lax.top_k`` at small N; larger swarms use
-:func:`geometry.nearest_neighbours` (``lax.top_k``). Both give the same order (ties by index).
+Speed (profiled with XLA cost analysis on CPU): the dynamics run on per-axis component arrays
+(see :func:`geometry.integrate`); the neighbour table uses ``lax.top_k``, which measured faster
+than a comparison-rank or ``lax.sort`` formulation at N = 10.
 """
 from __future__ import annotations
 
@@ -31,9 +30,6 @@ from flax import struct
 
 from hepn_jax.envs import geometry as geo
 from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
-
-_RANK_GATHER_MAX_N = 16
-
 
 @dataclasses.dataclass(frozen=True)
 class RendezvousConfig(WorldConfig):
@@ -56,16 +52,25 @@ class RendezvousWorld:
     vel: jax.Array
     t: jax.Array
 
+    def transform(self, q: jax.Array) -> "RendezvousWorld":
+        """The world with the orthogonal map ``q`` applied to every vector."""
+        return self.replace(pos=self.pos @ q.T, vel=self.vel @ q.T)
+
+
+# Kept for modules that switch on it (pursuit, collection): at or below this N they call
+# :func:`ranked_neighbours`. Profiling showed ``lax.top_k`` faster at every N on CPU, so it is 0.
+_RANK_GATHER_MAX_N = 0
+
 
 def ranked_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int):
-    """Same contract as :func:`geometry.nearest_neighbours`, built from comparisons (small N).
+    """Same neighbours as :func:`geometry.nearest_neighbours`, found by comparisons, no top_k.
 
-    Returns a one-hot selection ``sel`` (N, k, N) besides ``rel`` (N, k, n) and ``valid`` (N, k)
-    so callers can gather further per-agent quantities with one contraction.
+    Returns a one-hot selection ``sel`` (N, k, N) besides ``rel`` (N, k, n) and ``valid`` (N, k),
+    so callers can gather further per-agent quantities with one contraction. Graph neighbours
+    come first by distance, ties by index.
     """
     n = dist.shape[0]
     eye = jnp.eye(n, dtype=bool)
-    # Self last, graph neighbours first by distance, non-neighbours after them (ties by index).
     key = jnp.where(eye, jnp.inf, jnp.where(adj > 0, dist, jnp.inf))
     order = jnp.arange(n)
     before = (key[:, None, :] < key[:, :, None]) | (
@@ -120,12 +125,8 @@ class Rendezvous(SwarmEnv):
         pos, vel = world.pos, world.vel
         diff, dist = geo.pairwise(pos, c.arena, c.arena_size)
         adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
-        if n_agents <= _RANK_GATHER_MAX_N:
-            sel, rel_pos, valid = ranked_neighbours(diff, dist, adj, k)
-            nb_vel = jnp.einsum("ikj,jd->ikd", sel, vel)
-        else:
-            idx, rel_pos, valid = geo.nearest_neighbours(diff, dist, adj, k)
-            nb_vel = vel[idx]
+        idx, rel_pos, valid = geo.nearest_neighbours(diff, dist, adj, k)
+        nb_vel = vel[idx]
         rel_vel = (nb_vel - vel[:, None, :]) * valid[..., None]
         speed = geo.safe_norm(vel)
         frac = jnp.sum(adj, axis=-1) / (n_agents - 1)

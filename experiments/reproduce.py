@@ -1,0 +1,117 @@
+"""Reproduce the paper's studies (Section 5) and go past them: one command per study.
+
+    python experiments/reproduce.py main          # Fig. 3: five methods, three tasks, N = 10
+    python experiments/reproduce.py ablation      # Table 1: HEPN, EPN, HPN, GPN
+    python experiments/reproduce.py sensitivity   # Fig. 5: partition coefficients, one sweep/task
+    python experiments/reproduce.py agents        # Table 2: N = 5, 15, 20, 30
+    python experiments/reproduce.py behaviour     # Table 3: trained policies, 300-step episodes
+    python experiments/reproduce.py transfer      # zero-shot N = 10 -> 5, 20, 30, 50
+    python experiments/reproduce.py all           # everything, in the issue's priority order
+    make reproduce STUDY=main ARGS="--tasks rendezvous --workers 2"
+
+Every study is resumable: finished runs are skipped, interrupted ones continue from their last
+checkpoint, evaluations are cached. Results go to ``experiments/results/<study>/`` (CSV, markdown
+tables, PNG figures, ``log.txt``, ``timing.md``, ``protocol.md``); the trained runs themselves
+(metrics, config, exported actors, git-ignored checkpoints) to ``experiments/results/runs/``.
+``--workers 2`` runs two worker processes, each pinned to one core, on one shared queue.
+``--scale tiny`` shrinks every budget to a smoke test (results under ``--root``).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+DEFAULT_ROOT = os.path.join(HERE, "results")
+
+
+def parse(argv=None):
+    from studies import pipeline, plan
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("study", choices=list(pipeline.STUDIES) + ["all"])
+    ap.add_argument("--tasks", nargs="+", default=list(plan.TASKS), choices=list(plan.TASKS))
+    ap.add_argument("--scale", default="paper", choices=list(plan.SCALES))
+    ap.add_argument("--root", default=DEFAULT_ROOT, help="results folder")
+    ap.add_argument("--workers", type=int, default=1, help="worker processes (one per core)")
+    ap.add_argument("--report-only", action="store_true", help="rewrite tables/figures, no training")
+    ap.add_argument("--hours", type=float, default=None,
+                    help="stop (checkpointed) after this many hours; rerun to resume")
+    ap.add_argument("--refresh-min", type=float, default=10.0,
+                    help="minutes between table/figure refreshes while training")
+    ap.add_argument("--plan", action="store_true", help="list the queue and its state, no work")
+    ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--deadline", type=float, default=None, help=argparse.SUPPRESS)
+    return ap.parse_args(argv)
+
+
+def _tasks_of(stages):
+    out = {}
+    for study, task in stages:
+        out.setdefault(study, [])
+        if task not in out[study]:
+            out[study].append(task)
+    return out
+
+
+def _pin(argv) -> None:
+    """Pin a worker to one core before anything imports jax (its threads inherit the mask)."""
+    if "--worker-index" in argv and hasattr(os, "sched_setaffinity"):
+        index = int(argv[argv.index("--worker-index") + 1])
+        cores = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cores[index % len(cores)]})
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    _pin(argv)
+    a = parse(argv)
+    from studies import execute, pipeline
+    stages = pipeline.stages_for(a.study, a.tasks)
+    tasks_of = _tasks_of(stages)
+    queue = pipeline.items(stages, a.scale)
+    if a.plan:
+        for it in queue:
+            if it.kind == "train":
+                st = execute.status(it.spec, a.root)
+                print(f"train  {it.name:60s} {st['state']:8s} {st['env_steps']:>9,}/{st['target']:,}")
+            else:
+                print(f"eval   {it.name:60s} {'done' if pipeline.finished(it, a.root) else 'todo'}")
+        return 0
+    if a.report_only:
+        for study, tasks in tasks_of.items():
+            pipeline.refresh(study, a.root, tasks, a.scale, os.path.join(a.root, study, "log.txt"))
+        return 0
+    deadline = a.deadline or (time.time() + 3600 * a.hours if a.hours else None)
+    t0 = time.time()
+    if a.workers > 1 and a.worker_index is None:
+        cmd = [sys.executable, os.path.abspath(__file__), a.study, "--tasks", *a.tasks,
+               "--scale", a.scale, "--root", a.root, "--refresh-min", str(a.refresh_min)]
+        if deadline:
+            cmd += ["--deadline", str(deadline)]
+        procs = [subprocess.Popen(cmd + ["--worker-index", str(i)]) for i in range(a.workers)]
+        codes = [p.wait() for p in procs]
+        if any(codes):
+            print(f"reproduce: worker exit codes {codes}", file=sys.stderr)
+    else:
+        counts = pipeline.work(queue, a.root, a.scale, tasks_of,
+                               report_studies=(a.worker_index or 0) == 0,
+                               refresh_s=60 * a.refresh_min, deadline=deadline,
+                               name=f"worker{a.worker_index or 0}")
+        execute.log(None, f"worker{a.worker_index or 0}: {counts}")
+        if a.worker_index is not None:
+            return 0
+    for study, tasks in tasks_of.items():
+        pipeline.refresh(study, a.root, tasks, a.scale, os.path.join(a.root, study, "log.txt"))
+    execute.log(os.path.join(a.root, stages[0][0], "log.txt"),
+                f"reproduce {a.study} ({', '.join(a.tasks)}, scale {a.scale}): "
+                f"{(time.time() - t0) / 60:.1f} min wall-clock this call")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

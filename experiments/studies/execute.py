@@ -1,0 +1,218 @@
+"""Train one :class:`~studies.plan.RunSpec` through the trainer's Runner: skip, resume or start.
+
+* finished (``summary.json`` says the budget is reached and every seed's actor is exported):
+  skipped;
+* interrupted (a checkpoint exists): re-opened with ``open_run`` and continued exactly from it;
+* otherwise started afresh (the Runner truncates any metric rows of an earlier attempt).
+
+A run folder is claimed with a lock file (``.lock``, holding the pid) so that several workers can
+share one queue; a lock whose process is gone is stale and taken over. Wall-clock time is recorded
+per session in ``timing.json`` (resumed runs add up), and each member's final actor is exported to
+``actors/seed<s>[-beta<c>]/`` (small, kept in the repository; checkpoints are not).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+LOCK = ".lock"
+
+
+def log(path: str | None, msg: str) -> None:
+    line = f"{time.strftime('%Y-%m-%d %H:%M:%S', time.gmtime())} UTC  {msg}"
+    print(line, flush=True)
+    if path:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "a") as f:
+            f.write(line + "\n")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def acquire(run_dir: str) -> bool:
+    """Claim ``run_dir`` for this process; False if a live process holds it."""
+    os.makedirs(run_dir, exist_ok=True)
+    path = os.path.join(run_dir, LOCK)
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                with open(path) as f:
+                    pid = int(f.read().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid == os.getpid():
+                return True
+            if pid and _alive(pid):
+                return False
+            try:
+                os.remove(path)        # stale: its process is gone
+            except FileNotFoundError:
+                pass
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return True
+    return False
+
+
+def release(run_dir: str) -> None:
+    path = os.path.join(run_dir, LOCK)
+    try:
+        with open(path) as f:
+            if f.read().strip() == str(os.getpid()):
+                os.remove(path)
+    except FileNotFoundError:
+        pass
+
+
+def member_name(seed: int, coef: float | None = None) -> str:
+    return f"seed{seed}" + (f"-beta{coef:g}" if coef is not None else "")
+
+
+def status(spec, root: str) -> dict:
+    """{'state': 'done' | 'partial' | 'new', 'env_steps': int, 'target': int} of a run."""
+    d = spec.directory(root)
+    target = spec.config().num_updates * spec.config().batch_steps
+    summ = os.path.join(d, "summary.json")
+    if os.path.exists(summ):
+        with open(summ) as f:
+            s = json.load(f)
+        actors = [os.path.join(d, "actors", a) for a in s.get("actors", [])]
+        if s.get("env_steps", 0) >= target and actors and all(os.path.isdir(a) for a in actors):
+            return {"state": "done", "env_steps": s["env_steps"], "target": target}
+    steps = last_logged_steps(d)
+    if os.path.isdir(os.path.join(d, "checkpoints")):
+        from hepn_jax.train import checkpoint as ckpt
+        if ckpt.latest_step(os.path.join(d, "checkpoints")) is not None:
+            return {"state": "partial", "env_steps": steps, "target": target}
+    return {"state": "new", "env_steps": 0, "target": target}
+
+
+def last_logged_steps(run_dir: str) -> int:
+    path = os.path.join(run_dir, "metrics.csv")
+    if not os.path.exists(path):
+        return 0
+    import csv
+    last = 0
+    with open(path) as f:
+        for row in csv.DictReader(f):
+            last = max(last, int(float(row["env_steps"])))
+    return last
+
+
+def _timing(run_dir: str) -> dict:
+    path = os.path.join(run_dir, "timing.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)
+    return {"sessions": []}
+
+
+def wall_seconds(run_dir: str) -> float:
+    return float(sum(s["wall_s"] for s in _timing(run_dir)["sessions"]))
+
+
+def _device() -> str:
+    import platform
+    import jax
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')} x{len(jax.devices())} on {platform.node()}"
+
+
+def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
+          on_block=None, max_seconds: float | None = None) -> str:
+    """Bring ``spec`` to its budget; returns 'done', 'skipped', 'busy' or 'paused'.
+
+    ``on_block()`` is called after every ``block_chunks`` chunks (the studies refresh their
+    tables there); ``max_seconds`` pauses the run (checkpointed) once exceeded.
+    """
+    st = status(spec, root)
+    if st["state"] == "done":
+        return "skipped"
+    d = spec.directory(root)
+    if not acquire(d):
+        log(log_path, f"{spec.run_id}: busy (another worker holds it)")
+        return "busy"
+    try:
+        from hepn_jax.train.runner import Runner, open_run
+        t_start = time.time()
+        if st["state"] == "partial":
+            runner = open_run(d, total_steps=spec.total_steps, progress=False)
+            log(log_path, f"{spec.run_id}: resumed at update {runner.update} "
+                          f"({runner.update * runner.config.batch_steps:,} env steps)")
+        else:
+            runner = Runner(spec.config(), spec.members(), d, resume=False, progress=False)
+            log(log_path, f"{spec.run_id}: started ({len(runner.members)} members, "
+                          f"{runner.config.num_updates} updates of {runner.config.batch_steps} "
+                          f"env steps)")
+        first_update = runner.update
+        c = runner.config
+        session = {"start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
+                   "device": _device(), "from_update": first_update}
+        rates, first_chunk = [], None
+        paused = False
+        while runner.update < c.num_updates:
+            t0 = time.time()
+            out = runner.run(max_chunks=block_chunks)
+            if first_chunk is None:
+                first_chunk = out["first_chunk_s"]
+            if out["steps_per_s"] == out["steps_per_s"]:      # not NaN
+                rates.append(out["steps_per_s"])
+            log(log_path, f"{spec.run_id}: update {runner.update}/{c.num_updates} "
+                          f"({runner.update * c.batch_steps:,} env steps) return "
+                          f"{out['episode_return']:.3f}, {out['steps_per_s']:,.0f} member-env-steps/s, "
+                          f"block {time.time() - t0:.0f}s")
+            if on_block is not None:
+                on_block()
+            if max_seconds is not None and time.time() - t_start > max_seconds \
+                    and runner.update < c.num_updates:
+                runner.save()
+                paused = True
+                break
+        wall = time.time() - t_start
+        timing = _timing(d)
+        timing["sessions"].append({**session, "to_update": runner.update, "wall_s": wall,
+                                   "first_block_chunk_s": first_chunk,
+                                   "member_env_steps_per_s": (sum(rates) / len(rates)) if rates
+                                   else None})
+        with open(os.path.join(d, "timing.json"), "w") as f:
+            json.dump(timing, f, indent=2)
+        if paused:
+            log(log_path, f"{spec.run_id}: paused at update {runner.update} after {wall:.0f}s")
+            return "paused"
+        actors = export_members(runner, spec)
+        summary = {"run_id": spec.run_id, "env_steps": runner.update * c.batch_steps,
+                   "updates": runner.update, "members": len(runner.members),
+                   "wall_s_total": wall_seconds(d), "actors": actors,
+                   "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        with open(os.path.join(d, "summary.json"), "w") as f:
+            json.dump(summary, f, indent=2)
+        log(log_path, f"{spec.run_id}: done, {summary['env_steps']:,} env steps, "
+                      f"{summary['wall_s_total']:.0f}s wall in total")
+        return "done"
+    finally:
+        release(d)
+
+
+def export_members(runner, spec) -> list[str]:
+    """Export every member's actor; returns the folder names under ``actors/``."""
+    import jax
+    from hepn_jax.train import export
+    names = []
+    for j, (seed, hp) in enumerate(runner.members):
+        name = member_name(seed, hp.partition_coef if spec.coefs else None)
+        params = jax.tree.map(lambda x, j=j: x[j], runner.state.actor_params)
+        export.export_actor(os.path.join(runner.run_dir, "actors", name), runner.config, params)
+        names.append(name)
+    return names

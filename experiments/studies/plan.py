@@ -1,0 +1,160 @@
+"""What every study trains: budgets, seeds, the shared schedule, and one :class:`RunSpec` per run.
+
+A run is one :class:`hepn_jax.train.runner.Runner` folder: one task, one method, one N, all its
+seeds (and, for the sensitivity sweep, all its partition coefficients) vmapped as members of one
+compiled program. Runs live in a store shared by the studies (``results/runs/<run id>``), so a run
+that two studies need (HEPN at N = 10 is in the main comparison, the ablation, the behaviour and the
+transfer studies) is trained once; GPN is GraphSAGE, as in the paper ("We use the results of
+GraphSAGE here"), so the ablation reuses the GraphSAGE run of the main comparison.
+
+Choices made where the paper is silent (recorded in every study's ``protocol.md``):
+
+* Every method gets the trainer's defaults (``TrainConfig``/``HParams``: the on-policy MAPPO
+  reference, 16 envs x 200 steps per update, 10 epochs, 1 minibatch, lr 7e-4) and every network
+  its defaults: nothing is tuned for any method. The HParams are identical for all methods; the
+  partition-loss coefficient is fixed a priori at 0.05 (the paper reports that early reward
+  drops above 0.05; it has no effect on methods without a partition).
+* Budgets (issue 5): Rendezvous 400k env steps (the paper's 390k convergence checkpoint), 5 seeds;
+  Pursuit and Collection 600k env steps (twice the paper's 300k early checkpoint), 3 seeds.
+  Sensitivity: 3 seeds per coefficient, early checkpoint at the paper's 150k / 300k. Agent count:
+  3 seeds, the tasks' main budgets. The ``tiny`` scale shrinks everything for smoke tests.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+
+from hepn_jax.train.config import HParams, TrainConfig
+
+TASKS = ("rendezvous", "pursuit", "collection")
+MAIN_METHODS = ("hepn", "mlp", "esp", "graphsage", "gcs")
+ABLATION_METHODS = ("hepn", "epn", "hpn", "gpn")
+COEFS = (0.0, 0.01, 0.05, 0.1, 0.5, 1.0)
+AGENT_COUNTS = (5, 15, 20, 30)
+TRANSFER_METHODS = ("hepn", "graphsage")
+TRANSFER_COUNTS = (5, 10, 20, 30, 50)
+PARTITION_COEF = 0.05
+SCALES = ("paper", "tiny")
+ALIASES = {"gpn": "graphsage"}          # the paper's GPN row is its GraphSAGE run
+
+# the paper's early / convergence checkpoints (Sec. 5.3), env steps
+PAPER_CHECKPOINTS = {"rendezvous": (150_000, 390_000), "pursuit": (300_000, 2_100_000),
+                     "collection": (300_000, 2_100_000)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    total_steps: int
+    seeds: tuple
+    early_steps: int          # the sensitivity study's early checkpoint
+
+
+def budget(study: str, task: str, scale: str = "paper") -> Budget:
+    """The env-step budget and seeds of ``study`` on ``task`` at ``scale``."""
+    if scale not in SCALES:
+        raise ValueError(f"invalid config: scale={scale!r}; allowed: {' | '.join(SCALES)}")
+    if task not in TASKS:
+        raise ValueError(f"invalid config: task={task!r}; allowed: {' | '.join(TASKS)}")
+    if scale == "tiny":
+        return Budget(total_steps=160, seeds=(0, 1), early_steps=80)
+    rendezvous = task == "rendezvous"
+    steps = 400_000 if rendezvous else 600_000
+    early = PAPER_CHECKPOINTS[task][0]
+    if study in ("main", "ablation", "behaviour", "transfer"):
+        return Budget(steps, (0, 1, 2, 3, 4) if rendezvous else (0, 1, 2), early)
+    if study in ("sensitivity", "agents"):
+        return Budget(steps, (0, 1, 2), early)
+    raise ValueError(f"invalid config: study={study!r}; allowed: a training study")
+
+
+def base_config(task: str, method: str, num_agents: int, total_steps: int,
+                scale: str = "paper") -> TrainConfig:
+    """The schedule every method shares (trainer defaults plus evaluation/checkpoint cadence)."""
+    common = dict(task=task, method=method, num_agents=num_agents, total_steps=total_steps,
+                  eval_every=10, eval_envs=16, eval_length=300, eval_metric_steps=(50, 100, 200),
+                  checkpoint_every=10, keep_checkpoints=1)
+    if scale == "tiny":
+        common.update(num_envs=4, rollout_length=20, episode_length=20, num_epochs=2,
+                      eval_every=2, eval_envs=2, eval_length=30, eval_metric_steps=(5, 10, 20),
+                      checkpoint_every=2, chunk_updates=2)
+    return TrainConfig(**common).validate()
+
+
+def base_hparams(**overrides) -> HParams:
+    return HParams(partition_coef=PARTITION_COEF, **overrides).validate()
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One Runner folder: task, method, N, seeds (x coefficients for a sweep), budget."""
+
+    task: str
+    method: str
+    num_agents: int
+    seeds: tuple
+    total_steps: int
+    scale: str = "paper"
+    coefs: tuple = ()             # non-empty: a partition-coefficient sweep (coefficient-major)
+
+    @property
+    def run_id(self) -> str:
+        steps = f"{self.total_steps // 1000}k" if self.total_steps >= 1000 else f"{self.total_steps}"
+        rid = f"{self.task}-{self.method}-N{self.num_agents}-{steps}-s{len(self.seeds)}"
+        if self.coefs:
+            rid += "-sweep" + "_".join(f"{c:g}" for c in self.coefs)
+        return rid + ("-tiny" if self.scale == "tiny" else "")
+
+    def config(self) -> TrainConfig:
+        return base_config(self.task, self.method, self.num_agents, self.total_steps, self.scale)
+
+    def members(self):
+        """[(seed, HParams)]: seeds, or coefficient-major seeds x coefficients for a sweep."""
+        if not self.coefs:
+            hp = base_hparams()
+            return [(s, hp) for s in self.seeds]
+        return [(s, dataclasses.replace(base_hparams(), partition_coef=float(c)).validate())
+                for c in self.coefs for s in self.seeds]
+
+    def directory(self, root: str) -> str:
+        return os.path.join(root, "runs", self.run_id)
+
+
+def _spec(study, task, method, n, scale, coefs=()):
+    b = budget(study, task, scale)
+    return RunSpec(task=task, method=ALIASES.get(method, method), num_agents=n, seeds=b.seeds,
+                   total_steps=b.total_steps, scale=scale, coefs=tuple(coefs))
+
+
+def _n(n: int, scale: str) -> int:
+    """Tiny scale keeps N small (compile and run time) but distinct per count."""
+    return n if scale == "paper" else {5: 4, 10: 5, 15: 6, 20: 6, 30: 7, 50: 8}.get(n, n)
+
+
+def runs_for(study: str, tasks=TASKS, scale: str = "paper") -> list[tuple[str, RunSpec]]:
+    """[(row label, RunSpec)] the training part of ``study`` needs, in run order."""
+    out = []
+    for task in tasks:
+        if study == "main":
+            out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in MAIN_METHODS]
+        elif study == "ablation":
+            out += [(m, _spec("ablation", task, m, _n(10, scale), scale)) for m in ABLATION_METHODS]
+        elif study == "sensitivity":
+            out.append(("hepn", _spec("sensitivity", task, "hepn", _n(10, scale), scale, COEFS)))
+        elif study == "agents":
+            pass
+        elif study in ("behaviour",):
+            out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in MAIN_METHODS]
+        elif study == "transfer":
+            out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in TRANSFER_METHODS]
+        else:
+            raise ValueError(f"invalid config: study={study!r}; allowed: main | ablation | "
+                             "sensitivity | agents | behaviour | transfer")
+    if study == "agents":        # every task at one N before the next N: N = 30 runs come last
+        for n in AGENT_COUNTS:
+            for task in tasks:
+                out += [(m, _spec("agents", task, m, _n(n, scale), scale)) for m in MAIN_METHODS]
+    return out
+
+
+def transfer_counts(scale: str) -> tuple:
+    return tuple(_n(n, scale) for n in TRANSFER_COUNTS)

@@ -1,0 +1,293 @@
+"""Tables, CSVs and figures of the training studies (main, ablation, sensitivity, agents).
+
+Each ``report_<study>(root, tasks, scale)`` reads whatever the run store holds right now (complete
+or partial runs) and rewrites ``<root>/<study>/``; it never trains. Behaviour and transfer, which
+evaluate policies, are in :mod:`studies.evalreport`.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from studies import analysis as an
+from studies import execute, paper, plan
+
+
+def _run_rows(spec, root):
+    d = spec.directory(root)
+    return (an.read_jsonl(os.path.join(d, "metrics.jsonl")),
+            an.read_jsonl(os.path.join(d, "eval.jsonl")))
+
+
+def run_summary(spec, root) -> dict:
+    """Per-member converged/AUC/final-eval numbers of one run, plus its status."""
+    rows, evals = _run_rows(spec, root)
+    st = execute.status(spec, root)
+    total_updates = spec.config().num_updates
+    out = {"status": st, "members": {}}
+    series = an.member_series(rows)
+    ev = an.member_series(evals, "eval_return")
+    for m, (x, y, seed, coef) in series.items():
+        e = ev.get(m)
+        out["members"][m] = {
+            "seed": seed, "coef": coef, "env_steps": float(x[-1]) if x.size else 0.0,
+            "converged": an.converged(y, total_updates),
+            "auc": float(np.nanmean(y)) if np.isfinite(y).any() else float("nan"),
+            "final_eval": float(e[1][-1]) if e is not None and e[1].size else float("nan"),
+            "x": x, "y": y}
+    return out
+
+
+def _flag(st: dict) -> str:
+    if st["state"] == "done":
+        return ""
+    if st["env_steps"] == 0:
+        return " (not run)"
+    return f" (partial: {st['env_steps'] / 1000:.0f}k of {st['target'] / 1000:.0f}k)"
+
+
+def _cell(summary: dict, key: str = "converged", digits: int = 1) -> tuple[str, float, float, int]:
+    vals = [m[key] for m in summary["members"].values()]
+    mean, std, n = an.mean_std(vals)
+    if n == 0:
+        return "not run", mean, std, 0
+    return f"{an.fmt(mean, std, digits)} (n={n}){_flag(summary['status'])}", mean, std, n
+
+
+def _curves(summaries: dict, key: str = "y", label_by_coef: bool = False) -> dict:
+    curves = {}
+    for label, s in summaries.items():
+        for m in s["members"].values():
+            name = f"beta={m['coef']:g}" if label_by_coef else label
+            y = an.smooth(m[key]) if key == "y" else m[key]
+            curves.setdefault(name, {})[m["seed"]] = (m["x"], y)
+    return curves
+
+
+def _plot(curves, path, title, ylabel="training return (5-update moving average)"):
+    from hepn_jax.train import plots
+    if curves:
+        plots.plot_curves(curves, path, title=title, ylabel=ylabel)
+
+
+def _curve_rows(task, label, spec, summary, rows_eval):
+    out = []
+    for m in summary["members"].values():
+        for x, y in zip(m["x"], m["y"]):
+            out.append({"task": task, "method": label, "num_agents": spec.num_agents,
+                        "seed": m["seed"], "partition_coef": m["coef"], "env_steps": int(x),
+                        "episode_return": y})
+    return out
+
+
+def write_protocol(study: str, root: str, tasks, scale: str) -> str:
+    """protocol.md: budget, seeds, schedule and hyper-parameters shared by every method."""
+    lines = [f"# Protocol of study `{study}` (scale `{scale}`)\n",
+             "Every method of this study gets the identical TrainConfig schedule and HParams "
+             "below (only `method` and `num_agents` differ); no method was tuned.\n"]
+    seen = set()
+    for label, spec in plan.runs_for(study, tasks, scale):
+        key = (spec.task, spec.num_agents, spec.total_steps, spec.seeds, spec.coefs)
+        if key in seen:
+            continue
+        seen.add(key)
+        cfg = spec.config().to_dict()
+        cfg.pop("method")
+        lines.append(f"## {spec.task}, N = {spec.num_agents}: {spec.total_steps:,} env steps, "
+                     f"seeds {list(spec.seeds)}" + (f", coefficients {list(spec.coefs)}"
+                                                    if spec.coefs else ""))
+        lines.append("\n```json\n" + json.dumps({"config": cfg,
+                                                  "hparams": spec.members()[0][1].to_dict()},
+                                                 indent=1, sort_keys=True) + "\n```\n")
+    lines.append("Measures: " + an.__doc__.split("Definitions used by every study")[1]
+                 .split("Runs that")[0].strip() + "\n")
+    path = os.path.join(root, study, "protocol.md")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        f.write("\n".join(lines))
+    return path
+
+
+def write_timing(study: str, root: str, tasks, scale: str, extra: dict | None = None) -> dict:
+    """timing.json / timing.md: wall-clock of every run of the study (shared runs included)."""
+    rows, total = [], 0.0
+    for label, spec in plan.runs_for(study, tasks, scale):
+        d = spec.directory(root)
+        wall = execute.wall_seconds(d) if os.path.isdir(d) else 0.0
+        sessions = []
+        if os.path.exists(os.path.join(d, "timing.json")):
+            with open(os.path.join(d, "timing.json")) as f:
+                sessions = json.load(f)["sessions"]
+        rate = next((s["member_env_steps_per_s"] for s in reversed(sessions)
+                     if s.get("member_env_steps_per_s")), None)
+        st = execute.status(spec, root)
+        rows.append({"run": spec.run_id, "label": label, "state": st["state"],
+                     "env_steps": st["env_steps"], "target": st["target"], "wall_s": wall,
+                     "member_env_steps_per_s": rate,
+                     "device": sessions[-1]["device"] if sessions else ""})
+        total += wall
+    out = {"study": study, "train_wall_s": total, "runs": rows, **(extra or {})}
+    base = os.path.join(root, study)
+    os.makedirs(base, exist_ok=True)
+    with open(os.path.join(base, "timing.json"), "w") as f:
+        json.dump(out, f, indent=2)
+    md = an.markdown(["run", "state", "env steps", "wall (min)", "member-env-steps/s", "device"],
+                     [[r["run"], r["state"], f"{r['env_steps']:,}/{r['target']:,}",
+                       f"{r['wall_s'] / 60:.1f}",
+                       f"{r['member_env_steps_per_s']:,.0f}" if r["member_env_steps_per_s"] else "",
+                       r["device"]] for r in rows])
+    extra_lines = "".join(f"- {k}: {v}\n" for k, v in (extra or {}).items())
+    with open(os.path.join(base, "timing.md"), "w") as f:
+        f.write(f"# Wall-clock of study `{study}`\n\nTraining wall-clock summed over its runs: "
+                f"{total / 3600:.2f} h (runs shared with other studies are counted in each).\n"
+                f"{extra_lines}\n{md}")
+    return out
+
+
+def report_main(root, tasks, scale):
+    """Fig. 3: learning curves per task; converged return, AUC and final deterministic eval."""
+    base = os.path.join(root, "main")
+    curve_rows, final_rows, table = [], [], []
+    by_task = {}
+    for task in tasks:
+        specs = [(m, s) for m, s in plan.runs_for("main", [task], scale)]
+        sums = {paper.METHOD_NAMES[m]: run_summary(s, root) for m, s in specs}
+        by_task[task] = sums
+        for (m, s), (name, summ) in zip(specs, sums.items()):
+            curve_rows += _curve_rows(task, m, s, summ, None)
+            for mem in summ["members"].values():
+                final_rows.append({"task": task, "method": m, "seed": mem["seed"],
+                                   "env_steps": int(mem["env_steps"]),
+                                   "converged_return": mem["converged"],
+                                   "mean_return_over_run": mem["auc"],
+                                   "final_eval_return": mem["final_eval"],
+                                   "state": summ["status"]["state"]})
+        _plot(_curves(sums), os.path.join(base, f"fig3_{task}.png"),
+              f"{paper.TASK_NAMES[task]}, N = {specs[0][1].num_agents} (Fig. 3)")
+        ev_curves = {}
+        for name, summ in sums.items():
+            rows, evals = _run_rows(dict(specs)[_key(name)], root)
+            for m, (x, y, seed, _) in an.member_series(evals, "eval_return").items():
+                ev_curves.setdefault(name, {})[seed] = (x, y)
+        _plot(ev_curves, os.path.join(base, f"fig3_{task}_eval.png"),
+              f"{paper.TASK_NAMES[task]}: deterministic evaluation", "eval return (mean action)")
+    an.write_csv(os.path.join(base, "curves.csv"), curve_rows)
+    an.write_csv(os.path.join(base, "final_returns.csv"), final_rows)
+    header = ["method"] + [f"{paper.TASK_NAMES[t]} converged" for t in tasks] + \
+             [f"{paper.TASK_NAMES[t]} mean over run" for t in tasks]
+    for m in plan.MAIN_METHODS:
+        name = paper.METHOD_NAMES[m]
+        table.append([name] + [_cell(by_task[t][name])[0] for t in tasks]
+                     + [_cell(by_task[t][name], "auc")[0] for t in tasks])
+    with open(os.path.join(base, "table.md"), "w") as f:
+        f.write("# Main comparison (paper Fig. 3), N = 10\n\nconverged = mean training return "
+                "over the last 10% of updates; mean over run = area under the learning curve "
+                "divided by its length (higher = faster). Mean ± std over seeds.\n\n")
+        f.write(an.markdown(header, table))
+    return by_task
+
+
+def _key(name):
+    return {v: k for k, v in paper.METHOD_NAMES.items()}[name]
+
+
+def report_ablation(root, tasks, scale):
+    """Table 1: converged return of HEPN, EPN, HPN, GPN (= GraphSAGE run) next to the paper."""
+    base = os.path.join(root, "ablation")
+    rows, csv_rows, bars = [], [], {}
+    for m in plan.ABLATION_METHODS:
+        cells = []
+        for task in tasks:
+            spec = dict(plan.runs_for("ablation", [task], scale))[m]
+            summ = run_summary(spec, root)
+            text, mean, std, n = _cell(summ)
+            cells.append(f"{text} / paper {paper.TABLE1[m][paper.TASK_INDEX[task]]}")
+            bars.setdefault(task, {})[paper.METHOD_NAMES[m]] = (mean, std)
+            for mem in summ["members"].values():
+                csv_rows.append({"task": task, "method": m, "run": spec.run_id,
+                                 "seed": mem["seed"], "converged_return": mem["converged"],
+                                 "env_steps": int(mem["env_steps"]),
+                                 "state": summ["status"]["state"]})
+        rows.append([paper.METHOD_NAMES[m]] + cells)
+    an.write_csv(os.path.join(base, "table1.csv"), csv_rows)
+    with open(os.path.join(base, "table1.md"), "w") as f:
+        f.write("# Ablation (paper Table 1): converged return, ours / paper\n\nGPN is the "
+                "GraphSAGE run of the main study (as in the paper).\n\n")
+        f.write(an.markdown(["model"] + [paper.TASK_NAMES[t] for t in tasks], rows))
+    for task, series in bars.items():
+        an.bar_chart(os.path.join(base, f"table1_{task}.png"), [paper.TASK_NAMES[task]],
+                     {k: [v] for k, v in series.items()}, f"Ablation: {paper.TASK_NAMES[task]}",
+                     "converged return")
+
+
+def report_sensitivity(root, tasks, scale):
+    """Fig. 5: return at the early checkpoint and at the end, per partition coefficient."""
+    base = os.path.join(root, "sensitivity")
+    csv_rows, table = [], []
+    for task in tasks:
+        spec = plan.runs_for("sensitivity", [task], scale)[0][1]
+        early = plan.budget("sensitivity", task, scale).early_steps
+        summ = run_summary(spec, root)
+        per = {c: {"early": [], "final": []} for c in spec.coefs}
+        for mem in summ["members"].values():
+            e = an.at_steps(mem["x"], mem["y"], early)
+            per[mem["coef"]]["early"].append(e)
+            per[mem["coef"]]["final"].append(mem["converged"])
+            csv_rows.append({"task": task, "partition_coef": mem["coef"], "seed": mem["seed"],
+                             "early_steps": early, "early_return": e,
+                             "final_steps": int(mem["env_steps"]),
+                             "converged_return": mem["converged"],
+                             "state": summ["status"]["state"]})
+        stats = {k: [an.mean_std(per[c][k])[:2] for c in spec.coefs] for k in ("early", "final")}
+        an.line_chart(os.path.join(base, f"fig5_{task}.png"), range(len(spec.coefs)),
+                      {f"early ({early / 1000:.0f}k)": stats["early"],
+                       f"final ({spec.total_steps / 1000:.0f}k)": stats["final"]},
+                      f"{paper.TASK_NAMES[task]}: partition-loss coefficient (Fig. 5)",
+                      "partition-loss coefficient", "training return",
+                      [f"{c:g}" for c in spec.coefs])
+        _plot(_curves({"hepn": summ}, label_by_coef=True),
+              os.path.join(base, f"curves_{task}.png"), f"{paper.TASK_NAMES[task]}: HEPN sweep")
+        for i, c in enumerate(spec.coefs):
+            table.append([paper.TASK_NAMES[task], f"{c:g}", an.fmt(*stats["early"][i], 1),
+                          an.fmt(*stats["final"][i], 1) + _flag(summ["status"])])
+    an.write_csv(os.path.join(base, "sensitivity.csv"), csv_rows)
+    with open(os.path.join(base, "fig5.md"), "w") as f:
+        f.write("# Partition-loss sensitivity (paper Fig. 5)\n\nOne vmapped HEPN sweep per "
+                "task (coefficients x seeds in one program). Early = mean training return over "
+                "the 5 updates up to the early checkpoint; final = converged return.\n\n")
+        f.write(an.markdown(["task", "coefficient", "early", "final"], table))
+
+
+def report_agents(root, tasks, scale):
+    """Table 2: converged return of the five methods at N = 5, 15, 20, 30, next to the paper."""
+    base = os.path.join(root, "agents")
+    specs = plan.runs_for("agents", tasks, scale)
+    cells, csv_rows = {}, []
+    for m, spec in specs:
+        summ = run_summary(spec, root)
+        cells[(spec.task, spec.num_agents, m)] = _cell(summ)
+        for mem in summ["members"].values():
+            csv_rows.append({"task": spec.task, "num_agents": spec.num_agents, "method": m,
+                             "seed": mem["seed"], "converged_return": mem["converged"],
+                             "env_steps": int(mem["env_steps"]),
+                             "state": summ["status"]["state"]})
+    an.write_csv(os.path.join(base, "table2.csv"), csv_rows)
+    counts = sorted({s.num_agents for _, s in specs})
+    rows = []
+    for task in tasks:
+        for n, paper_n in zip(counts, plan.AGENT_COUNTS):
+            ours = [cells.get((task, n, m), ("not run",))[0] for m in plan.MAIN_METHODS]
+            ref = paper.TABLE2.get((task, paper_n))
+            rows.append([paper.TASK_NAMES[task], n] + [f"{o} / paper {r}" for o, r in
+                                                       zip(ours, ref)])
+        series = {paper.METHOD_NAMES[m]: [cells.get((task, n, m), (None, np.nan, np.nan))[1:3]
+                                          for n in counts] for m in plan.MAIN_METHODS}
+        an.bar_chart(os.path.join(base, f"table2_{task}.png"), [f"N={n}" for n in counts],
+                     series, f"{paper.TASK_NAMES[task]}: number of agents (Table 2)",
+                     "converged return")
+    with open(os.path.join(base, "table2.md"), "w") as f:
+        f.write("# Number of agents (paper Table 2): converged return, ours / paper\n\n")
+        f.write(an.markdown(["task", "N"] + [paper.METHOD_NAMES[m] for m in plan.MAIN_METHODS],
+                            rows))
