@@ -16,8 +16,24 @@ from hepn_jax.nets import esp, gcs
 from hepn_jax.nets.api import Policy
 
 NS = (2, 5, 10, 30, 100)
+# Tests need correct numbers, not fast code: cheaper XLA backend settings cut compile time.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 GRAPH_METHODS = ("graphsage", "gpn", "hepn", "epn", "hpn")
 NON_EQUIVARIANT = ("mlp", "esp", "graphsage", "gpn", "gcs", "hpn")
+
+
+def fast_jit(fun):
+    """jax.jit compiled with FAST_COMPILE, one executable per input structure and shapes."""
+    jitted, cache = jax.jit(fun), {}
+
+    def call(*args):
+        leaves, tree = jax.tree.flatten(args)
+        key = (tree, tuple((np.shape(v), np.result_type(v)) for v in leaves))
+        if key not in cache:
+            cache[key] = jitted.lower(*args).compile(compiler_options=FAST_COMPILE)
+        return cache[key](*args)
+
+    return call
 
 
 # --- observations ------------------------------------------------------------------------------
@@ -61,7 +77,7 @@ def policy_of(method, num=10):
 def batched_mean(method, num=10):
     """jit(vmap(mean)) over a batch of envs; tests share it by always passing batches of 3."""
     policy = policy_of(method, num)
-    return jax.jit(jax.vmap(lambda params, obs: policy.mean(params, obs)[0], (None, 0)))
+    return fast_jit(jax.vmap(lambda params, obs: policy.mean(params, obs)[0], (None, 0)))
 
 
 def stack(*obs):
@@ -69,8 +85,14 @@ def stack(*obs):
 
 
 @functools.lru_cache(maxsize=None)
+def jitted(method, fn, num=10):
+    """A shared compiled ``policy.<fn>`` of ``method`` (cache per agent count)."""
+    return fast_jit(getattr(policy_of(method, num), fn))
+
+
+@functools.lru_cache(maxsize=None)
 def params_of(method, num=10, dim=2):
-    return jax.jit(policy_of(method, num).init)(jax.random.PRNGKey(1), make_obs(jax.random.PRNGKey(0), num, dim))
+    return fast_jit(policy_of(method, num).init)(jax.random.PRNGKey(1), make_obs(jax.random.PRNGKey(0), num, dim))
 
 
 class LinearEquivariant(nn.Module):
@@ -123,9 +145,9 @@ def test_permutation_equivariance(method):
 
 def test_flat_feature_sage_is_tied_to_the_neighbour_table_size():
     policy = nets.make("graphsage", features="flat")
-    params = jax.jit(policy.init)(jax.random.PRNGKey(0), make_obs(jax.random.PRNGKey(0), 10))
+    params = fast_jit(policy.init)(jax.random.PRNGKey(0), make_obs(jax.random.PRNGKey(0), 10))
     with pytest.raises(Exception, match="shape"):        # fails while tracing, before compiling
-        jax.jit(policy.mean)(params, make_obs(jax.random.PRNGKey(1), 30))
+        fast_jit(policy.mean)(params, make_obs(jax.random.PRNGKey(1), 30))
 
 
 # --- GraphSAGE ---------------------------------------------------------------------------------
@@ -200,7 +222,7 @@ def test_consistency_loss_zero_for_equivariant_positive_for_mlp():
     assert float(actor) < 1e-8 and float(critic) < 1e-6
     mlp, critic_net = policy_of("esp"), nets.make_critic()
 
-    @jax.jit
+    @fast_jit
     def losses(params):
         cp = critic_net.init(jax.random.PRNGKey(4), obs)
         return (esp.consistency_loss(mlp, params, obs, group, critic_net, cp),
@@ -233,7 +255,7 @@ def test_gcs_graphs_are_acyclic_and_sampling_matches_evaluation(num):
     obs = make_obs(jax.random.PRNGKey(11), num)
     keys = jax.random.split(jax.random.PRNGKey(12), 64)
 
-    @jax.jit
+    @fast_jit
     def draws(params, keys):
         act, lp, ex = jax.vmap(policy.sample, (None, None, 0))(params, obs, keys)
         lp2, _, _ = jax.vmap(policy.evaluate, (None, None, 0, 0))(params, obs, act, ex)
@@ -256,16 +278,15 @@ def test_gcs_action_depends_only_on_parents():
     num = 8
     policy, params = policy_of("gcs", num), params_of("gcs", num)
     obs = make_obs(jax.random.PRNGKey(13), num)
-    action, _, ex = jax.jit(policy.sample)(params, obs, jax.random.PRNGKey(14))
+    action, _, ex = jitted("gcs", "sample", num)(params, obs, jax.random.PRNGKey(14))
     edges = ex["edges"]
 
-    @jax.jit
     def change(k):                                        # |mean_i(a + perturbation of agent k) - mean_i(a)|
         base = policy.conditional_mean(params, obs, action, edges)
         moved = policy.conditional_mean(params, obs, action.at[k].add(3.0), edges)
         return jnp.max(jnp.abs(moved - base), axis=-1)
 
-    delta = np.asarray(jax.vmap(change)(jnp.arange(num)))  # delta[k, i]
+    delta = np.asarray(fast_jit(jax.vmap(change))(jnp.arange(num)))  # delta[k, i]
     parent = np.asarray(edges)
     assert parent.any() and (~parent).any()
     assert np.all(delta[~parent] < 1e-7)                  # exactly masked (up to matmul order)
@@ -276,18 +297,20 @@ def test_gcs_generator_gets_gradients_from_extra_loss():
     num = 8
     policy, params = policy_of("gcs", num), params_of("gcs", num)
     obs = make_obs(jax.random.PRNGKey(15), num)
-    action, _, ex = policy.sample(params, obs, jax.random.PRNGKey(16))
+    action, _, ex = jitted("gcs", "sample", num)(params, obs, jax.random.PRNGKey(16))
     adv = jnp.linspace(-1.0, 2.0, num)
 
-    def loss(p):
-        return policy.extra_loss(policy.evaluate(p, obs, action, ex)[2], adv, {"gcs_coef": 0.5})[0]
+    @fast_jit
+    def grad_fn(p, adv):
+        loss = lambda q: policy.extra_loss(policy.evaluate(q, obs, action, ex)[2], adv, {"gcs_coef": 0.5})[0]
+        return jax.grad(loss)(p)
 
-    grads = jax.grad(loss)(params)["net"]["params"]
+    grads = grad_fn(params, adv)["net"]["params"]
     gen = {"/".join(str(k.key) for k in path): float(jnp.sum(jnp.abs(g)))
            for path, g in jax.tree_util.tree_leaves_with_path(grads["generator"])}
     assert gen["score/kernel"] > 0 and gen["edge_out/kernel"] > 0 and gen["enc_0/kernel"] > 0
     assert all(float(jnp.sum(jnp.abs(g))) == 0.0 for g in jax.tree.leaves(grads["actor"]))
-    zero = jax.grad(lambda p: policy.extra_loss(policy.evaluate(p, obs, action, ex)[2], adv * 0, {})[0])(params)
+    zero = grad_fn(params, adv * 0)                      # no advantage, no generator signal
     assert all(float(jnp.sum(jnp.abs(g))) == 0.0 for g in jax.tree.leaves(zero))
 
 
@@ -306,8 +329,8 @@ def test_acyclicity_penalty(kind):
     policy = nets.make("gcs", acyclicity=kind, acyclic_coef=2.0)
     params = params_of("gcs", 8)                          # same network as the default GCS
     obs = make_obs(jax.random.PRNGKey(17), 8)
-    action, _, ex = policy.sample(params, obs, jax.random.PRNGKey(1))
-    aux = policy.evaluate(params, obs, action, ex)[2]
+    action, _, ex = jitted("gcs", "sample", 8)(params, obs, jax.random.PRNGKey(1))
+    aux = fast_jit(policy.evaluate)(params, obs, action, ex)[2]
     loss, metrics = policy.extra_loss(aux, jnp.zeros(8), {})
     np.testing.assert_allclose(loss, 2.0 * metrics["gcs_acyclicity"], rtol=1e-6)
 
@@ -337,7 +360,14 @@ def _rollout_eval(policy, critic, params, obs_batch, key):
     return out, jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(out)]))
 
 
-@pytest.mark.parametrize("method", nets.METHODS)
+def test_aliases_share_their_networks():
+    """esp builds the MLP actor and gpn the GraphSAGE network (so the sweep below runs those once)."""
+    assert nets.make("esp").module == nets.make("mlp").module
+    assert nets.make("gpn").module == nets.make("graphsage").module
+    assert nets.make("esp").module != nets.make("gcs").module
+
+
+@pytest.mark.parametrize("method", [m for m in nets.METHODS if m not in ("esp", "gpn")])
 def test_make_every_method_all_agent_counts(method):
     """Shapes and finiteness for N in NS, with an all-zero env in each batch. The graph networks
     run every N on the parameters initialised at N = 10 (same params for any agent count)."""
@@ -346,7 +376,7 @@ def test_make_every_method_all_agent_counts(method):
         policy = policy_of(method, num)
         transfer = method in GRAPH_METHODS and method_config(method, num) == method_config(method, 10)
         params = params_of(method, 10) if transfer else None
-        run = jax.jit(functools.partial(_rollout_eval, policy, critic))
+        run = fast_jit(functools.partial(_rollout_eval, policy, critic))
         out, finite = run(params, random_and_zero_envs(num), jax.random.PRNGKey(1))
         assert bool(finite), (method, num)
         assert {k: tuple(v.shape) for k, v in out.items()} == WANT(num), (method, num)
@@ -365,7 +395,7 @@ def test_gradients_finite_on_zero_inputs(method):
         extra, _ = jax.vmap(policy.extra_loss, (0, 0, None))(aux, jnp.ones_like(lp), {})
         return jnp.sum(lp) + jnp.sum(extra)
 
-    grads = jax.jit(jax.grad(loss))(params_of(method), obs, jax.random.PRNGKey(2))
+    grads = fast_jit(jax.grad(loss))(params_of(method), obs, jax.random.PRNGKey(2))
     leaves = jax.tree.leaves(grads)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
     assert sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0

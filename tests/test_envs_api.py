@@ -114,8 +114,8 @@ def test_auto_reset_and_truncation(run):
 def test_initial_states_depend_on_key_only():
     env = envs.make("rendezvous", num_agents=N)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
-    a = jax.jit(jax.vmap(env.reset))(keys)
-    b = jax.jit(jax.vmap(env.reset))(keys)
+    reset = jax.jit(jax.vmap(env.reset))
+    a, b = reset(keys), reset(keys)
     np.testing.assert_array_equal(a.pipeline_state.pos, b.pipeline_state.pos)
     assert len(np.unique(np.asarray(a.pipeline_state.pos)[:, 0, 0])) == 4
 
@@ -161,7 +161,7 @@ def test_invalid_task_and_arena_per_task():
 @pytest.mark.parametrize("task", envs.TASKS)
 def test_wrong_action_shape(task):
     env = envs.make(task, num_agents=3)
-    state = env.reset(jax.random.PRNGKey(0))
+    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))   # checks run before any compute
     with pytest.raises(ValueError, match=r"expected \(3, 2\)"):
         env.step(state, jnp.zeros((4, 2)))
     with pytest.raises(ValueError, match=r"expected \(3, 2\)"):
@@ -169,6 +169,6 @@ def test_wrong_action_shape(task):
     wrapped = TrainingWrapper(env, episode_length=5)
     with pytest.raises(ValueError, match="keys"):
         wrapped.reset(jax.random.PRNGKey(0))
-    batch = wrapped.reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    batch = jax.eval_shape(wrapped.reset, jax.random.split(jax.random.PRNGKey(0), 2))
     with pytest.raises(ValueError, match=r"expected \(2, 3, 2\)"):
         wrapped.step(batch, jnp.zeros((2, 3, 3)))

@@ -68,12 +68,10 @@ def evaluate_run(run_dir: str, num_agents: int | None = None, episodes: int = 32
             for j, s in enumerate(seeds)]
 
 
-def render_episode(run_dir: str, path: str, steps: int = 300, member: int = 0) -> str | None:
-    """GIF of member ``member``'s deterministic episode (None if the renderer is unavailable)."""
+def render_episode(run_dir: str, path: str, steps: int = 300, member: int = 0,
+                   stride: int = 3) -> str:
+    """GIF (and last-frame PNG) of member ``member``'s deterministic episode of ``steps`` steps,
+    every ``stride``-th frame, through the trainer's ``export.render_gif``."""
     from hepn_jax.train import export
-    try:
-        import hepn_jax.envs.render  # noqa: F401
-    except ImportError:
-        return None
     actor = export.load_actor(actor_folders(run_dir)[member])
-    return export.render_gif(actor, path, steps=steps, seed=EVAL_SEED)
+    return export.render_gif(actor, path, steps=steps, seed=EVAL_SEED, stride=stride)

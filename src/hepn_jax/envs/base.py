@@ -158,7 +158,8 @@ class SwarmEnv(Env):
 
     @property
     def observation_size(self) -> int:
-        return int(self.reset(jax.random.PRNGKey(0)).obs.flat.shape[-1])
+        obs = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs   # shapes only, no compute
+        return int(obs.flat_vec.shape[-2] * obs.flat_vec.shape[-1] + obs.flat_scalar.shape[-1])
 
     @property
     def action_size(self) -> int:

@@ -131,14 +131,14 @@ def integrate(pos, vel, action, *, arena: str, size: float, dt: float, substeps:
     u = _split(squash_action(action))
     # If accel * dt <= damping * max_speed, |v| <= max_speed is invariant under the update
     # (|(1 - d) v + a dt u| <= (1 - d) M + a dt <= M, and the boundary only removes components),
-    # so after one clip of the incoming velocity the per-sub-step clip is provably inactive and
-    # is skipped (the defaults sit exactly at equality: terminal speed = max speed = 10).
+    # so once the first sub-step has clipped, later clips are provably inactive and are skipped
+    # (the defaults sit exactly at equality: terminal speed = max speed = 10).
     clip_each = accel * dt > damping * max_speed
-    p, v = _split(pos), _split(vel if clip_each else clip_speed(vel, max_speed))
+    p, v = _split(pos), _split(vel)
     cap = max_speed * max_speed
-    for _ in range(substeps):  # static, small: unrolled so XLA fuses the whole step
+    for sub in range(substeps):  # static, small: unrolled so XLA fuses the whole step
         v = [(1.0 - damping) * vi + (accel * dt) * ui for vi, ui in zip(v, u)]
-        if clip_each:
+        if clip_each or sub == 0:
             sq = _sq(v)
             over = sq > cap
             scale = jnp.where(over, max_speed * jax.lax.rsqrt(jnp.where(over, sq, 1.0)), 1.0)

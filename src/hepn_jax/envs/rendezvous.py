@@ -79,7 +79,7 @@ def ranked_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int):
     rank = jnp.sum(before, axis=-1) + jnp.where(eye, n, 0)            # (N, N): rank of j for i
     sel = (rank[:, None, :] == jnp.arange(k)[None, :, None]).astype(dist.dtype)  # (N, k, N)
     valid = jnp.einsum("ikj,ij->ik", sel, adj)
-    rel = jnp.einsum("ikj,ijd->ikd", sel, diff)
+    rel = jnp.einsum("ikj,ijd->ikd", sel, diff) * valid[..., None]   # zero where invalid
     return sel, rel, valid
 
 

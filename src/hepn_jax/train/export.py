@@ -62,20 +62,21 @@ def load_actor(folder: str) -> Actor:
 
 
 def rollout(actor: Actor, env, key, steps: int):
-    """Deterministic episode of ``steps`` steps: (stacked env states (T+1 leading), rewards (T,))."""
-    def step(state, _):
-        nxt = env.step(state, actor.policy.mean(actor.params, state.obs)[0])
-        return nxt, (nxt, nxt.reward)
-
-    first = env.reset(key)
-    _, (states, rewards) = jax.jit(lambda s: jax.lax.scan(step, s, None, length=steps))(first)
-    states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, states)
-    return jax.device_get(states), np.asarray(rewards)
+    """Deterministic (mean-action) episode of ``steps`` steps: an ``envs.Rollout`` (host arrays)."""
+    from hepn_jax import envs
+    policy = lambda obs, _key: actor.policy.mean(actor.params, obs)[0]
+    run = jax.jit(lambda k: envs.rollout(env, policy, k, steps))
+    return jax.device_get(run(key))
 
 
-def render_gif(actor: Actor, path: str, steps: int = 200, seed: int = 0, env=None) -> str:
-    """Roll ``actor`` out deterministically and write an animated GIF with the envs renderer."""
+def render_gif(actor: Actor, path: str, steps: int = 200, seed: int = 0, env=None,
+               stride: int = 2) -> str:
+    """Roll ``actor`` out deterministically and write an animated GIF (and a last-frame PNG)."""
     from hepn_jax.envs import render
     env = env or actor.make_env()
-    states, _ = rollout(actor, env, jax.random.PRNGKey(seed), steps)
-    return render.render_gif(env, states, path)
+    traj = rollout(actor, env, jax.random.PRNGKey(seed), steps)
+    title = f"{actor.spec['method']} on {actor.spec['task']}, N={env.config.num_agents}"
+    out = render.render_rollout(traj.worlds, env, gif_path=path,
+                                png_path=os.path.splitext(path)[0] + ".png", title=title,
+                                stride=stride)
+    return str(out["gif"])

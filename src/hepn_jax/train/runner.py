@@ -128,10 +128,11 @@ class Runner:
         self.meta = {"config": self.config.to_dict(),
                      "hparams": [h.to_dict() for _, h in self.members],
                      "seeds": [s for s, _ in self.members]}
-        self.state = self._place(self._init(member_keys(self.meta["seeds"]), self.hparams))
-        if resume:
-            self._resume()
+        keys = member_keys(self.meta["seeds"])
+        if resume:      # restore into the abstract state: nothing is compiled for a bad checkpoint
+            self._resume(jax.eval_shape(self._init, keys, self.hparams))
         else:
+            self.state = self._place(self._init(keys, self.hparams))
             save_json(os.path.join(run_dir, "config.json"), self.config,
                       [h for _, h in self.members], {"seeds": self.meta["seeds"]})
             for w in (self.metrics, self.evals):
@@ -150,8 +151,7 @@ class Runner:
         cfg.pop("total_steps")            # a resumed run may be extended
         return {"config_shapes": cfg, "hparams": self.meta["hparams"], "seeds": self.meta["seeds"]}
 
-    def _resume(self):
-        like = jax.eval_shape(lambda: self.state)
+    def _resume(self, like):
         state, meta = ckpt.restore(self.ckpt_dir, like, expect=self._expect())
         self.state = self._place(jax.tree.map(jnp.asarray, state))
         for w in (self.metrics, self.evals):

@@ -1,0 +1,136 @@
+"""The compiled training program: learning (MLP, HEPN), determinism, sweep == single runs, sharding.
+
+Compiled functions are shared through ``make_train``'s cache and module-level fixtures.
+"""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hepn_jax.train.config import HParams, TrainConfig
+from hepn_jax.train.runner import stack_hparams
+from hepn_jax.train.trainer import make_train
+
+
+def learn_config(method, net=None, updates=40):
+    # A small Rendezvous (N = 3, disk of radius 20) so that gathering is learnable in seconds.
+    return TrainConfig(task="rendezvous", method=method, num_agents=3, env={"arena_size": 20.0},
+                       net=net or {}, num_envs=8, rollout_length=50, episode_length=50,
+                       total_steps=8 * 50 * updates, chunk_updates=updates // 2, eval_envs=16,
+                       eval_length=50, eval_metric_steps=(25, 50))
+
+
+MLP = learn_config("mlp")
+HEPN = learn_config("hepn", {"num_clusters": 2, "x_scale": 0.05})
+HEPN_HP = HParams(lr=2e-4)        # see test_hepn_learns
+KEY = jax.random.PRNGKey(0)
+EVAL_KEY = jax.random.PRNGKey(123)
+
+
+@pytest.fixture(scope="module")
+def mlp_run():
+    tr = make_train(MLP)
+    hp = HParams().as_arrays()
+    train = jax.jit(tr.train)
+    state, metrics = train(KEY, hp)
+    return tr, train, hp, jax.device_get((state, metrics))
+
+
+def _eval_gain(tr, hp, final_state):
+    ev = jax.jit(tr.evaluate)
+    before = float(ev(tr.init(KEY, hp).actor_params, EVAL_KEY)["eval_return"])
+    after = float(ev(final_state.actor_params, EVAL_KEY)["eval_return"])
+    return before, after
+
+
+def test_mlp_learns_rendezvous(mlp_run):
+    tr, _, hp, (state, metrics) = mlp_run
+    before, after = _eval_gain(tr, hp, state)
+    # initial policy: about -22 (agents stay apart); learned: clearly gathering
+    assert after > before + 0.25 * abs(before), (before, after)
+    ret = np.asarray(metrics["episode_return"])
+    assert np.nanmean(ret[-5:]) > np.nanmean(ret[:3]) + 5.0, ret
+    assert np.all(np.isfinite(metrics["policy_loss"])) and np.all(np.asarray(metrics["approx_kl"]) < 0.1)
+
+
+def test_hepn_learns_rendezvous():
+    # HEPN's raw action means are large (a product of EGN gains), so PPO's ratios are far more
+    # sensitive than the MLP's: the test uses a smaller learning rate (reported to the nets owner).
+    tr = make_train(HEPN)
+    hp = HEPN_HP.as_arrays()
+    state, metrics = jax.jit(tr.train)(KEY, hp)
+    before, after = _eval_gain(tr, hp, state)
+    ret = np.asarray(metrics["episode_return"])
+    assert np.nanmean(ret[-5:]) > np.nanmean(ret[:3]) + 4.0, ret
+    assert after > before + 0.1 * abs(before), (before, after)
+    assert np.all(np.isfinite(np.asarray(metrics["partition_loss"])))
+
+
+def test_same_key_same_bits(mlp_run):
+    tr, train, hp, (state, metrics) = mlp_run
+    state2, metrics2 = jax.device_get(train(KEY, hp))
+    for a, b in zip(jax.tree.leaves((state, metrics)), jax.tree.leaves((state2, metrics2))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    state3, _ = jax.device_get(train(jax.random.PRNGKey(1), hp))
+    assert not np.array_equal(state3.actor_params["log_std"], state.actor_params["log_std"]) or \
+        not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state3.actor_params),
+                                                      jax.tree.leaves(state.actor_params)))
+
+
+SWEEP_HP = [HParams(), HParams(ent_coef=0.0, lr=1e-3, partition_coef=0.5)]
+SWEEP_SEEDS = [0, 3]
+
+
+@pytest.fixture(scope="module")
+def sweep_run():
+    tr = make_train(MLP)
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in SWEEP_SEEDS])
+    return jax.device_get(tr.members_train(keys, stack_hparams(SWEEP_HP)))
+
+
+def test_sweep_element_equals_single_run(mlp_run, sweep_run):
+    tr, train, _, _ = mlp_run
+    for i, (seed, hp) in enumerate(zip(SWEEP_SEEDS, SWEEP_HP)):
+        single = jax.device_get(train(jax.random.PRNGKey(seed), hp.as_arrays()))
+        element = jax.tree.map(lambda x: x[i], sweep_run)
+        for a, b in zip(jax.tree.leaves(single[0].actor_params), jax.tree.leaves(element[0].actor_params)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)
+        np.testing.assert_allclose(single[1]["episode_return"], element[1]["episode_return"],
+                                   rtol=1e-4, atol=1e-4)
+    # the two members really differ
+    assert not np.allclose(sweep_run[1]["episode_return"][0], sweep_run[1]["episode_return"][1])
+
+
+SHARD_SCRIPT = textwrap.dedent("""
+    import os, sys, json
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax, jax.numpy as jnp, numpy as np
+    sys.path[:0] = json.loads(sys.argv[2])
+    from test_train_learning import MLP, SWEEP_HP, SWEEP_SEEDS
+    from hepn_jax.train.runner import stack_hparams
+    from hepn_jax.train.sweep import make_sweep
+    assert len(jax.devices()) == 2
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in SWEEP_SEEDS])
+    state, metrics = make_sweep(MLP, shard=True)(keys, stack_hparams(SWEEP_HP))
+    assert len(metrics["episode_return"].sharding.device_set) == 2
+    np.savez(sys.argv[1], ret=np.asarray(metrics["episode_return"]),
+             log_std=np.asarray(state.actor_params["log_std"]))
+""")
+
+
+def test_sharded_sweep_matches(sweep_run, tmp_path):
+    out = tmp_path / "shard.npz"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    paths = [os.path.dirname(__file__)] + sys.path
+    proc = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(out), json.dumps(paths)],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = np.load(out)
+    np.testing.assert_allclose(got["ret"], sweep_run[1]["episode_return"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(got["log_std"], sweep_run[0].actor_params["log_std"], rtol=1e-5)

@@ -1,0 +1,102 @@
+"""Method-specific training terms: ESP augmentation + consistency loss, GCS generator gradients."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hepn_jax.train.config import HParams, TrainConfig
+from hepn_jax.train.trainer import _MB, make_train
+
+
+def tiny(method, **kw):
+    return TrainConfig(task="rendezvous", method=method, num_agents=3, num_envs=4,
+                       rollout_length=10, episode_length=10, num_epochs=2, total_steps=80,
+                       chunk_updates=2, eval_envs=2, eval_length=10, eval_metric_steps=(10,), **kw)
+
+
+@functools.lru_cache(maxsize=None)
+def _grad_fn(tr):
+    return jax.jit(jax.grad(tr._loss, has_aux=True))
+
+
+def _grads(tr, params, critic_params, mb, group, hp):
+    return _grad_fn(tr)((params, critic_params), mb, group, hp)
+
+
+def _minibatch(tr, key, batch=6):
+    return jax.jit(functools.partial(_make_minibatch, tr, batch=batch))(key)
+
+
+def _make_minibatch(tr, key, batch):
+    """A minibatch of `batch` env steps from random states, actions sampled from the policy."""
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    obs = jax.vmap(tr.env.reset)(jax.random.split(k1, batch)).obs
+    params = tr.policy.init(k2, jax.tree.map(lambda x: x[0], obs))
+    action, log_prob, extras = jax.vmap(tr.policy.sample, (None, 0, 0))(
+        params, obs, jax.random.split(k3, batch))
+    adv = jax.random.normal(k4, (batch,))
+    mb = _MB(obs=obs, action=action, extras=extras, adv=adv, target=jnp.zeros(batch),
+             old_log_prob=log_prob[None], old_value=jnp.zeros((1, batch)))
+    return params, mb
+
+
+@pytest.fixture(scope="module")
+def esp():
+    return make_train(tiny("esp"))
+
+
+def test_esp_group_and_augmented_batch(esp):
+    g = np.asarray(esp._group(jax.random.PRNGKey(0)))
+    assert g.shape == (4, 2, 2)
+    np.testing.assert_array_equal(g[0], np.eye(2))
+    params, mb = _minibatch(esp, jax.random.PRNGKey(1))
+    critic = jax.jit(esp.critic.init)(jax.random.PRNGKey(2), jax.tree.map(lambda x: x[0], mb.obs))
+    group = jnp.asarray(g)
+    lp, ent, _, cons = jax.jit(esp._actor_terms)(params, mb, group)
+    assert lp.shape == (4, 6, 3)
+    # copy k is the rotated transition: its log-prob equals the policy's on (g o, g a)
+    q = group[1]
+    mean_q, _ = jax.jit(jax.vmap(esp.policy.mean, (None, 0)))(params, mb.obs.transform(q))
+    from hepn_jax.nets.api import gaussian_log_prob
+    np.testing.assert_allclose(lp[1], gaussian_log_prob(mb.action @ q.T, mean_q, params["log_std"]),
+                               rtol=1e-5, atol=1e-5)
+    assert float(cons) > 1e-6          # the MLP is not equivariant: the consistency term is active
+    mb = mb.replace(old_log_prob=lp, old_value=jax.jit(esp._values)(critic, mb.obs, group))
+    hp0 = HParams(esp_coef=0.0).as_arrays()
+    hp1 = HParams(esp_coef=1.0).as_arrays()
+    g0, m0 = _grads(esp, params, critic, mb, group, hp0)
+    g1, m1 = _grads(esp, params, critic, mb, group, hp1)
+    assert float(m1["esp_critic_consistency"]) > 0
+    diff = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1))]
+    assert max(diff) > 1e-6            # the consistency loss reaches actor and critic gradients
+    # identity-only group: no consistency at all
+    _, m_id = _grads(esp, params, critic, mb.replace(old_log_prob=lp[:1], old_value=mb.old_value[:1]),
+                     group[:1], hp1)
+    assert float(m_id["esp_actor_consistency"]) == 0.0
+
+
+def test_esp_trains_finite(esp):
+    hp = HParams().as_arrays()
+    state, metrics = jax.jit(esp.update_chunk)(jax.jit(esp.init)(jax.random.PRNGKey(0), hp), hp)
+    for k in ("esp_actor_consistency", "esp_critic_consistency", "policy_loss", "value_loss"):
+        assert np.all(np.isfinite(np.asarray(metrics[k]))), k
+    assert np.all(np.asarray(metrics["esp_actor_consistency"]) > 0)
+
+
+def test_gcs_generator_gets_gradients():
+    tr = make_train(tiny("gcs"))
+    params, mb = _minibatch(tr, jax.random.PRNGKey(3))
+    critic = jax.jit(tr.critic.init)(jax.random.PRNGKey(4), jax.tree.map(lambda x: x[0], mb.obs))
+    grads, metrics = _grads(tr, params, critic, mb, None, HParams(gcs_coef=1.0).as_arrays())
+    assert "gcs_score_loss" in metrics and np.isfinite(float(metrics["extra_loss"]))
+    flat = jax.tree_util.tree_flatten_with_path(grads[0])[0]
+    gen = [float(jnp.max(jnp.abs(g))) for p, g in flat if "gen" in jax.tree_util.keystr(p)]
+    assert gen, [jax.tree_util.keystr(p) for p, _ in flat]
+    assert max(gen) > 0.0
+    # without the score-function term the generator gets no gradient from the PPO loss
+    grads0, _ = _grads(tr, params, critic, mb, None, HParams(gcs_coef=0.0).as_arrays())
+    gen0 = [float(jnp.max(jnp.abs(g))) for p, g in jax.tree_util.tree_flatten_with_path(grads0[0])[0]
+            if "gen" in jax.tree_util.keystr(p)]
+    assert max(gen0) < max(gen)

@@ -1,0 +1,121 @@
+"""The host runner: exact resume, checkpoint verification, NaN stop, CLI end to end."""
+import dataclasses
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from hepn_jax.train import checkpoint as ckpt
+from hepn_jax.train.config import HParams, TrainConfig
+from hepn_jax.train.runner import (Runner, TrainingDiverged, member_keys, open_run, read_rows,
+                                   stack_hparams)
+
+TINY = TrainConfig(task="rendezvous", method="mlp", num_agents=3, num_envs=4, rollout_length=10,
+                   episode_length=15, num_epochs=2, total_steps=4 * 10 * 4, chunk_updates=2,
+                   eval_envs=2, eval_length=15, eval_metric_steps=(5, 15), eval_every=2,
+                   checkpoint_every=2)
+MEMBERS = [(0, HParams()), (7, HParams(ent_coef=0.0))]
+
+
+def _leaves(state):
+    return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(state))]
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    d = str(tmp_path_factory.mktemp("full"))
+    r = Runner(TINY, MEMBERS, d, progress=False)
+    r.run()
+    return d, r
+
+
+def test_resume_is_exact(full_run, tmp_path):
+    d_full, r_full = full_run
+    d = str(tmp_path / "half")
+    first = Runner(TINY, MEMBERS, d, progress=False)
+    first.run(max_chunks=1)
+    assert ckpt.latest_step(os.path.join(d, "checkpoints")) == 2
+    del first
+    resumed = open_run(d, progress=False)          # a fresh runner state restored from disk
+    assert resumed.update == 2
+    resumed.run()
+    assert resumed.update == r_full.update == 4
+    for a, b in zip(_leaves(resumed.state), _leaves(r_full.state)):
+        np.testing.assert_array_equal(a, b)
+    rows_a, rows_b = read_rows(os.path.join(d, "metrics.jsonl")), read_rows(os.path.join(d_full, "metrics.jsonl"))
+    assert len(rows_a) == len(rows_b) == 4 * len(MEMBERS)
+    assert json.dumps(rows_a, sort_keys=True) == json.dumps(rows_b, sort_keys=True)
+    for name in ("config.json", "metrics.csv", "eval.csv"):
+        assert os.path.exists(os.path.join(d, name))
+
+
+def test_corrupt_checkpoint_reported(full_run, tmp_path):
+    import shutil
+    d = str(tmp_path / "corrupt")
+    shutil.copytree(full_run[0], d)
+    step_dir = os.path.join(d, "checkpoints", "4")
+    files = [os.path.join(root, f) for root, _, fs in os.walk(step_dir) for f in fs
+             if "state" in root and os.path.getsize(os.path.join(root, f)) > 64]
+    victim = max(files, key=os.path.getsize)
+    with open(victim, "r+b") as f:
+        data = bytearray(f.read())
+        for i in range(len(data) // 3, len(data) // 3 + 32):
+            data[i] ^= 0xFF
+        f.seek(0)
+        f.write(data)
+    with pytest.raises(ckpt.CheckpointError, match="corrupt|unreadable"):
+        open_run(d, progress=False)
+
+
+def test_mismatched_checkpoint_reported(full_run, tmp_path):
+    import shutil
+    d = str(tmp_path / "mismatch")
+    shutil.copytree(full_run[0], d)
+    with pytest.raises(ckpt.CheckpointError, match="num_envs"):
+        Runner(dataclasses.replace(TINY, num_envs=2), MEMBERS, d, resume=True, progress=False)
+    with pytest.raises(ckpt.CheckpointError, match="hparams"):
+        Runner(TINY, [(0, HParams()), (7, HParams())], d, resume=True, progress=False)
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoint"):
+        Runner(TINY, MEMBERS, str(tmp_path / "empty"), resume=True, progress=False)
+
+
+def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path):
+    d = str(tmp_path / "nan")
+    r = Runner(TINY, MEMBERS, d, progress=False)
+    r.run(max_chunks=1)
+    ckdir = os.path.join(d, "checkpoints")
+    good = ckpt.restore(ckdir, jax.eval_shape(lambda: r.state), expect=None)[1]["sha256"]
+    r.hparams = stack_hparams([HParams(lr=1e38, critic_lr=1e38, max_grad_norm=1e38)] * 2)
+    with pytest.raises(TrainingDiverged, match=r"non-finite '[\w/]+' at update 3"):
+        r.run()
+    assert ckpt.latest_step(ckdir) == 2
+    like = jax.eval_shape(r.trainer.members_init, member_keys([0, 7]), r.hparams)
+    assert ckpt.restore(ckdir, like)[1]["sha256"] == good
+    assert max(row["update"] for row in read_rows(os.path.join(d, "metrics.jsonl"))) == 2
+
+
+def test_cli_train_leaves_outputs(tmp_path, capsys):
+    from hepn_jax.cli import main
+    d = str(tmp_path / "cli")
+    args = ["train", "--run-dir", d, "--no-progress", "--gif-steps", "6", "--seeds", "2"]
+    for f in dataclasses.fields(TrainConfig):
+        v = getattr(TINY, f.name)
+        if isinstance(v, dict):
+            continue
+        args += [f"--{f.name.replace('_', '-')}"] + ([str(x) for x in v] if isinstance(v, tuple) else [str(v)])
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert os.path.abspath(d) in out
+    for name in ("metrics.csv", "metrics.jsonl", "eval.csv", "learning_curve.png", "episode.gif",
+                 "config.json", "actor/actor.json", "actor/actor.msgpack"):
+        assert os.path.getsize(os.path.join(d, name)) > 0, name
+    assert ckpt.latest_step(os.path.join(d, "checkpoints")) == 4
+    # the exported actor runs without the training code
+    from hepn_jax.train.export import load_actor
+    actor = load_actor(os.path.join(d, "actor"))
+    env = actor.make_env()
+    obs = env.reset(jax.random.PRNGKey(0)).obs
+    a = np.asarray(actor.act(obs))
+    assert a.shape == (3, 2) and np.all(np.isfinite(a))
