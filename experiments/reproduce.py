@@ -33,7 +33,9 @@ DEFAULT_ROOT = os.path.join(HERE, "results")
 def parse(argv=None):
     from studies import pipeline, plan
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("study", choices=list(pipeline.STUDIES) + ["all"])
+    ap.add_argument("study", choices=list(pipeline.STUDIES) + ["all", "results", "throughput"],
+                    help="a study, 'all' (priority order), 'results' (rewrite RESULTS.md) or "
+                         "'throughput' (short measured rate of every method)")
     ap.add_argument("--tasks", nargs="+", default=list(plan.TASKS), choices=list(plan.TASKS))
     ap.add_argument("--scale", default="paper", choices=list(plan.SCALES))
     ap.add_argument("--root", default=DEFAULT_ROOT, help="results folder")
@@ -47,6 +49,30 @@ def parse(argv=None):
     ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--deadline", type=float, default=None, help=argparse.SUPPRESS)
     return ap.parse_args(argv)
+
+
+THROUGHPUT_SPLIT = (("hepn", "mlp", "gcs", "graphsage"), ("epn", "hpn", "esp"))
+
+
+def results_path(root: str) -> str:
+    """experiments/RESULTS.md for the default root, <root>/RESULTS.md otherwise."""
+    same = os.path.abspath(root) == os.path.abspath(DEFAULT_ROOT)
+    return os.path.join(HERE, "RESULTS.md") if same else os.path.join(root, "RESULTS.md")
+
+
+def _throughput(a) -> int:
+    """Measure every method's rate, split over ``--workers`` pinned processes."""
+    from studies import execute, throughput
+    log = lambda msg: execute.log(os.path.join(a.root, "throughput", "log.txt"), msg)
+    if a.worker_index is not None:
+        throughput.run(a.root, THROUGHPUT_SPLIT[a.worker_index % len(THROUGHPUT_SPLIT)], log=log)
+        return 0
+    if a.workers > 1:
+        cmd = [sys.executable, os.path.abspath(__file__), "throughput", "--root", a.root]
+        procs = [subprocess.Popen(cmd + ["--worker-index", str(i)]) for i in range(2)]
+        return int(any(p.wait() for p in procs))
+    throughput.run(a.root, [m for g in THROUGHPUT_SPLIT for m in g], log=log)
+    return 0
 
 
 def _tasks_of(stages):
@@ -70,7 +96,12 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     _pin(argv)
     a = parse(argv)
-    from studies import execute, pipeline
+    from studies import execute, pipeline, results_md
+    if a.study == "results":
+        print(results_md.write(a.root, results_path(a.root), a.scale))
+        return 0
+    if a.study == "throughput":
+        return _throughput(a)
     stages = pipeline.stages_for(a.study, a.tasks)
     tasks_of = _tasks_of(stages)
     queue = pipeline.items(stages, a.scale)
@@ -101,12 +132,14 @@ def main(argv=None) -> int:
         counts = pipeline.work(queue, a.root, a.scale, tasks_of,
                                report_studies=(a.worker_index or 0) == 0,
                                refresh_s=60 * a.refresh_min, deadline=deadline,
-                               name=f"worker{a.worker_index or 0}")
+                               name=f"worker{a.worker_index or 0}",
+                               results_path=results_path(a.root))
         execute.log(None, f"worker{a.worker_index or 0}: {counts}")
         if a.worker_index is not None:
             return 0
     for study, tasks in tasks_of.items():
         pipeline.refresh(study, a.root, tasks, a.scale, os.path.join(a.root, study, "log.txt"))
+    results_md.write(a.root, results_path(a.root), a.scale)
     execute.log(os.path.join(a.root, stages[0][0], "log.txt"),
                 f"reproduce {a.study} ({', '.join(a.tasks)}, scale {a.scale}): "
                 f"{(time.time() - t0) / 60:.1f} min wall-clock this call")

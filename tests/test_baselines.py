@@ -19,7 +19,9 @@ NS = (2, 5, 10, 30, 100)
 # Tests need correct numbers, not fast code: cheaper XLA backend settings cut compile time.
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 GRAPH_METHODS = ("graphsage", "gpn", "hepn", "epn", "hpn")
-NON_EQUIVARIANT = ("mlp", "esp", "graphsage", "gpn", "gcs", "hpn")
+# esp / gpn build exactly the mlp / graphsage networks (test_aliases_share_their_networks).
+NON_EQUIVARIANT = ("mlp", "graphsage", "gcs", "hpn")
+CORE = ("hepn", "epn", "hpn")
 
 
 def fast_jit(fun):
@@ -133,7 +135,7 @@ def test_baselines_are_not_rotation_equivariant(method):
         assert err > 1e-2, (method, err)                # tolerance of the equivariant nets: 1e-4
 
 
-@pytest.mark.parametrize("method", ("mlp",) + GRAPH_METHODS)
+@pytest.mark.parametrize("method", ("mlp", "graphsage", "hepn", "epn", "hpn"))
 def test_permutation_equivariance(method):
     obs = make_obs(jax.random.PRNGKey(8), 10)
     perms = [jax.random.permutation(jax.random.PRNGKey(9 + i), 10) for i in range(2)]
@@ -228,11 +230,11 @@ def test_consistency_loss_zero_for_equivariant_positive_for_mlp():
         return (esp.consistency_loss(mlp, params, obs, group, critic_net, cp),
                 esp.consistency_loss(mlp, params, obs, group[0]))
 
-    (actor, critic), (a1, c1) = losses(params_of("esp"))
+    (actor, critic), (a1, c1) = losses(params_of("mlp"))
     assert float(actor) > 1e-6 and float(critic) > 1e-6
     assert float(a1) < 1e-12 and float(c1) == 0.0         # identity element, no critic
     with pytest.raises(ValueError, match="critic_params"):
-        esp.consistency_loss(mlp, params_of("esp"), obs, group, critic_net)
+        esp.consistency_loss(mlp, params_of("mlp"), obs, group, critic_net)
 
 
 # --- GCS ---------------------------------------------------------------------------------------
@@ -336,8 +338,10 @@ def test_acyclicity_penalty(kind):
 
 
 # --- make(): shapes, NaN, configs -------------------------------------------------------------
-WANT = lambda num: {"mean": (2, num, 2), "action": (2, num, 2), "log_prob": (2, num),
-                    "eval": (2, num), "entropy": (2, num), "extra": (2,), "value": (2,)}
+def want_shapes(method, num):
+    want = {"action": (2, num, 2), "log_prob": (2, num), "eval": (2, num), "entropy": (2, num),
+            "extra": (2,), "value": (2,)}
+    return {**want, "mean": (2, num, 2)} if method == "gcs" else want
 
 
 def random_and_zero_envs(num):
@@ -350,13 +354,14 @@ def _rollout_eval(policy, critic, params, obs_batch, key):
     b = obs_batch.adj.shape[0]
     one = jax.tree.map(lambda v: v[0], obs_batch)
     params = policy.init(key, one) if params is None else params
-    mean, _ = jax.vmap(policy.mean, (None, 0))(params, obs_batch)
     act, lp, ex = jax.vmap(policy.sample, (None, 0, 0))(params, obs_batch, jax.random.split(key, b))
     lp2, ent, aux = jax.vmap(policy.evaluate, (None, 0, 0, 0))(params, obs_batch, act, ex)
     extra, _ = jax.vmap(policy.extra_loss, (0, 0, None))(aux, jnp.ones_like(lp2), {"partition_coef": 0.1})
     value = jax.vmap(critic.apply, (None, 0))(critic.init(key, one), obs_batch)
-    out = {"mean": mean, "action": act, "log_prob": lp, "eval": lp2, "entropy": ent,
-           "extra": extra, "value": value}
+    out = {"action": act, "log_prob": lp, "eval": lp2, "entropy": ent, "extra": extra,
+           "value": value}
+    if isinstance(policy, gcs.GCSPolicy):                 # its own sequential mean (others: in sample)
+        out["mean"] = jax.vmap(policy.mean, (None, 0))(params, obs_batch)[0]
     return out, jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(out)]))
 
 
@@ -370,16 +375,17 @@ def test_aliases_share_their_networks():
 @pytest.mark.parametrize("method", [m for m in nets.METHODS if m not in ("esp", "gpn")])
 def test_make_every_method_all_agent_counts(method):
     """Shapes and finiteness for N in NS, with an all-zero env in each batch. The graph networks
-    run every N on the parameters initialised at N = 10 (same params for any agent count)."""
+    run every N on the parameters initialised at N = 10 (same params for any agent count).
+    HEPN/EPN/HPN run N = 2 (K = 1) and 30 here: tests/test_hepn.py sweeps their other N."""
     critic = nets.make_critic()
-    for num in NS:
+    for num in (2, 30) if method in CORE else NS:
         policy = policy_of(method, num)
         transfer = method in GRAPH_METHODS and method_config(method, num) == method_config(method, 10)
         params = params_of(method, 10) if transfer else None
         run = fast_jit(functools.partial(_rollout_eval, policy, critic))
         out, finite = run(params, random_and_zero_envs(num), jax.random.PRNGKey(1))
         assert bool(finite), (method, num)
-        assert {k: tuple(v.shape) for k, v in out.items()} == WANT(num), (method, num)
+        assert {k: tuple(v.shape) for k, v in out.items()} == want_shapes(method, num), (method, num)
         assert transfer or method not in GRAPH_METHODS or num == 2
 
 

@@ -18,17 +18,17 @@ from hepn_jax.train.runner import stack_hparams
 from hepn_jax.train.trainer import make_train
 
 
-def learn_config(method, net=None, updates=40):
+def learn_config(method, net=None, updates=40, epochs=10):
     # A small Rendezvous (N = 3, disk of radius 20) so that gathering is learnable in seconds.
     return TrainConfig(task="rendezvous", method=method, num_agents=3, env={"arena_size": 20.0},
                        net=net or {}, num_envs=8, rollout_length=50, episode_length=50,
                        total_steps=8 * 50 * updates, chunk_updates=updates // 2, eval_envs=16,
-                       eval_length=50, eval_metric_steps=(25, 50))
+                       eval_length=50, eval_metric_steps=(25, 50), num_epochs=epochs)
 
 
 MLP = learn_config("mlp")
-HEPN = learn_config("hepn", {"num_clusters": 2, "x_scale": 0.05})
-HEPN_HP = HParams(lr=2e-4)        # see test_hepn_learns
+HEPN = learn_config("hepn", {"num_clusters": 2, "init_log_std": 0.5}, epochs=5)
+HEPN_HP = HParams(lr=5e-5)        # see test_hepn_learns
 KEY = jax.random.PRNGKey(0)
 EVAL_KEY = jax.random.PRNGKey(123)
 
@@ -60,15 +60,17 @@ def test_mlp_learns_rendezvous(mlp_run):
 
 
 def test_hepn_learns_rendezvous():
-    # HEPN's raw action means are large (a product of EGN gains), so PPO's ratios are far more
-    # sensitive than the MLP's: the test uses a smaller learning rate (reported to the nets owner).
+    # HEPN's action means are products of several EGN gains and far more sensitive to its
+    # parameters than the MLP's (PPO's approx. KL reaches 1e4 in the first update at lr 7e-4), so
+    # this test trains with lr 5e-5, 5 epochs and a wider initial std (reported to the nets
+    # owner). The stochastic training return is noise-dominated at that std; the deterministic
+    # evaluation is the measure.
     tr = make_train(HEPN)
+    assert tr.config.net["x_scale"] == pytest.approx(1 / 20)      # resolved from the arena size
     hp = HEPN_HP.as_arrays()
     state, metrics = jax.jit(tr.train)(KEY, hp)
     before, after = _eval_gain(tr, hp, state)
-    ret = np.asarray(metrics["episode_return"])
-    assert np.nanmean(ret[-5:]) > np.nanmean(ret[:3]) + 4.0, ret
-    assert after > before + 0.1 * abs(before), (before, after)
+    assert after > before + 0.2 * abs(before), (before, after)   # about -26 -> -17
     assert np.all(np.isfinite(np.asarray(metrics["partition_loss"])))
 
 

@@ -102,7 +102,7 @@ def refresh(study: str, root: str, tasks, scale: str, log_path=None) -> None:
 
 def work(queue: list[Item], root: str, scale: str, tasks_of: dict, report_studies: bool = True,
          refresh_s: float = 600.0, poll_s: float = 60.0, deadline: float | None = None,
-         name: str = "worker") -> dict:
+         name: str = "worker", results_path: str | None = None) -> dict:
     """Process ``queue`` until it is finished (or ``deadline``, a time.time()); returns counts."""
     counts = {"trained": 0, "evaluated": 0, "skipped": 0}
     last = {"t": 0.0}
@@ -119,6 +119,12 @@ def work(queue: list[Item], root: str, scale: str, tasks_of: dict, report_studie
             except Exception as e:  # noqa: BLE001 - a report must never stop the training
                 execute.log(log_for(s), f"{name}: report refresh of {s} failed: "
                                         f"{type(e).__name__}: {e}")
+        if results_path:
+            from studies import results_md
+            try:
+                results_md.write(root, results_path, scale)
+            except Exception as e:  # noqa: BLE001
+                execute.log(None, f"{name}: RESULTS.md refresh failed: {type(e).__name__}: {e}")
         last["t"] = time.time()
 
     while True:

@@ -76,6 +76,7 @@ def draw_world(ax, world: Any, env_or_config: Any, title: str | None = None) -> 
     ax.set_ylim(-size - pad, size + pad)
     ax.set_xticks([])
     ax.set_yticks([])
+    ax.set_frame_on(False)
     if cfg.arena == "disk":
         ax.add_patch(Circle((0, 0), size, fill=False, lw=1.5, color="k"))
     else:

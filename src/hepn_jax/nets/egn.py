@@ -95,6 +95,10 @@ class EGNLayer(nn.Module):
     remat_edges: bool = True
     degree_eps: float = 1e-6
 
+    def _dense(self, name: str, fan_in: int, fan_out: int, bias_init=nn.initializers.zeros):
+        kernel = self.param(name, nn.initializers.lecun_normal(), (fan_in, fan_out))
+        return kernel, self.param(name + "_bias", bias_init, (fan_out,))
+
     @nn.compact
     def __call__(self, x: jax.Array, h: jax.Array, adj: jax.Array):
         act = activation(self.activation)
@@ -106,23 +110,35 @@ class EGNLayer(nn.Module):
             raise ValueError(f"invalid config: out_channels={self.out_channels!r}; allowed: None or "
                              f"{m_in} with mixing='scalar' (use mixing='matrix' to change M)")
         k = m_in if self.mixing == "scalar" else m_in * m_out
-        e, f, init = self.edge_width, self.message_width, nn.initializers.lecun_normal()
+        e, f, width, d_in = self.edge_width, self.message_width, self.width, h.shape[-1]
         adj = adj.astype(x.dtype)
 
-        # phi_e, layer 1 as node-wise projections; layer 2 (w2, b2) applied after aggregation.
-        a = nn.Dense(e, name="e_src")(h)
-        b = nn.Dense(e, use_bias=False, name="e_dst")(h)
-        c = self.param("e_dist", init, (m_in, e))
-        w2 = self.param("e_out", init, (e, f))
-        b2 = self.param("e_out_bias", nn.initializers.zeros, (f,))
-        # phi_m's first linear layer composed with phi_e's output layer.
+        # Parameters, named after the spec's MLPs.
+        wa, ba = self._dense("e_src", d_in, e)                   # phi_e layer 1, h_i part
+        wb = self.param("e_dst", nn.initializers.lecun_normal(), (d_in, e))       # h_j part
+        wc = self.param("e_dist", nn.initializers.lecun_normal(), (m_in, e))      # d_ij part
+        w2, b2 = self._dense("e_out", e, f)                      # phi_e layer 2 (linear output)
         hid = self.coord_hidden if self.coord_hidden else k
-        u1 = self.param("m_in", init, (f, hid))
-        c1 = self.param("m_in_bias", nn.initializers.zeros, (hid,))
+        u1, c1 = self._dense("m_in", f, hid)                     # phi_m layer 1
+        wxh, bxh = self._dense("x_hidden", d_in, width)          # phi_x
+        if self.mixing == "scalar":
+            wxo, bxo = self._dense("x_out", width, k, nn.initializers.ones)
+        else:
+            eye = jnp.eye(m_in, m_out, dtype=x.dtype).reshape(-1)
+            wxo, bxo = self._dense("x_out", width, k, lambda *_: eye)
+        whh, bhh = self._dense("h_hidden", d_in + f, width)      # phi_h on [h_i, sum_j m_ij]
+        who, bho = self._dense("h_out", width, width)
+
+        # Every node-wise projection of h in ONE matmul: e_src | e_dst | x_hidden | h_hidden[h].
+        node = h @ jnp.concatenate([wa, wb, wxh, whh[:d_in]], axis=1)
+        node = node + jnp.concatenate([ba, jnp.zeros((e,), ba.dtype), bxh, bhh])
+        a, b, gx, hh = jnp.split(node, [e, 2 * e, 2 * e + width], axis=1)
+        # phi_m's first layer and phi_h's message part composed with phi_e's linear output layer,
+        # so the F-wide messages are never materialised (the same function, reassociated).
         wm, bm = w2 @ u1, b2 @ u1 + c1
+        w_msg, b_msg = w2 @ whh[d_in:], b2 @ whh[d_in:]
         if self.coord_hidden:
-            w2m = self.param("m_out", init, (hid, k))
-            b2m = self.param("m_out_bias", nn.initializers.zeros, (k,))
+            w2m, b2m = self._dense("m_out", hid, k)
         else:
             w2m = b2m = None
 
@@ -132,30 +148,26 @@ class EGNLayer(nn.Module):
         stage = lambda *args: _edge_stage(act, self.coord_hidden, *args)  # noqa: E731
         if self.remat_edges:
             stage = jax.checkpoint(stage)
-        s_sum, a_phi = stage(a, b, c, d, adj, wm, bm, w2m, b2m)
+        s_sum, a_phi = stage(a, b, wc, d, adj, wm, bm, w2m, b2m)
 
         deg = jnp.sum(adj, axis=-1)
         inv_deg = 1.0 / jnp.maximum(deg, self.degree_eps)
-        msg = s_sum @ w2 + deg[:, None] * b2                    # sum_j A_ij m_ij, (N, F)
 
         # x update: x_i phi_x(h_i) + (1/deg) sum_j A_ij (x_i - x_j) phi_m(m_ij).
-        gx = nn.Dense(self.width, name="x_hidden")(h)
+        gx = act(gx) @ wxo + bxo
         if self.mixing == "scalar":
-            gx = nn.Dense(k, bias_init=nn.initializers.ones, name="x_out")(act(gx))   # (N, M)
             r = jnp.sum(a_phi, axis=1)                                                # (N, M)
             agg = x * r[:, None, :] - jnp.einsum("ijm,jam->iam", a_phi, x)
             x_new = x * gx[:, None, :] + agg * inv_deg[:, None, None]
         else:
-            eye = jnp.eye(m_in, m_out, dtype=x.dtype).reshape(-1)
-            gx = nn.Dense(k, bias_init=lambda *_: eye, name="x_out")(act(gx))
             gx = gx.reshape(-1, m_in, m_out)
             phi = a_phi.reshape(a_phi.shape[:2] + (m_in, m_out))
             r = jnp.sum(phi, axis=1)                                                  # (N, M, M')
             agg = jnp.einsum("iam,imk->iak", x, r) - jnp.einsum("jam,ijmk->iak", x, phi)
             x_new = jnp.einsum("iam,imk->iak", x, gx) + agg * inv_deg[:, None, None]
 
-        # h update with a residual.
-        u = nn.Dense(self.width, name="h_hidden")(jnp.concatenate([h, msg], axis=-1))
-        u = nn.Dense(self.width, name="h_out")(act(u))
-        h_new = h + u if h.shape[-1] == self.width else u
+        # h update: phi_h(h_i, sum_j m_ij) with sum_j m_ij = W_2 s_sum_i + b_2 deg_i, residual.
+        u = act(hh + s_sum @ w_msg + deg[:, None] * b_msg)
+        u = u @ who + bho
+        h_new = h + u if d_in == width else u
         return x_new, h_new

@@ -101,14 +101,14 @@ class Runner:
 
     def __init__(self, config: TrainConfig, members, run_dir: str, resume: bool = False,
                  progress: bool = True, shard: bool | None = None):
-        self.config = config.validate()
+        self.trainer = make_train(config)
+        self.config = self.trainer.config          # resolved (task-dependent defaults filled)
         self.members = [(int(s), h.validate()) for s, h in members]
         if not self.members:
             raise ValueError("invalid config: members=[]; allowed: at least one (seed, hparams)")
         self.run_dir = run_dir
         self.progress = progress
         os.makedirs(run_dir, exist_ok=True)
-        self.trainer = make_train(self.config)
         m = len(self.members)
         devices = jax.devices()
         self.sharding = None

@@ -366,10 +366,27 @@ class _MB:
     old_value: Any = None
 
 
+SCALED_METHODS = ("hepn", "epn", "hpn")
+
+
+def resolve(config: TrainConfig) -> TrainConfig:
+    """Fill defaults that depend on the task: HEPN/EPN/HPN get ``x_scale = 1 / arena_size``
+    unless the net config sets it (their raw vector inputs are world units; the nets' own
+    default 1.0 makes the action means, products of several EGN gains, far too large)."""
+    config = config.validate()
+    if config.method in SCALED_METHODS and "x_scale" not in config.net:
+        size = build_env(config).config.arena_size
+        config = dataclasses.replace(config, net={**config.net, "x_scale": 1.0 / float(size)})
+    return config
+
+
 @functools.lru_cache(maxsize=32)
 def make_train(config: TrainConfig) -> Trainer:
-    """Validate ``config`` (before any tracing) and build the :class:`Trainer` for it."""
-    config = config.validate()
+    """Validate and :func:`resolve` ``config`` (before any tracing); build its :class:`Trainer`.
+
+    ``Trainer.config`` is the resolved config: save that one with a run.
+    """
+    config = resolve(config)
     from hepn_jax.envs.wrappers import TrainingWrapper
     env = build_env(config)
     policy = build_policy(config)

@@ -1,0 +1,150 @@
+"""Environment throughput: env-steps/s and agent-steps/s of the batched training step.
+
+For each task at N = 10 with 1, 64, 1024 and 4096 parallel envs, and at N = 30 and 100 with 1024
+envs: a jitted ``lax.scan`` of 128 ``TrainingWrapper.step`` calls (observation included: the
+whole State, obs and final_obs too, is the scan carry; episode_length 100, so every env
+auto-resets once inside the timed scan). Random actions are drawn once before timing (a pool of 8
+batches cycled through) so the RNG is not what is measured. Compile time is reported apart; run
+time is the best of 3. A plain NumPy implementation of the Rendezvous step (dynamics, reward,
+metrics and the same observation with its k-nearest-neighbour table), vectorised over envs and
+agents, runs on the same sizes in the same process; the table prints JAX / NumPy.
+
+Usage: python experiments/bench_envs.py [--quick]   (writes experiments/results/bench_envs.md)
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hepn_jax import envs
+
+T, POOL, EPISODE = 128, 8, 100
+
+
+def bench_jax(task: str, n_agents: int, n_envs: int, reps: int = 3):
+    env = envs.make(task, num_agents=n_agents)
+    wrapped = envs.TrainingWrapper(env, episode_length=EPISODE)
+    keys = jax.random.split(jax.random.PRNGKey(0), n_envs)
+    actions = jax.random.normal(jax.random.PRNGKey(1), (POOL, n_envs, n_agents, env.config.dim))
+    state = jax.jit(wrapped.reset)(keys)
+
+    def run(state, actions):
+        def body(s, i):
+            s = wrapped.step(s, actions[i % POOL])
+            return s, s.reward
+        return jax.lax.scan(body, state, jnp.arange(T))
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(run).lower(state, actions).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(state, actions))
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(state, actions))
+        best = min(best, time.perf_counter() - t0)
+    return compile_s, T * n_envs / best
+
+
+# --- plain NumPy Rendezvous (batched over envs and agents) ------------------------------------
+def _norm(v):
+    return np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
+
+
+def numpy_rendezvous_step(pos, vel, u, c):
+    """One env step for (B, N, n) arrays: dynamics, reward, metrics and the observation."""
+    u = u * np.minimum(1.0, 1.0 / np.maximum(_norm(u), 1e-12))
+    for _ in range(c.substeps):
+        vel = (1 - c.damping) * vel + c.accel * u * c.dt
+        vel = vel * np.minimum(1.0, c.max_speed / np.maximum(_norm(vel), 1e-12))
+        pos = pos + vel * c.dt
+        r = _norm(pos)
+        out = r > c.arena_size
+        normal = pos / np.maximum(r, 1e-12)
+        pos = np.where(out, normal * c.arena_size, pos)
+        v_out = np.sum(vel * normal, axis=-1, keepdims=True)
+        vel = np.where(out & (v_out > 0), vel - v_out * normal, vel)
+    b, n, _ = pos.shape
+    diff = pos[:, None, :, :] - pos[:, :, None, :]
+    dist = np.sqrt(np.sum(diff * diff, axis=-1))
+    pairs = n * (n - 1) / 2
+    reward = -0.5 * np.sum(np.minimum(dist, c.comm_radius) / c.comm_radius, (1, 2)) / pairs \
+        - c.action_penalty * np.mean(u * u, axis=(1, 2))
+    eye = np.eye(n, dtype=bool)
+    adj = ((dist < c.comm_radius) & ~eye).astype(np.float32)
+    metrics = (0.5 * dist.sum((1, 2)), dist.max((1, 2)), adj.mean((1, 2)))
+    k = min(n - 1, c.max_neighbours)
+    key = np.where(eye | (adj == 0), np.inf, dist)
+    idx = np.argsort(key, axis=-1, kind="stable")[..., :k]
+    valid = np.take_along_axis(adj, idx, axis=-1)
+    rel_pos = np.take_along_axis(diff, idx[..., None], axis=2) * valid[..., None]
+    rel_vel = (vel[np.arange(b)[:, None, None], idx] - vel[:, :, None]) * valid[..., None]
+    speed = _norm(vel)[..., 0]
+    h = np.stack([speed, adj.sum(-1) / (n - 1)], -1)
+    flat_vec = np.concatenate([pos[:, :, None], vel[:, :, None], rel_pos, rel_vel], axis=2)
+    flat_scalar = np.concatenate([h, valid], axis=-1)
+    obs = (np.stack([pos, vel], -1), h, adj, flat_vec, flat_scalar)
+    return pos, vel, reward, metrics, obs
+
+
+def bench_numpy(n_agents: int, n_envs: int, steps: int):
+    c = envs.make("rendezvous", num_agents=n_agents).config
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(-30, 30, (n_envs, n_agents, 2)).astype(np.float32)
+    vel = np.zeros_like(pos)
+    actions = rng.normal(size=(POOL, n_envs, n_agents, 2)).astype(np.float32)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        pos, vel, *_ = numpy_rendezvous_step(pos, vel, actions[i % POOL], c)
+    return steps * n_envs / (time.perf_counter() - t0)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="only N=10 at 1 and 64 envs")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_envs.md"))
+    args = parser.parse_args()
+    sizes = [(10, 1), (10, 64), (10, 1024), (10, 4096), (30, 1024), (100, 1024)]
+    if args.quick:
+        sizes = sizes[:2]
+    rows = []
+    numpy_cache = {}
+    for n_agents, n_envs in sizes:
+        np_steps = max(2, min(T, 20000 // n_envs))
+        numpy_cache[(n_agents, n_envs)] = bench_numpy(n_agents, n_envs, np_steps)
+    for task in envs.TASKS:
+        for n_agents, n_envs in sizes:
+            compile_s, eps = bench_jax(task, n_agents, n_envs)
+            ratio = ""
+            np_eps = ""
+            if task == "rendezvous":
+                base = numpy_cache[(n_agents, n_envs)]
+                np_eps, ratio = f"{base:,.0f}", f"{eps / base:.1f}x"
+            rows.append(f"| {task} | {n_agents} | {n_envs} | {compile_s:.1f} | {eps:,.0f} | "
+                        f"{eps * n_agents:,.0f} | {np_eps} | {ratio} |")
+            print(rows[-1], flush=True)
+    header = [
+        f"Environment throughput ({platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} CPU cores, jax {jax.__version__} on {jax.default_backend()}; "
+        f"scan of {T} TrainingWrapper steps incl. observation and auto-reset, best of 3).",
+        "",
+        "| task | N | envs | compile s | env-steps/s | agent-steps/s | NumPy env-steps/s | "
+        "JAX / NumPy |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    table = "\n".join(header + rows) + "\n"
+    print("\n" + table)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(table)
+
+
+if __name__ == "__main__":
+    main()

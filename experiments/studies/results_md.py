@@ -1,0 +1,194 @@
+"""Write ``experiments/RESULTS.md`` from what the result folders hold right now.
+
+Everything in it is generated from files (the study tables, timing and throughput files, run
+states), except the discussion, which is the hand-written ``results/discussion.md`` included
+verbatim. So RESULTS.md never claims a number that is not in a result file; rerun
+``python experiments/reproduce.py results`` (the pipeline also does it after every refresh).
+
+The compute plan simulates the queue: the issue's priority order, ``workers`` workers taking the
+next unfinished run when free, each run's time = its remaining member-env-steps / its rate. A
+rate is the run's own measured rate when it has one, else the short measured throughput of its
+method (``results/throughput/``) scaled to its N by (10 / N) ** a, with a = 1.75 for the
+EGN-based methods and 1.2 for the others (the CPU calibration's N = 10 -> 30 cost ratios).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from studies import execute, paper, pipeline, plan, throughput
+
+EGN = ("hepn", "epn", "hpn")
+STUDY_FILES = {
+    "main": ("table.md", ["fig3_{t}.png", "fig3_{t}_eval.png", "episode_{t}_hepn.gif"]),
+    "ablation": ("table1.md", ["table1_{t}.png"]),
+    "sensitivity": ("fig5.md", ["fig5_{t}.png", "curves_{t}.png"]),
+    "agents": ("table2.md", ["table2_{t}.png"]),
+    "behaviour": ("table3.md", ["table3_{t}.png"]),
+    "transfer": ("transfer.md", ["transfer_{t}.png"]),
+}
+
+
+def _rate(spec, root, measured: dict) -> tuple[float | None, str]:
+    d = spec.directory(root)
+    path = os.path.join(d, "timing.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            sessions = json.load(f)["sessions"]
+        rates = [s["member_env_steps_per_s"] for s in sessions if s.get("member_env_steps_per_s")]
+        if rates:
+            return rates[-1], "run"
+    m = measured.get(spec.method)
+    if m is None:
+        return None, ""
+    alpha = 1.75 if spec.method in EGN else 1.2
+    return m["member_env_steps_per_s"] * (10 / spec.num_agents) ** alpha, "throughput"
+
+
+def plan_rows(root: str, scale: str = "paper", workers: int = 2) -> list[dict]:
+    measured = throughput.load(root)
+    queue = [it for it in pipeline.items(pipeline.stages_for("all", plan.TASKS), scale)
+             if it.kind == "train"]
+    free = [0.0] * workers
+    rows = []
+    for it in queue:
+        spec = it.spec
+        st = execute.status(spec, root)
+        members = len(spec.members())
+        rate, source = _rate(spec, root, measured)
+        left = max(0, st["target"] - st["env_steps"]) * members
+        hours = left / rate / 3600 if rate else None
+        start = None
+        if st["state"] != "done" and hours is not None:
+            w = min(range(workers), key=lambda i: free[i])
+            start = free[w]
+            free[w] += hours
+        rows.append({"stage": it.study, "run": spec.run_id, "state": st["state"],
+                     "done_steps": st["env_steps"], "target": st["target"], "members": members,
+                     "rate": rate, "rate_source": source, "hours_left": hours,
+                     "eta_h": (start + hours) if start is not None else None,
+                     "wall_h_so_far": execute.wall_seconds(spec.directory(root)) / 3600})
+    return rows
+
+
+def _plan_md(rows) -> str:
+    lines = ["| # | first needed by | run | members | progress (env steps / member) | rate "
+             "(member-env-steps/s) | est. hours left | est. finish (h from now, 2 workers) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for i, r in enumerate(rows, 1):
+        rate = f"{r['rate']:,.0f} ({r['rate_source']})" if r["rate"] else "not measured"
+        left = "done" if r["state"] == "done" else (f"{r['hours_left']:.2f}"
+                                                    if r["hours_left"] is not None else "?")
+        eta = f"{r['eta_h']:.1f}" if r["eta_h"] is not None else ""
+        lines.append(f"| {i} | {r['stage']} | `{r['run']}` | {r['members']} | "
+                     f"{r['done_steps']:,} / {r['target']:,} ({r['state']}) | {rate} | {left} | "
+                     f"{eta} |")
+    return "\n".join(lines) + "\n"
+
+
+def _study_section(study: str, root: str, rel: str) -> str:
+    table, figs = STUDY_FILES[study]
+    base = os.path.join(root, study)
+    out = [f"### {study}\n", f"Paper: {paper.CLAIMS.get(study, 'beyond the paper (zero-shot '
+                                                             'transfer across N).')}\n"]
+    path = os.path.join(base, table)
+    if os.path.exists(path):
+        with open(path) as f:
+            body = f.read().split("\n", 1)[1].strip()   # drop the file's own title
+        out.append(body + "\n")
+    else:
+        out.append("*Not run yet: no table.*\n")
+    shown = []
+    for t in plan.TASKS:
+        for pattern in figs:
+            name = pattern.format(t=t)
+            if os.path.exists(os.path.join(base, name)):
+                shown.append(f"[{name}]({rel}/{study}/{name})")
+    if shown:
+        out.append("Figures: " + ", ".join(shown) + "\n")
+    timing = os.path.join(base, "timing.json")
+    if os.path.exists(timing):
+        with open(timing) as f:
+            t = json.load(f)
+        out.append(f"Wall-clock so far: {t['train_wall_s'] / 3600:.2f} h of training "
+                   "(runs shared between studies counted in each)"
+                   + "".join(f"; {k}: {v}" for k, v in t.items()
+                             if k not in ("study", "train_wall_s", "runs")) + ".\n")
+    return "\n".join(out)
+
+
+def write(root: str, path: str, scale: str = "paper") -> str:
+    rel = os.path.relpath(root, os.path.dirname(os.path.abspath(path)))
+    rows = plan_rows(root, scale)
+    done = sum(r["state"] == "done" for r in rows)
+    partial = [r["run"] for r in rows if r["state"] == "partial"]
+    measured = throughput.load(root)
+    parts = [
+        "# Results: HEPN reproduction (paper Section 5) and beyond\n",
+        f"*Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by "
+        "`python experiments/reproduce.py results` from the files under "
+        f"`experiments/results/`. {done} of {len(rows)} training runs finished"
+        + (f"; in progress: {', '.join('`' + p + '`' for p in partial)}" if partial else "")
+        + ". Everything marked *not run* or *partial* has not been (fully) run yet.*\n",
+        "## How to reproduce\n",
+        "```\nmake reproduce STUDY=main          # or ablation | sensitivity | agents | "
+        "behaviour | transfer | all\nmake reproduce STUDY=all ARGS=\"--workers 2\"   "
+        "# the whole queue, one worker per core\npython experiments/reproduce.py all --plan   "
+        "# the queue and the state of every run\n```\n",
+        "Every command resumes: finished runs are skipped, interrupted runs continue from their "
+        "last checkpoint (checkpoints stay on the machine that trained: `checkpoints/` is "
+        "git-ignored; a run without one restarts from scratch), evaluations are cached.\n",
+        "## Budgets, seeds, protocol\n",
+        _budget_md(),
+        "## Compute plan and estimates\n",
+        ("Short measured throughput (1 member, one pinned core, Rendezvous N = 10, one "
+         "update of 16 x 200 env steps after compilation): "
+         + ", ".join(f"{plan_name(m)} {r['member_env_steps_per_s']:,.0f}"
+                     for m, r in sorted(measured.items()))
+         + f" member-env-steps/s (device: {next(iter(measured.values()))['device']}, "
+           f"measured {next(iter(measured.values()))['measured']}).\n") if measured else
+        "Throughput not measured yet.\n",
+        _plan_md(rows),
+        "## Results per study (ours next to the paper)\n",
+    ]
+    for study in ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer"):
+        parts.append(_study_section(study, root, rel))
+    disc = os.path.join(root, "discussion.md")
+    parts.append("## Discussion: where we agree with the paper and where not\n")
+    if os.path.exists(disc):
+        with open(disc) as f:
+            parts.append(f.read())
+    else:
+        parts.append("*No discussion written yet.*\n")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write("\n".join(parts))
+    os.replace(tmp, path)
+    return path
+
+
+def plan_name(method: str) -> str:
+    return paper.METHOD_NAMES.get(method, method)
+
+
+def _budget_md() -> str:
+    rows = []
+    for study in ("main", "ablation", "sensitivity", "agents"):
+        for task in plan.TASKS:
+            b = plan.budget(study, task)
+            ns = "5, 15, 20, 30" if study == "agents" else "10"
+            paper_steps = plan.PAPER_CHECKPOINTS[task][1]
+            extra = f"; early checkpoint {b.early_steps:,}" if study == "sensitivity" else ""
+            rows.append(f"| {study} | {task} | {ns} | {b.total_steps:,}{extra} | "
+                        f"{len(b.seeds)} ({', '.join(map(str, b.seeds))}) | ~{paper_steps:,}, 5 |")
+    head = ("| study | task | N | env steps per seed (ours) | seeds (ours) | paper: env steps, "
+            "seeds |\n|---|---|---|---|---|---|\n")
+    return (head + "\n".join(rows) + "\n\nBehaviour and transfer evaluate the main study's "
+            "policies (no training of their own). Every method in a study has the same budget, "
+            "seeds, schedule and hyper-parameters: the trainer's defaults (MAPPO reference: 16 "
+            "envs x 200-step rollouts per update, 10 epochs, 1 minibatch, lr 7e-4, clip 0.2, "
+            "entropy 0.01, gamma 0.99, GAE 0.95, value normalisation), network defaults, "
+            f"partition-loss coefficient {plan.PARTITION_COEF} fixed before any run (no effect on "
+            "methods without a partition); nothing was tuned for any method. Each study folder's "
+            "`protocol.md` holds the exact configs.\n")
