@@ -5,9 +5,11 @@ envs: a jitted ``lax.scan`` of 128 ``TrainingWrapper.step`` calls (observation i
 whole State, obs and final_obs too, is the scan carry; episode_length 100, so every env
 auto-resets once inside the timed scan). Random actions are drawn once before timing (a pool of 8
 batches cycled through) so the RNG is not what is measured. Compile time is reported apart; run
-time is the best of 3. A plain NumPy implementation of the Rendezvous step (dynamics, reward,
-metrics and the same observation with its k-nearest-neighbour table), vectorised over envs and
-agents, runs on the same sizes in the same process; the table prints JAX / NumPy.
+time is the best of 3; agent-steps per CPU-second (process CPU time) is printed too, being less
+sensitive than wall time to other processes sharing the cores. A plain NumPy implementation of
+the Rendezvous step (dynamics, reward, metrics and the same observation with its
+k-nearest-neighbour table), vectorised over envs and agents, runs on the same sizes in the same
+process; the table prints JAX / NumPy.
 
 Usage: python experiments/bench_envs.py [--quick]   (writes experiments/results/bench_envs.md)
 """
@@ -45,12 +47,13 @@ def bench_jax(task: str, n_agents: int, n_envs: int, reps: int = 3):
     compiled = jax.jit(run).lower(state, actions).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(state, actions))
-    best = float("inf")
+    best, best_cpu = float("inf"), float("inf")
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(compiled(state, actions))
         best = min(best, time.perf_counter() - t0)
-    return compile_s, T * n_envs / best
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return compile_s, T * n_envs / best, T * n_envs / best_cpu
 
 
 # --- plain NumPy Rendezvous (batched over envs and agents) ------------------------------------
@@ -121,23 +124,26 @@ def main():
         numpy_cache[(n_agents, n_envs)] = bench_numpy(n_agents, n_envs, np_steps)
     for task in envs.TASKS:
         for n_agents, n_envs in sizes:
-            compile_s, eps = bench_jax(task, n_agents, n_envs)
+            compile_s, eps, eps_cpu = bench_jax(task, n_agents, n_envs)
             ratio = ""
             np_eps = ""
             if task == "rendezvous":
                 base = numpy_cache[(n_agents, n_envs)]
                 np_eps, ratio = f"{base:,.0f}", f"{eps / base:.1f}x"
             rows.append(f"| {task} | {n_agents} | {n_envs} | {compile_s:.1f} | {eps:,.0f} | "
-                        f"{eps * n_agents:,.0f} | {np_eps} | {ratio} |")
+                        f"{eps * n_agents:,.0f} | {eps_cpu * n_agents:,.0f} | {np_eps} | "
+                        f"{ratio} |")
             print(rows[-1], flush=True)
     header = [
         f"Environment throughput ({platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPU cores, jax {jax.__version__} on {jax.default_backend()}; "
-        f"scan of {T} TrainingWrapper steps incl. observation and auto-reset, best of 3).",
+        f"scan of {T} TrainingWrapper steps incl. observation and auto-reset, best of 3; "
+        f"load average {os.getloadavg()[0]:.1f} at the end of the run; agent-steps/CPU-s divides "
+        "by the process's CPU time instead of wall time).",
         "",
-        "| task | N | envs | compile s | env-steps/s | agent-steps/s | NumPy env-steps/s | "
-        "JAX / NumPy |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | N | envs | compile s | env-steps/s | agent-steps/s | agent-steps/CPU-s | "
+        "NumPy env-steps/s | JAX / NumPy |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     table = "\n".join(header + rows) + "\n"
     print("\n" + table)

@@ -340,7 +340,7 @@ def test_acyclicity_penalty(kind):
 # --- make(): shapes, NaN, configs -------------------------------------------------------------
 def want_shapes(method, num):
     want = {"action": (2, num, 2), "log_prob": (2, num), "eval": (2, num), "entropy": (2, num),
-            "extra": (2,), "value": (2,)}
+            "extra": (2,)}
     return {**want, "mean": (2, num, 2)} if method == "gcs" else want
 
 
@@ -349,17 +349,15 @@ def random_and_zero_envs(num):
     return stack(make_obs(jax.random.PRNGKey(num), num), make_obs(jax.random.PRNGKey(0), num, zero=True))
 
 
-def _rollout_eval(policy, critic, params, obs_batch, key):
-    """vmapped mean / sample / evaluate / extra_loss / critic for a batch of envs (one program)."""
+def _rollout_eval(policy, params, obs_batch, key):
+    """vmapped sample / evaluate / extra_loss (GCS: also mean) for a batch of envs (one program)."""
     b = obs_batch.adj.shape[0]
     one = jax.tree.map(lambda v: v[0], obs_batch)
     params = policy.init(key, one) if params is None else params
     act, lp, ex = jax.vmap(policy.sample, (None, 0, 0))(params, obs_batch, jax.random.split(key, b))
     lp2, ent, aux = jax.vmap(policy.evaluate, (None, 0, 0, 0))(params, obs_batch, act, ex)
     extra, _ = jax.vmap(policy.extra_loss, (0, 0, None))(aux, jnp.ones_like(lp2), {"partition_coef": 0.1})
-    value = jax.vmap(critic.apply, (None, 0))(critic.init(key, one), obs_batch)
-    out = {"action": act, "log_prob": lp, "eval": lp2, "entropy": ent, "extra": extra,
-           "value": value}
+    out = {"action": act, "log_prob": lp, "eval": lp2, "entropy": ent, "extra": extra}
     if isinstance(policy, gcs.GCSPolicy):                 # its own sequential mean (others: in sample)
         out["mean"] = jax.vmap(policy.mean, (None, 0))(params, obs_batch)[0]
     return out, jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(out)]))
@@ -377,16 +375,32 @@ def test_make_every_method_all_agent_counts(method):
     """Shapes and finiteness for N in NS, with an all-zero env in each batch. The graph networks
     run every N on the parameters initialised at N = 10 (same params for any agent count).
     HEPN/EPN/HPN run N = 2 (K = 1) and 30 here: tests/test_hepn.py sweeps their other N."""
-    critic = nets.make_critic()
     for num in (2, 30) if method in CORE else NS:
         policy = policy_of(method, num)
         transfer = method in GRAPH_METHODS and method_config(method, num) == method_config(method, 10)
         params = params_of(method, 10) if transfer else None
-        run = fast_jit(functools.partial(_rollout_eval, policy, critic))
+        run = fast_jit(functools.partial(_rollout_eval, policy))
         out, finite = run(params, random_and_zero_envs(num), jax.random.PRNGKey(1))
         assert bool(finite), (method, num)
         assert {k: tuple(v.shape) for k, v in out.items()} == want_shapes(method, num), (method, num)
         assert transfer or method not in GRAPH_METHODS or num == 2
+
+
+def test_critic_one_value_per_env():
+    critic = nets.make_critic()
+
+    def values(key, small, large):
+        out = []
+        for obs in (small, large):
+            params = critic.init(key, jax.tree.map(lambda v: v[0], obs))
+            v, g = jax.vmap(jax.value_and_grad(critic.apply), (None, 0))(params, obs)
+            out.append((v, jax.tree.leaves(g)))
+        return out
+
+    for v, g in fast_jit(values)(jax.random.PRNGKey(0), random_and_zero_envs(2), random_and_zero_envs(100)):
+        assert v.shape == (2,) and v.dtype == jnp.float32
+        assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in [v] + g)
+        assert float(jnp.abs(v[0] - v[1])) > 0           # the value depends on the state
 
 
 @pytest.mark.parametrize("method", ("mlp", "graphsage", "gcs"))
@@ -421,6 +435,10 @@ def test_make_rejects_bad_methods_and_configs():
     for method, config, field in cases:
         with pytest.raises(ValueError, match=field):
             nets.make(method, **config)
+    with pytest.raises(ValueError, match="acyclicity"):
+        gcs.GCSPolicy("gcs", gcs.GCSNet(), acyclicity="cycles")
+    with pytest.raises(ValueError, match="group"):
+        esp.ESPPolicy("esp", nets.make("mlp").module, group="so2")
     with pytest.raises(ValueError, match="hidden"):
         nets.make_critic(hidden=-1)
     with pytest.raises(ValueError, match="depth"):

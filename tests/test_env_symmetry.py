@@ -54,7 +54,8 @@ def _checker(task, arena, dim):
         state = env.reset(k)
         world = state.pipeline_state.replace(vel=vel)
         state = state.replace(pipeline_state=world, obs=env._observe(world))
-        moved = state.replace(pipeline_state=world.transform(q), obs=env._observe(world.transform(q)))
+        q_world = world.transform(q)
+        moved = state.replace(pipeline_state=q_world, obs=env._observe(q_world))
         # Both sides through ONE traced step (vmapped over the pair): a single compile.
         pair = jax.tree.map(lambda x, y: jnp.stack([x, y]), state, moved)
         out = jax.vmap(env.step)(pair, jnp.stack([a, qa]))

@@ -146,7 +146,8 @@ def test_invalid_config_names_field(task, kwargs, field):
 
 
 def test_invalid_task_and_arena_per_task():
-    with pytest.raises(ValueError, match=re.escape("task='flocking'; allowed: rendezvous | pursuit | collection")):
+    allowed = "task='flocking'; allowed: rendezvous | pursuit | collection"
+    with pytest.raises(ValueError, match=re.escape(allowed)):
         envs.make("flocking")
     for task in ("rendezvous", "collection"):
         with pytest.raises(ValueError, match=re.escape("arena='torus'; allowed: disk | square")):

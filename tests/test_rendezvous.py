@@ -51,7 +51,8 @@ def np_reward_metrics_obs(pos, vel, u, c):
         rows.append((others + [None] * k)[:k])
     h = np.stack([np.linalg.norm(vel, axis=-1), adj.sum(1) / (n - 1)], -1)
     metrics = {"pairwise_distance_sum": d[iu].sum(), "mean_pairwise_distance": d[iu].mean(),
-               "max_pairwise_distance": d.max(), "mean_neighbour_fraction": adj.sum() / (n * (n - 1)),
+               "max_pairwise_distance": d.max(),
+               "mean_neighbour_fraction": adj.sum() / (n * (n - 1)),
                "mean_speed": np.linalg.norm(vel, axis=-1).mean()}
     return reward, metrics, adj, h, rows
 
@@ -115,7 +116,8 @@ def test_coincident_agents_no_nan():
     def reward_of(pos, action):
         return env.step(state.replace(pipeline_state=world.replace(pos=pos)), action).reward
 
-    g_pos, g_act = jax.jit(jax.grad(reward_of, argnums=(0, 1)))(jnp.zeros((4, 2)), jnp.zeros((4, 2)))
+    zeros = jnp.zeros((4, 2))
+    g_pos, g_act = jax.jit(jax.grad(reward_of, argnums=(0, 1)))(zeros, zeros)
     assert np.all(np.isfinite(g_pos)) and np.all(np.isfinite(g_act))
 
 

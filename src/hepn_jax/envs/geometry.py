@@ -15,8 +15,8 @@ _EPS = 1e-12
 
 def sum_sq(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
     """Sum of squares along ``axis``. A short last axis (n <= 4) is summed by explicit slices,
-    which XLA fuses with the surrounding element-wise code; a reduce op would split the fusion
-    (on CPU every such reduce became its own kernel, making the dynamics ~5x slower)."""
+    which XLA fuses with the surrounding element-wise code; a reduce op splits the fusion (on
+    CPU each such reduce became its own kernel)."""
     if axis in (-1, v.ndim - 1) and v.shape[-1] <= 4:
         sq = v[..., 0] * v[..., 0]
         for i in range(1, v.shape[-1]):
@@ -123,10 +123,11 @@ def integrate(pos, vel, action, *, arena: str, size: float, dt: float, substeps:
               damping: float, accel: float, max_speed: float):
     """Holonomic double integrator: ``substeps`` Euler steps of length ``dt`` (unrolled).
 
-    Runs on per-axis component arrays so every operation is element-wise on one shape and XLA
-    fuses all sub-steps into a single loop (about 10x faster on CPU than (..., n) arrays, whose
-    norms become separate reduce kernels). Mathematically identical to applying, per sub-step,
-    ``clip_speed((1 - damping) v + accel u dt)``, ``x + v dt`` and :func:`apply_boundary`.
+    Runs on per-axis component arrays so every operation is element-wise on one shape: XLA then
+    needs about 5 element-wise fusions per sub-step instead of ~10 with reduce kernels on (..., n)
+    arrays (measured ~4x faster on CPU at N = 10, 4096 envs). Mathematically identical to
+    applying, per sub-step, ``clip_speed((1 - damping) v + accel u dt)``, ``x + v dt`` and
+    :func:`apply_boundary`.
     """
     u = _split(squash_action(action))
     # If accel * dt <= damping * max_speed, |v| <= max_speed is invariant under the update

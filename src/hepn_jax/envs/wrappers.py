@@ -15,11 +15,9 @@
   ``info['rng']`` (B, 2) is each env's key chain: every reset of env b splits ``rng[b]``.
 * ``reward`` and ``metrics`` are those of the step just taken (the ended episode's last step).
 
-Choices made where the contract is silent: envs are stepped ``chunk_size`` at a time (a
-``lax.map`` over chunks of a vmap, for cache locality; ``None`` vmaps the whole batch in one go).
-The reset draw sits inside a ``lax.cond`` on "any env finished", a scalar predicate, so the
-(RNG-heavy) reset costs nothing on steps where no env ends. Under an outer ``vmap`` (e.g. over
-seeds) the cond becomes a select; results are unchanged.
+Choice made where the contract is silent: the reset draw sits inside a ``lax.cond`` on "any env
+finished", a scalar predicate, so the (RNG-heavy) reset costs nothing on steps where no env
+ends. Under an outer ``vmap`` (e.g. over seeds) the cond becomes a select; results are unchanged.
 
 :func:`rollout` runs one env for a fixed number of steps without any reset (behaviour
 evaluation uses 300-step episodes) and returns the stacked worlds for metrics and rendering.
@@ -40,28 +38,6 @@ def _where(mask: jax.Array, a, b):
     return jax.tree.map(pick, a, b)
 
 
-def _chunk(batch: int, chunk_size: int | None) -> int:
-    """The largest divisor of ``batch`` not above ``chunk_size`` (``batch`` when None)."""
-    if chunk_size is None or batch <= chunk_size:
-        return batch
-    return max(d for d in range(1, chunk_size + 1) if batch % d == 0)
-
-
-def chunked_vmap(fn: Callable, chunk_size: int | None, *args):
-    """``jax.vmap(fn)(*args)`` over the leading axis, evaluated ``chunk_size`` envs at a time.
-
-    A ``lax.map`` over chunks keeps each chunk's intermediates in cache; on CPU this made the
-    batched step ~2x faster at 1024-4096 envs than one vmap over the whole batch. Same values.
-    """
-    batch = jax.tree.leaves(args)[0].shape[0]
-    c = _chunk(batch, chunk_size)
-    if c == batch:
-        return jax.vmap(fn)(*args)
-    split = jax.tree.map(lambda x: x.reshape((batch // c, c) + x.shape[1:]), args)
-    out = jax.lax.map(lambda a: jax.vmap(fn)(*a), split)
-    return jax.tree.map(lambda x: x.reshape((batch,) + x.shape[2:]), out)
-
-
 def _split_keys(keys: jax.Array):
     pairs = jax.vmap(jax.random.split)(keys)          # (B, 2, 2)
     return pairs[:, 0], pairs[:, 1]
@@ -70,17 +46,13 @@ def _split_keys(keys: jax.Array):
 class TrainingWrapper(Wrapper):
     """Vectorised env over B envs with time limit and fresh-state auto-reset (see module doc)."""
 
-    def __init__(self, env: Env, episode_length: int = 200, chunk_size: int | None = 64):
+    def __init__(self, env: Env, episode_length: int = 200):
         if not isinstance(episode_length, int) or isinstance(episode_length, bool) \
                 or episode_length < 1:
             raise ValueError(f"invalid config: episode_length={episode_length!r}; "
                              "allowed: an integer >= 1")
-        if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
-            raise ValueError(f"invalid config: chunk_size={chunk_size!r}; "
-                             "allowed: None or an integer >= 1")
         super().__init__(env)
         self.episode_length = episode_length
-        self.chunk_size = chunk_size
 
     @property
     def num_agents(self) -> int:
@@ -97,7 +69,7 @@ class TrainingWrapper(Wrapper):
 
     def _fresh(self, keys: jax.Array):
         rng, sub = _split_keys(keys)
-        return chunked_vmap(self.env.reset, self.chunk_size, sub), rng
+        return jax.vmap(self.env.reset)(sub), rng
 
     def reset(self, keys: jax.Array) -> State:
         self._check_keys(keys)
@@ -114,7 +86,7 @@ class TrainingWrapper(Wrapper):
                              f"{want} (num_envs, num_agents, dim)")
         info = state.info
         inner = state.replace(info={})
-        nxt = chunked_vmap(self.env.step, self.chunk_size, inner, actions)
+        nxt = jax.vmap(self.env.step)(inner, actions)
         steps = info["steps"] + 1
         terminated = nxt.done > 0
         timeout = steps >= self.episode_length
@@ -126,8 +98,8 @@ class TrainingWrapper(Wrapper):
             return (_where(done, fresh.pipeline_state, pipeline_state),
                     _where(done, fresh.obs, obs), _where(done, new_rng, rng))
 
-        pipeline_state, obs, rng = jax.lax.cond(
-            jnp.any(done), with_reset, lambda args: args, (nxt.pipeline_state, nxt.obs, info["rng"]))
+        current = (nxt.pipeline_state, nxt.obs, info["rng"])
+        pipeline_state, obs, rng = jax.lax.cond(jnp.any(done), with_reset, lambda a: a, current)
         new_info = {"rng": rng, "steps": jnp.where(done, 0, steps).astype(jnp.int32),
                     "truncation": (timeout & ~terminated).astype(jnp.float32),
                     "final_obs": nxt.obs}

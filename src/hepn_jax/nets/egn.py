@@ -40,8 +40,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+def silu(x: jax.Array) -> jax.Array:
+    """x * sigmoid(x) written with tanh: the same function, but XLA:CPU vectorises tanh, while
+    its logistic / exp-divide form of sigmoid ran ~10x slower on the edge tensors (profiled)."""
+    return x * (0.5 + 0.5 * jnp.tanh(0.5 * x))
+
+
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
-    "silu": nn.silu, "relu": nn.relu, "tanh": jnp.tanh, "gelu": nn.gelu, "elu": nn.elu,
+    "silu": silu, "relu": nn.relu, "tanh": jnp.tanh, "gelu": nn.gelu, "elu": nn.elu,
 }
 MIXINGS = ("scalar", "matrix")
 

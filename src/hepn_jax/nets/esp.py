@@ -123,5 +123,9 @@ class ESPPolicy(Policy):
     group_size: int = 4
     consistency_coef: float = 0.1
 
+    def __post_init__(self):
+        if self.group not in GROUP_KINDS:
+            _fail("group", self.group, " | ".join(GROUP_KINDS))
+
     def group_elements(self, dim: int, key: jax.Array | None = None) -> jax.Array:
         return group_elements(dim, self.group, key=key, size=self.group_size)

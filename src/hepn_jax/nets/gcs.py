@@ -147,6 +147,11 @@ class GCSPolicy(Policy):
     acyclic_coef: float = 1.0
     acyclicity: str = "none"
 
+    def __post_init__(self):
+        if self.acyclicity not in ACYCLICITY:
+            raise ValueError(f"invalid config: acyclicity={self.acyclicity!r}; allowed: "
+                             + " | ".join(ACYCLICITY))
+
     def _apply(self, params, obs: Obs):
         gen, actor = standalone_parts(self.module)
         p = params["net"]["params"]
