@@ -44,7 +44,7 @@ def mlp_run():
 
 def _eval_gain(tr, hp, final_state):
     ev = jax.jit(tr.evaluate)
-    before = float(ev(tr.init(KEY, hp).actor_params, EVAL_KEY)["eval_return"])
+    before = float(ev(jax.jit(tr.init)(KEY, hp).actor_params, EVAL_KEY)["eval_return"])
     after = float(ev(final_state.actor_params, EVAL_KEY)["eval_return"])
     return before, after
 

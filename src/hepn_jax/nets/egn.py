@@ -28,9 +28,11 @@ Choices made where the paper and spec are silent:
 * Isolated agents: the 1/|N(i)| factor uses max(deg, eps), and the sum it divides is then 0, so
   the update is x_i phi_x(h_i). Squared distances have no square root, so coincident agents give
   finite values and gradients.
-* The edge stage (everything of size N x N x E) runs under ``jax.checkpoint`` by default
-  (``remat_edges``): the backward pass recomputes s_ij from the node projections instead of
-  storing it, trading cheap element-wise work for memory traffic.
+* All node-wise projections of h (phi_e's h_i and h_j parts, phi_x's and phi_h's first layers)
+  run as ONE matmul, and phi_h's message part is composed with phi_e's output layer too.
+* ``remat_edges=True`` runs the edge stage (everything N x N x E) under ``jax.checkpoint`` so the
+  backward pass recomputes it instead of storing it. Off by default: on CPU the recomputed
+  activation cost more than the stored tensor (profiled; see experiments/bench_nets.py).
 """
 from __future__ import annotations
 
@@ -80,7 +82,9 @@ def _edge_stage(act, coord_hidden: int, a, b, c, d, adj, wm, bm, w2m, b2m):
     for m in range(d.shape[-1]):          # M is 2-5: broadcast FMAs instead of a rank-M matmul
         pre = pre + d[:, :, m, None] * c[m]
     s = act(pre)                                              # (N, N, E)
-    s_sum = jnp.sum(adj[:, :, None] * s, axis=1)              # (N, E)
+    # A contraction, not broadcast-multiply-reduce: XLA then never materialises adj broadcast to
+    # N x N x E (halved the layer's fwd+bwd time on CPU, profiled).
+    s_sum = jnp.einsum("ij,ije->ie", adj, s)                  # (N, E)
     phi = s @ wm + bm
     if coord_hidden:
         phi = act(phi) @ w2m + b2m                            # (N, N, k)
@@ -98,7 +102,7 @@ class EGNLayer(nn.Module):
     out_channels: int | None = None
     activation: str = "silu"
     log_invariants: bool = True
-    remat_edges: bool = True
+    remat_edges: bool = False
     degree_eps: float = 1e-6
 
     def _dense(self, name: str, fan_in: int, fan_out: int, bias_init=nn.initializers.zeros):

@@ -67,7 +67,7 @@ class MessagePassing(nn.Module):
         act = ACTIVATIONS[self.activation]
         a = nn.Dense(self.edge_width, name="e_src")(f)
         b = nn.Dense(self.edge_width, use_bias=False, name="e_dst")(f)
-        s_sum = jnp.sum(adj[:, :, None] * act(a[:, None, :] + b[None, :, :]), axis=1)
+        s_sum = jnp.einsum("ij,ije->ie", adj, act(a[:, None, :] + b[None, :, :]))
         deg = jnp.sum(adj, axis=-1, keepdims=True)
         msg = nn.Dense(self.width, use_bias=False, name="e_out")(s_sum)
         msg = msg + deg * self.param("e_out_bias", nn.initializers.zeros, (self.width,))
