@@ -24,6 +24,14 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 METHODS = ("mlp", "hepn", "epn", "hpn", "gpn", "graphsage", "esp", "gcs")
 
 
+def _ready(tree):
+    """Block on every leaf (``jax.block_until_ready`` on the whole runner-state pytree hung
+    here with jax 0.10.2 on CPU; per-leaf blocking does not)."""
+    for leaf in __import__("jax").tree.leaves(tree):
+        leaf.block_until_ready()
+    return tree
+
+
 def _config(method, n, updates, task):
     from hepn_jax.train.config import TrainConfig
     net = {"num_clusters": 3} if method in ("hepn", "hpn") else {}
@@ -54,12 +62,12 @@ def bench_method(method, n, updates, repeats, task, members=0):
         hp = HParams().as_arrays()
         init, chunk = jax.jit(tr.init), jax.jit(tr.update_chunk)
         state = init(jax.random.PRNGKey(0), hp)
-    jax.block_until_ready(state)
+    _ready(state)
     t0 = time.perf_counter()
     compiled = chunk.lower(state, hp).compile()
     t_compile = time.perf_counter() - t0
     state, m = compiled(state, hp)          # warm-up
-    jax.block_until_ready(m)
+    _ready(m)
     return compiled, state, hp, cfg, t_compile
 
 
@@ -69,7 +77,7 @@ def timed(compiled, state, hp, repeats):
     for _ in range(repeats):
         t0 = time.perf_counter()
         state, m = compiled(state, hp)
-        jax.block_until_ready(m)
+        _ready(m)
         times.append(time.perf_counter() - t0)
     return min(times), sorted(times)[len(times) // 2]
 
@@ -126,7 +134,7 @@ def sweep_modes(method, a):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--methods", nargs="+", default=list(METHODS))
+    ap.add_argument("--methods", nargs="*", default=list(METHODS))
     ap.add_argument("--num-agents", type=int, default=10)
     ap.add_argument("--task", default="rendezvous")
     ap.add_argument("--updates", type=int, default=2, help="updates per timed chunk")

@@ -92,8 +92,22 @@ def _pin(argv) -> None:
         os.sched_setaffinity(0, {cores[index % len(cores)]})
 
 
+def _child(argv) -> int:
+    """``reproduce.py _run --root R --spec JSON [--log L] [--max-seconds S]``: one training run."""
+    ap = argparse.ArgumentParser(prog="reproduce.py _run")
+    ap.add_argument("--root", required=True)
+    ap.add_argument("--spec", required=True)
+    ap.add_argument("--log", default=None)
+    ap.add_argument("--max-seconds", type=float, default=None)
+    a = ap.parse_args(argv)
+    from studies import execute
+    return execute.child_main(a.root, a.spec, a.log, a.max_seconds)
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["_run"]:
+        return _child(argv[1:])
     _pin(argv)
     a = parse(argv)
     from studies import execute, pipeline, results_md

@@ -158,8 +158,12 @@ def episode_gifs(root, tasks, scale, log_path=None) -> list[str]:
         if os.path.exists(path) or execute.status(spec, root)["state"] != "done":
             continue
         t0 = time.time()
-        got = ev.render_episode(spec.directory(root), path, steps=length)
-        if got:
-            execute.log(log_path, f"main: rendered {path} in {time.time() - t0:.0f}s")
-            out.append(got)
+        try:
+            got = ev.render_episode(spec.directory(root), path, steps=length)
+        except Exception as e:  # noqa: BLE001 - a missing GIF must not stop the tables
+            execute.log(log_path, f"main: GIF of {spec.run_id} failed: {type(e).__name__}: "
+                                  f"{str(e)[:300]}")
+            continue
+        execute.log(log_path, f"main: rendered {got} in {time.time() - t0:.0f}s")
+        out.append(got)
     return out

@@ -17,6 +17,9 @@ import os
 import time
 
 LOCK = ".lock"
+FAILED = "failed.json"          # written when a run crashed or stalled; delete it to retry
+# a child that used < 2 s of CPU in this long is stalled (env HEPN_STALL_S overrides)
+STALL_S = float(os.environ.get("HEPN_STALL_S", 600))
 
 
 def log(path: str | None, msg: str) -> None:
@@ -81,10 +84,11 @@ def member_name(seed: int, coef: float | None = None) -> str:
 
 
 def status(spec, root: str) -> dict:
-    """{'state': 'done' | 'partial' | 'new', 'env_steps': int, 'target': int} of a run."""
+    """{'state': 'done' | 'partial' | 'new' | 'failed', 'env_steps': int, 'target': int}."""
     d = spec.directory(root)
     target = spec.config().num_updates * spec.config().batch_steps
     summ = os.path.join(d, "summary.json")
+    failed = os.path.join(d, FAILED)
     if os.path.exists(summ):
         with open(summ) as f:
             s = json.load(f)
@@ -92,6 +96,10 @@ def status(spec, root: str) -> dict:
         if s.get("env_steps", 0) >= target and actors and all(os.path.isdir(a) for a in actors):
             return {"state": "done", "env_steps": s["env_steps"], "target": target}
     steps = last_logged_steps(d)
+    if os.path.exists(failed):
+        with open(failed) as f:
+            reason = json.load(f).get("reason", "")
+        return {"state": "failed", "env_steps": steps, "target": target, "reason": reason}
     if os.path.isdir(os.path.join(d, "checkpoints")):
         from hepn_jax.train import checkpoint as ckpt
         if ckpt.latest_step(os.path.join(d, "checkpoints")) is not None:
@@ -130,6 +138,28 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')} x{len(jax.devices())} on {platform.node()}"
 
 
+def _rows_members_first(metrics: dict, members: list[dict]):
+    """Metric rows of one chunk from ``members_chunk`` output, whose arrays are (M, chunk):
+    ``jit(vmap(update_chunk))`` puts the member axis first. One dict per (update, member)."""
+    import numpy as np
+    host = {k: np.asarray(v) for k, v in metrics.items()}
+    m, chunk = host["update"].shape
+    if m != len(members):
+        raise RuntimeError(f"metrics of shape {host['update'].shape} do not have the "
+                           f"{len(members)} members first")
+    for t in range(chunk):
+        for j in range(m):
+            yield {**members[j], **{k: float(v[j, t]) for k, v in host.items()}}
+
+
+def _patch_runner_rows() -> None:
+    """Work around hepn_jax.train.runner._rows, which reads the (M, chunk) metrics as
+    (chunk, M): it mislabels members (seed / coefficient) whenever M > 1 and fails when the
+    chunk is longer than M. Reported to the trainer's owner; harmless once fixed there."""
+    from hepn_jax.train import runner
+    runner._rows = _rows_members_first
+
+
 def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
           on_block=None, max_seconds: float | None = None) -> str:
     """Bring ``spec`` to its budget; returns 'done', 'skipped', 'busy' or 'paused'.
@@ -146,6 +176,7 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
         return "busy"
     try:
         from hepn_jax.train.runner import Runner, open_run
+        _patch_runner_rows()
         t_start = time.time()
         if st["state"] == "partial":
             runner = open_run(d, total_steps=spec.total_steps, progress=False)
@@ -216,3 +247,97 @@ def export_members(runner, spec) -> list[str]:
         export.export_actor(os.path.join(runner.run_dir, "actors", name), runner.config, params)
         names.append(name)
     return names
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a live process (Linux /proc), NaN if unreadable."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def spec_to_json(spec) -> str:
+    import dataclasses
+    return json.dumps(dataclasses.asdict(spec))
+
+
+def spec_from_json(text: str):
+    from studies.plan import RunSpec
+    d = json.loads(text)
+    return RunSpec(**{**d, "seeds": tuple(d["seeds"]), "coefs": tuple(d["coefs"])})
+
+
+def train_isolated(spec, root: str, log_path: str | None = None, on_poll=None,
+                   max_seconds: float | None = None, poll_s: float = 30.0,
+                   stall_s: float = STALL_S) -> str:
+    """:func:`train` in a child process, watched: a child that crashes, or that stops using the
+    CPU for ``stall_s`` (a hung XLA execution), is ended and the run is marked failed
+    (``failed.json``) so the queue moves on. ``on_poll()`` runs in this process every poll."""
+    import subprocess
+    import sys
+    if status(spec, root)["state"] in ("done", "failed"):
+        return "skipped"
+    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                          "reproduce.py")
+    cmd = [sys.executable, script, "_run", "--root", root, "--spec", spec_to_json(spec)]
+    if log_path:
+        cmd += ["--log", log_path]
+    if max_seconds is not None:
+        cmd += ["--max-seconds", str(max_seconds)]
+    err_path = os.path.join(spec.directory(root), "stderr.txt")
+    os.makedirs(spec.directory(root), exist_ok=True)
+    with open(err_path, "a") as err:
+        child = subprocess.Popen(cmd, stderr=err)
+        last_cpu, last_change = 0.0, time.time()
+        while child.poll() is None:
+            time.sleep(poll_s)
+            cpu = _cpu_seconds(child.pid)
+            if cpu == cpu and cpu > last_cpu + 2.0:
+                last_cpu, last_change = cpu, time.time()
+            elif time.time() - last_change > stall_s:
+                child.kill()
+                child.wait()
+                _fail(spec, root, log_path, f"stalled: no CPU use for {stall_s:.0f}s "
+                                            f"(hung execution) after {last_cpu:.0f} CPU s")
+                return "failed"
+            if on_poll is not None:
+                on_poll()
+    codes = {0: "done", 3: "busy", 4: "paused", 5: "skipped"}
+    if child.returncode in codes:
+        return codes[child.returncode]
+    with open(err_path) as f:
+        tail = f.read()[-1500:]
+    _fail(spec, root, log_path, f"exit code {child.returncode}: {tail.strip()[-600:]}")
+    return "failed"
+
+
+def _fail(spec, root, log_path, reason: str) -> None:
+    release_any(spec.directory(root))
+    with open(os.path.join(spec.directory(root), FAILED), "w") as f:
+        json.dump({"reason": reason, "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                   "env_steps": last_logged_steps(spec.directory(root))}, f, indent=1)
+    log(log_path, f"{spec.run_id}: FAILED ({reason.splitlines()[0][:200]}); delete "
+                  f"{os.path.join(spec.directory(root), FAILED)} to retry")
+
+
+def release_any(run_dir: str) -> None:
+    """Remove the lock of a child that was killed (its pid is gone)."""
+    path = os.path.join(run_dir, LOCK)
+    try:
+        with open(path) as f:
+            pid = int(f.read().strip() or 0)
+        if not pid or not _alive(pid):
+            os.remove(path)
+    except (OSError, ValueError):
+        pass
+
+
+def child_main(root: str, spec_json: str, log_path: str | None, max_seconds: float | None) -> int:
+    """Entry of the training child (``reproduce.py _run``): exit 0 done, 3 busy, 4 paused,
+    5 skipped; an exception exits non-zero with its traceback on stderr."""
+    spec = spec_from_json(spec_json)
+    result = train(spec, root, log_path, max_seconds=max_seconds)
+    return {"done": 0, "busy": 3, "paused": 4, "skipped": 5}[result]

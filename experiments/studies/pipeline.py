@@ -52,9 +52,17 @@ def stages_for(study: str, tasks) -> list[tuple[str, str]]:
 
 
 def items(stages, scale: str) -> list[Item]:
+    """Queue items of ``stages``; the agent-count stages are expanded together, N by N over
+    their tasks (so the N = 30 runs come last)."""
     out, seen = [], set()
+    agent_tasks = [t for s, t in stages if s == "agents"]
     for study, task in stages:
-        specs = [s for _, s in plan.runs_for(study, [task], scale)]
+        if study == "agents":
+            if task != agent_tasks[0]:
+                continue
+            specs = [s for _, s in plan.runs_for("agents", agent_tasks, scale)]
+        else:
+            specs = [s for _, s in plan.runs_for(study, [task], scale)]
         for spec in specs:
             if spec.run_id not in seen:
                 seen.add(spec.run_id)
@@ -69,13 +77,16 @@ def _eval_marker(root, item) -> str:
 
 
 def finished(item: Item, root: str) -> bool:
+    """Nothing left to do now: done, or failed (a failed run waits for a person)."""
     if item.kind == "train":
-        return execute.status(item.spec, root)["state"] == "done"
+        return execute.status(item.spec, root)["state"] in ("done", "failed")
     return os.path.exists(_eval_marker(root, item)) and ready(item, root)
 
 
 def ready(item: Item, root: str) -> bool:
-    return all(execute.status(s, root)["state"] == "done" for s in item.needs)
+    """An evaluation can run once none of its runs is still to be trained (failed ones are
+    reported as such)."""
+    return all(execute.status(s, root)["state"] in ("done", "failed") for s in item.needs)
 
 
 def refresh(study: str, root: str, tasks, scale: str, log_path=None) -> None:
@@ -104,7 +115,7 @@ def work(queue: list[Item], root: str, scale: str, tasks_of: dict, report_studie
          refresh_s: float = 600.0, poll_s: float = 60.0, deadline: float | None = None,
          name: str = "worker", results_path: str | None = None) -> dict:
     """Process ``queue`` until it is finished (or ``deadline``, a time.time()); returns counts."""
-    counts = {"trained": 0, "evaluated": 0, "skipped": 0}
+    counts = {"trained": 0, "evaluated": 0, "skipped": 0, "failed": 0}
     last = {"t": 0.0}
 
     def log_for(study):
@@ -151,12 +162,12 @@ def work(queue: list[Item], root: str, scale: str, tasks_of: dict, report_studie
             studies = sorted({s for s in tasks_of if any(
                 sp.run_id == it.spec.run_id for _, sp in plan.runs_for(s, tasks_of[s], scale))})
             remaining = None if deadline is None else max(60.0, deadline - time.time())
-            result = execute.train(it.spec, root, log_for(it.study),
-                                   on_block=lambda st=studies: touch_reports(st),
-                                   max_seconds=remaining)
+            result = execute.train_isolated(it.spec, root, log_for(it.study),
+                                            on_poll=lambda st=studies: touch_reports(st),
+                                            max_seconds=remaining)
             if result == "busy":
                 continue
-            counts["trained" if result == "done" else "skipped"] += 1
+            counts[{"done": "trained", "failed": "failed"}.get(result, "skipped")] += 1
             touch_reports(studies, force=True)
             took = True
             break

@@ -43,6 +43,8 @@ def run_summary(spec, root) -> dict:
 def _flag(st: dict) -> str:
     if st["state"] == "done":
         return ""
+    if st["state"] == "failed":
+        return f" (FAILED: {st.get('reason', '')[:80]})"
     if st["env_steps"] == 0:
         return " (not run)"
     return f" (partial: {st['env_steps'] / 1000:.0f}k of {st['target'] / 1000:.0f}k)"
@@ -52,7 +54,7 @@ def _cell(summary: dict, key: str = "converged", digits: int = 1) -> tuple[str, 
     vals = [m[key] for m in summary["members"].values()]
     mean, std, n = an.mean_std(vals)
     if n == 0:
-        return "not run", mean, std, 0
+        return ("FAILED" if summary["status"]["state"] == "failed" else "not run"), mean, std, 0
     return f"{an.fmt(mean, std, digits)} (n={n}){_flag(summary['status'])}", mean, std, n
 
 

@@ -90,8 +90,8 @@ def _plan_md(rows) -> str:
 def _study_section(study: str, root: str, rel: str) -> str:
     table, figs = STUDY_FILES[study]
     base = os.path.join(root, study)
-    out = [f"### {study}\n", f"Paper: {paper.CLAIMS.get(study, 'beyond the paper (zero-shot '
-                                                             'transfer across N).')}\n"]
+    claim = paper.CLAIMS.get(study, "beyond the paper (zero-shot transfer across N).")
+    out = [f"### {study}\n", f"Paper: {claim}\n"]
     path = os.path.join(base, table)
     if os.path.exists(path):
         with open(path) as f:

@@ -43,8 +43,9 @@ import jax
 import jax.numpy as jnp
 
 def silu(x: jax.Array) -> jax.Array:
-    """x * sigmoid(x) written with tanh: the same function, but XLA:CPU vectorises tanh, while
-    its logistic / exp-divide form of sigmoid ran ~10x slower on the edge tensors (profiled)."""
+    """x * sigmoid(x), with sigmoid(x) = (1 + tanh(x / 2)) / 2: the same function. (On XLA:CPU the
+    profiled edge-tensor pass cost about the same as the logistic form; kept for its simple
+    derivative.)"""
     return x * (0.5 + 0.5 * jnp.tanh(0.5 * x))
 
 
@@ -66,13 +67,8 @@ def column_sq_dists(x: jax.Array) -> jax.Array:
     return jnp.sum(diff * diff, axis=-2)
 
 
-def inverse_degree(adj: jax.Array, eps: float) -> jax.Array:
-    """1 / max(sum_j A_ij, eps), shape (N,): finite for isolated agents."""
-    return 1.0 / jnp.maximum(jnp.sum(adj, axis=-1), eps)
-
-
 def _edge_stage(act, coord_hidden: int, a, b, c, d, adj, wm, bm, w2m, b2m):
-    """Everything edge-sized, fused: returns node-level sums only.
+    """Everything edge-sized (one graph), kept in one function so it can be rematerialised.
 
     a (N, E) incl. bias, b (N, E), c (M, E), d (N, N, M), adj (N, N);
     phi_m maps s (E) -> k outputs via wm (E, C|k), bm, and (if coord_hidden) w2m (C, k), b2m.

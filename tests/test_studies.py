@@ -1,0 +1,96 @@
+"""The study infrastructure of experiments/ without training: plans, measures, locks, reports."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
+
+from studies import analysis, execute, pipeline, plan, results_md  # noqa: E402
+
+
+def test_every_method_of_a_study_gets_the_same_budget_seeds_and_hparams():
+    for study in ("main", "ablation", "agents"):
+        for task in plan.TASKS:
+            specs = [s for _, s in plan.runs_for(study, [task])]
+            assert len({(s.total_steps, s.seeds) for s in specs}) == 1
+            hps = {json.dumps(h.to_dict(), sort_keys=True) for s in specs for _, h in s.members()}
+            assert len(hps) == 1
+            cfgs = {json.dumps({**s.config().to_dict(), "method": None, "num_agents": None},
+                               sort_keys=True) for s in specs}
+            assert len(cfgs) == 1
+
+
+def test_issue_budgets():
+    assert plan.budget("main", "rendezvous") == plan.Budget(400_000, (0, 1, 2, 3, 4), 150_000)
+    for task in ("pursuit", "collection"):
+        b = plan.budget("main", task)
+        assert b.total_steps >= 600_000 and len(b.seeds) >= 3
+    with pytest.raises(ValueError, match="scale"):
+        plan.budget("main", "rendezvous", "huge")
+    with pytest.raises(ValueError, match="study"):
+        plan.runs_for("nonsense")
+
+
+def test_runs_are_shared_between_studies():
+    main = {m: s.run_id for m, s in plan.runs_for("main", ["rendezvous"])}
+    abl = {m: s.run_id for m, s in plan.runs_for("ablation", ["rendezvous"])}
+    assert abl["hepn"] == main["hepn"]
+    assert abl["gpn"] == main["graphsage"]            # the paper's GPN row is GraphSAGE
+    queue = pipeline.items(pipeline.stages_for("all", plan.TASKS), "paper")
+    ids = [it.name for it in queue if it.kind == "train"]
+    assert len(ids) == len(set(ids))                  # each run trained once
+    assert ids[:5] == [main[m] for m in plan.MAIN_METHODS]   # Rendezvous main comes first
+    agents = [it for it in queue if it.kind == "train" and it.study == "agents"]
+    assert {it.spec.num_agents for it in agents[-15:]} == {30}  # the N = 30 runs come last
+
+
+def test_sweep_members_are_coefficient_major_in_one_run():
+    (_, spec), = plan.runs_for("sensitivity", ["rendezvous"])
+    members = spec.members()
+    assert len(members) == len(plan.COEFS) * len(spec.seeds)
+    assert [h.partition_coef for _, h in members[:len(spec.seeds)]] == [0.0] * len(spec.seeds)
+    assert [s for s, _ in members[:len(spec.seeds)]] == list(spec.seeds)
+
+
+def test_converged_and_checkpoint_measures():
+    y = np.array([np.nan, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0])
+    x = np.arange(len(y)) * 100.0
+    assert analysis.converged(y, total_updates=20) == pytest.approx(9.5)   # last 10% = 2 updates
+    assert analysis.at_steps(x, y, 450) == pytest.approx(np.mean([0, 1, 2, 3]))
+    assert np.isnan(analysis.at_steps(x, y, -1))
+    s = analysis.smooth(np.array([1.0, 3.0, np.nan, 5.0]), k=2)
+    assert s.tolist() == [1.0, 2.0, 3.0, 5.0]
+
+
+def test_lock_is_exclusive_and_stale_locks_are_taken_over(tmp_path):
+    d = str(tmp_path / "run")
+    assert execute.acquire(d)
+    child = subprocess.run([sys.executable, "-c", f"import sys; sys.path.insert(0, "
+                            f"{os.path.join(os.path.dirname(__file__), '..', 'experiments')!r});"
+                            f"from studies import execute; print(execute.acquire({d!r}))"],
+                           capture_output=True, text=True, check=True)
+    assert child.stdout.strip() == "False"            # held by this live process
+    execute.release(d)
+    with open(os.path.join(d, execute.LOCK), "w") as f:
+        f.write("999999999")                          # no such process
+    assert execute.acquire(d)
+    execute.release(d)
+    assert not os.path.exists(os.path.join(d, execute.LOCK))
+
+
+def test_status_and_results_md_of_an_empty_store(tmp_path):
+    spec = plan.runs_for("main", ["rendezvous"])[0][1]
+    assert execute.status(spec, str(tmp_path))["state"] == "new"
+    os.makedirs(spec.directory(str(tmp_path)))
+    with open(os.path.join(spec.directory(str(tmp_path)), execute.FAILED), "w") as f:
+        json.dump({"reason": "stalled"}, f)
+    assert execute.status(spec, str(tmp_path))["state"] == "failed"
+    path = results_md.write(str(tmp_path), str(tmp_path / "RESULTS.md"))
+    text = open(path).read()
+    assert "0 of" in text and "Not run yet" in text and "not measured" in text
+    spec2 = execute.spec_from_json(execute.spec_to_json(spec))
+    assert spec2 == spec
