@@ -32,7 +32,7 @@ from hepn_jax.envs.base import Obs
 
 HPARAMS = {"partition_coef": 0.1}
 VARIANTS = {   # name -> HEPN config overrides (the optimisation log's switches)
-    "hepn, edge stage recomputed (remat)": {"remat_edges": True},
+    "hepn, edge stage stored (no remat)": {"remat_edges": False},
     "hepn, edge width 64": {"edge_width": 64},
     "hepn, phi_m with hidden 32": {"coord_hidden": 32},
     "hepn, edge width 16": {"edge_width": 16},

@@ -51,7 +51,8 @@ def parse(argv=None):
     return ap.parse_args(argv)
 
 
-THROUGHPUT_SPLIT = (("hepn", "mlp", "gcs", "graphsage"), ("epn", "hpn", "esp"))
+# GCS is not measured: its vmapped Trainer.init hangs in this checkout (see RESULTS.md)
+THROUGHPUT_SPLIT = (("hepn", "mlp", "graphsage"), ("epn", "hpn", "esp"))
 
 
 def results_path(root: str) -> str:

@@ -280,7 +280,7 @@ def test_invalid_config_raises_before_compile():
 
 def test_options_sum_pooling_matrix_mixing_equivariant():
     config = dict(pooling="sum", mixing="matrix", coord_hidden=8, x_scale=0.5,
-                  log_invariants=False, remat_edges=True)
+                  log_invariants=False, remat_edges=False)
     batch, num_agents, dim = SHAPE_3D
     obs = batch_obs(jax.random.PRNGKey(51), batch, num_agents, dim)
     q = orthogonal_batch(jax.random.PRNGKey(52), batch, dim)

@@ -29,10 +29,25 @@ CHECKPOINT_WINDOW = 5
 
 
 def read_jsonl(path: str) -> list[dict]:
+    """Rows of a Runner metrics file: the CSV twin of ``path`` when it exists (the CSVs are
+    what the repository keeps), else the JSONL itself; numbers come back as floats/ints."""
+    csv_path = os.path.splitext(path)[0] + ".csv"
+    if os.path.exists(csv_path):
+        with open(csv_path, newline="") as f:
+            return [{k: _number(k, v) for k, v in r.items()} for r in csv.DictReader(f)]
     if not os.path.exists(path):
         return []
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def _number(key: str, value: str):
+    if key in ("member", "seed"):
+        return int(float(value))
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return value
 
 
 def member_series(rows: list[dict], y: str = "episode_return") -> dict:

@@ -42,10 +42,12 @@ def behaviour(root, tasks, scale, log_path=None) -> float:
     base = os.path.join(root, "behaviour")
     length, steps, episodes = _length(scale)
     spent, csv_rows, table = 0.0, [], []
-    values = {}
+    values, missing = {}, {}
     for task in tasks:
         for m, spec in plan.runs_for("behaviour", [task], scale):
-            if execute.status(spec, root)["state"] != "done":
+            state = execute.status(spec, root)["state"]
+            if state != "done":
+                missing[(task, m)] = "FAILED" if state == "failed" else "not run"
                 continue
             d = spec.directory(root)
             rows, dt, new = _cached(os.path.join(base, "evals", f"{spec.run_id}.json"),
@@ -68,7 +70,8 @@ def behaviour(root, tasks, scale, log_path=None) -> float:
             got = values.get((task, m))
             ref = paper.TABLE3[m][task]
             for i in range(3):
-                ours = an.fmt(got[i][0], got[i][1], 1) if got else "not run"
+                ours = an.fmt(got[i][0], got[i][1], 1) if got else missing.get((task, m),
+                                                                                 "not run")
                 row.append(f"{ours} / paper {ref[i]}")
         table.append(row)
     header = ["model"] + [f"{paper.TASK_NAMES[t]} {name}" for t in tasks
@@ -109,10 +112,11 @@ def transfer(root, tasks, scale, log_path=None) -> float:
     for task in tasks:
         series = {}
         for m, spec in plan.runs_for("transfer", [task], scale):
-            if execute.status(spec, root)["state"] != "done":
+            state = execute.status(spec, root)["state"]
+            if state != "done":
                 series[paper.METHOD_NAMES[m]] = [(float("nan"), float("nan"))] * len(counts)
                 table.append([paper.TASK_NAMES[task], paper.METHOD_NAMES[m]]
-                             + ["not run"] * len(counts))
+                             + ["FAILED" if state == "failed" else "not run"] * len(counts))
                 continue
             d = spec.directory(root)
             cells, points = [], []

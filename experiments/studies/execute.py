@@ -19,7 +19,7 @@ import time
 LOCK = ".lock"
 FAILED = "failed.json"          # written when a run crashed or stalled; delete it to retry
 # a child that used < 2 s of CPU in this long is stalled (env HEPN_STALL_S overrides)
-STALL_S = float(os.environ.get("HEPN_STALL_S", 600))
+STALL_S = float(os.environ.get("HEPN_STALL_S", 300))
 
 
 def log(path: str | None, msg: str) -> None:

@@ -72,7 +72,7 @@ def base_config(task: str, method: str, num_agents: int, total_steps: int,
     """The schedule every method shares (trainer defaults plus evaluation/checkpoint cadence)."""
     common = dict(task=task, method=method, num_agents=num_agents, total_steps=total_steps,
                   eval_every=10, eval_envs=16, eval_length=300, eval_metric_steps=(50, 100, 200),
-                  checkpoint_every=10, keep_checkpoints=1)
+                  checkpoint_every=5, keep_checkpoints=1)
     if scale == "tiny":
         common.update(num_envs=4, rollout_length=20, episode_length=20, num_epochs=2,
                       eval_every=2, eval_envs=2, eval_length=30, eval_metric_steps=(5, 10, 20),

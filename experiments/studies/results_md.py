@@ -60,7 +60,7 @@ def plan_rows(root: str, scale: str = "paper", workers: int = 2) -> list[dict]:
         left = max(0, st["target"] - st["env_steps"]) * members
         hours = left / rate / 3600 if rate else None
         start = None
-        if st["state"] != "done" and hours is not None:
+        if st["state"] not in ("done", "failed") and hours is not None:
             w = min(range(workers), key=lambda i: free[i])
             start = free[w]
             free[w] += hours
@@ -78,12 +78,19 @@ def _plan_md(rows) -> str:
              "|---|---|---|---|---|---|---|---|"]
     for i, r in enumerate(rows, 1):
         rate = f"{r['rate']:,.0f} ({r['rate_source']})" if r["rate"] else "not measured"
-        left = "done" if r["state"] == "done" else (f"{r['hours_left']:.2f}"
-                                                    if r["hours_left"] is not None else "?")
+        left = r["state"] if r["state"] in ("done", "failed") else (
+            f"{r['hours_left']:.2f}" if r["hours_left"] is not None else "?")
         eta = f"{r['eta_h']:.1f}" if r["eta_h"] is not None else ""
         lines.append(f"| {i} | {r['stage']} | `{r['run']}` | {r['members']} | "
                      f"{r['done_steps']:,} / {r['target']:,} ({r['state']}) | {rate} | {left} | "
                      f"{eta} |")
+    todo = [r for r in rows if r["state"] not in ("done", "failed")]
+    known = [r["hours_left"] for r in todo if r["hours_left"] is not None]
+    finish = max([r["eta_h"] for r in todo if r["eta_h"] is not None], default=0.0)
+    lines.append(f"\nRemaining: {len(todo)} runs, {sum(known):.1f} worker-hours for the "
+                 f"{len(known)} with a rate; about {finish:.1f} h of wall-clock with 2 workers"
+                 + (f" ({len(todo) - len(known)} runs without a rate not counted)"
+                    if len(known) < len(todo) else "") + ".")
     return "\n".join(lines) + "\n"
 
 
@@ -104,9 +111,9 @@ def _study_section(study: str, root: str, rel: str) -> str:
         for pattern in figs:
             name = pattern.format(t=t)
             if os.path.exists(os.path.join(base, name)):
-                shown.append(f"[{name}]({rel}/{study}/{name})")
+                shown.append(f"![{name}]({rel}/{study}/{name})")
     if shown:
-        out.append("Figures: " + ", ".join(shown) + "\n")
+        out.append(" ".join(shown) + "\n")
     timing = os.path.join(base, "timing.json")
     if os.path.exists(timing):
         with open(timing) as f:

@@ -30,9 +30,9 @@ Choices made where the paper and spec are silent:
   finite values and gradients.
 * All node-wise projections of h (phi_e's h_i and h_j parts, phi_x's and phi_h's first layers)
   run as ONE matmul, and phi_h's message part is composed with phi_e's output layer too.
-* ``remat_edges=True`` runs the edge stage (everything N x N x E) under ``jax.checkpoint`` so the
-  backward pass recomputes it instead of storing it. Off by default: on CPU the recomputed
-  activation cost more than the stored tensor (profiled; see experiments/bench_nets.py).
+* ``remat_edges=True`` (default) runs the edge stage (everything N x N x E) under
+  ``jax.checkpoint``, so the backward pass recomputes it instead of storing it: less memory, and
+  in interleaved CPU A/B timings as fast or faster than storing (experiments/bench_nets.py).
 """
 from __future__ import annotations
 
@@ -98,7 +98,7 @@ class EGNLayer(nn.Module):
     out_channels: int | None = None
     activation: str = "silu"
     log_invariants: bool = True
-    remat_edges: bool = False
+    remat_edges: bool = True
     degree_eps: float = 1e-6
 
     def _dense(self, name: str, fan_in: int, fan_out: int, bias_init=nn.initializers.zeros):

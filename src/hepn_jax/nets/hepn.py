@@ -65,7 +65,7 @@ class HEPNConfig:
     hierarchical: bool = True      # False: EPN
     x_scale: float = 1.0           # multiplies obs.x before anything else
     log_invariants: bool = True    # log1p on squared distances / norms fed to MLPs
-    remat_edges: bool = False      # recompute the edge stage in the backward pass
+    remat_edges: bool = True       # recompute the edge stage in the backward pass
     partition_eps: float = 1e-8
 
     def validate(self) -> "HEPNConfig":

@@ -7,8 +7,10 @@
   checkpoints) in one of three modes: ``single`` (one process, one device), ``shard`` (one
   process, the member axis sharded over the devices it sees) or ``processes`` (the grid split over
   P worker processes, each pinned to one core, results merged). ``auto`` picks ``processes`` when
-  there are >= 2 members and >= 2 cores: on the 2-core development machine that was the fastest
-  (experiments/bench_train.py measures the three; table in experiments/results/bench_train.md).
+  there are >= 2 members and >= 2 cores: on the 2-core development machine the calibration
+  note measured two pinned single-core processes at 1.2-1.45x one process and sharding over 2
+  forced host devices at 1.0-1.25x (experiments/bench_train.py measures the three modes; see
+  experiments/results/bench_train.md for what could be measured here).
 
 Member order: coefficient-major, ``member = coef_index * len(seeds) + seed_index``.
 """
