@@ -15,13 +15,26 @@ from studies import analysis, execute, pipeline, plan, results_md  # noqa: E402
 def test_every_method_of_a_study_gets_the_same_budget_seeds_and_hparams():
     for study in ("main", "ablation", "agents"):
         for task in plan.TASKS:
-            specs = [s for _, s in plan.runs_for(study, [task])]
-            assert len({(s.total_steps, s.seeds) for s in specs}) == 1
-            hps = {json.dumps(h.to_dict(), sort_keys=True) for s in specs for _, h in s.members()}
-            assert len(hps) == 1
-            cfgs = {json.dumps({**s.config().to_dict(), "method": None, "num_agents": None},
-                               sort_keys=True) for s in specs}
-            assert len(cfgs) == 1
+            specs = [(m, s) for m, s in plan.runs_for(study, [task])]
+            for n in {s.num_agents for _, s in specs}:
+                at_n = [(m, s) for m, s in specs if s.num_agents == n]
+                seeds = {}
+                for m, s in at_n:
+                    seeds.setdefault(m, []).extend(s.seeds)
+                assert len({tuple(sorted(v)) for v in seeds.values()}) == 1, (study, task, n)
+                assert len({s.total_steps for _, s in at_n}) == 1
+                hps = {json.dumps(h.to_dict(), sort_keys=True) for _, s in at_n
+                       for _, h in s.members()}
+                assert len(hps) == 1
+                cfgs = {json.dumps({**s.config().to_dict(), "method": None}, sort_keys=True)
+                        for _, s in at_n}
+                assert len(cfgs) == 1
+
+
+def test_large_n_runs_train_one_seed_per_program():
+    big = [s for _, s in plan.runs_for("agents", ["rendezvous"]) if s.num_agents == 30]
+    assert big and all(len(s.seeds) == 1 for s in big)
+    assert len({s.run_id for s in big}) == len(big)
 
 
 def test_issue_budgets():

@@ -47,6 +47,10 @@ def test_resume_is_exact(full_run, tmp_path):
     rows_a, rows_b = read_rows(os.path.join(d, "metrics.jsonl")), read_rows(os.path.join(d_full, "metrics.jsonl"))
     assert len(rows_a) == len(rows_b) == 4 * len(MEMBERS)
     assert json.dumps(rows_a, sort_keys=True) == json.dumps(rows_b, sort_keys=True)
+    # one row per (update, member), labelled with the member's own seed and coefficient
+    assert [(r["update"], r["member"], r["seed"]) for r in rows_a] == \
+        [(u, j, s) for u in (1, 2, 3, 4) for j, (s, _) in enumerate(MEMBERS)]
+    assert rows_a[1]["entropy"] != rows_a[0]["entropy"]
     for name in ("config.json", "metrics.csv", "eval.csv"):
         assert os.path.exists(os.path.join(d, name))
 

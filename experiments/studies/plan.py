@@ -100,6 +100,8 @@ class RunSpec:
     def run_id(self) -> str:
         steps = f"{self.total_steps // 1000}k" if self.total_steps >= 1000 else f"{self.total_steps}"
         rid = f"{self.task}-{self.method}-N{self.num_agents}-{steps}-s{len(self.seeds)}"
+        if len(self.seeds) == 1:
+            rid += f"-seed{self.seeds[0]}"
         if self.coefs:
             rid += "-sweep" + "_".join(f"{c:g}" for c in self.coefs)
         return rid + ("-tiny" if self.scale == "tiny" else "")
@@ -119,15 +121,21 @@ class RunSpec:
         return os.path.join(root, "runs", self.run_id)
 
 
-def _spec(study, task, method, n, scale, coefs=()):
+def _spec(study, task, method, n, scale, coefs=(), seeds=None):
     b = budget(study, task, scale)
-    return RunSpec(task=task, method=ALIASES.get(method, method), num_agents=n, seeds=b.seeds,
+    return RunSpec(task=task, method=ALIASES.get(method, method), num_agents=n,
+                   seeds=tuple(seeds) if seeds is not None else b.seeds,
                    total_steps=b.total_steps, scale=scale, coefs=tuple(coefs))
+
+
+# At N = 30 the EGN edge tensors (N x N per graph) of 3 vmapped seeds need ~20 GB in one
+# program (measured 3.8 GB for 5 seeds at N = 10); such runs train one seed per program.
+SPLIT_SEEDS_FROM_N = 30
 
 
 def _n(n: int, scale: str) -> int:
     """Tiny scale keeps N small (compile and run time) but distinct per count."""
-    return n if scale == "paper" else {5: 4, 10: 5, 15: 6, 20: 6, 30: 7, 50: 8}.get(n, n)
+    return n if scale == "paper" else {5: 4, 10: 5, 15: 6, 20: 7, 30: 8, 50: 9}.get(n, n)
 
 
 def runs_for(study: str, tasks=TASKS, scale: str = "paper") -> list[tuple[str, RunSpec]]:
@@ -152,7 +160,12 @@ def runs_for(study: str, tasks=TASKS, scale: str = "paper") -> list[tuple[str, R
     if study == "agents":        # every task at one N before the next N: N = 30 runs come last
         for n in AGENT_COUNTS:
             for task in tasks:
-                out += [(m, _spec("agents", task, m, _n(n, scale), scale)) for m in MAIN_METHODS]
+                for m in MAIN_METHODS:
+                    if n >= SPLIT_SEEDS_FROM_N:
+                        out += [(m, _spec("agents", task, m, _n(n, scale), scale, seeds=(s,)))
+                                for s in budget("agents", task, scale).seeds]
+                    else:
+                        out.append((m, _spec("agents", task, m, _n(n, scale), scale)))
     return out
 
 

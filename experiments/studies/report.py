@@ -266,15 +266,24 @@ def report_agents(root, tasks, scale):
     """Table 2: converged return of the five methods at N = 5, 15, 20, 30, next to the paper."""
     base = os.path.join(root, "agents")
     specs = plan.runs_for("agents", tasks, scale)
-    cells, csv_rows = {}, []
-    for m, spec in specs:
+    groups, csv_rows = {}, []
+    for m, spec in specs:          # N = 30 runs are one run per seed: merge them per cell
         summ = run_summary(spec, root)
-        cells[(spec.task, spec.num_agents, m)] = _cell(summ)
+        g = groups.setdefault((spec.task, spec.num_agents, m), {"members": {}, "states": []})
         for mem in summ["members"].values():
+            g["members"][len(g["members"])] = mem
             csv_rows.append({"task": spec.task, "num_agents": spec.num_agents, "method": m,
-                             "seed": mem["seed"], "converged_return": mem["converged"],
+                             "run": spec.run_id, "seed": mem["seed"],
+                             "converged_return": mem["converged"],
                              "env_steps": int(mem["env_steps"]),
                              "state": summ["status"]["state"]})
+        g["states"].append(summ["status"])
+    cells = {}
+    for key, g in groups.items():
+        states = g["states"]
+        worst = next((s for s in states if s["state"] == "failed"), None) or \
+            next((s for s in states if s["state"] != "done"), None) or states[0]
+        cells[key] = _cell({"members": g["members"], "status": worst})
     an.write_csv(os.path.join(base, "table2.csv"), csv_rows)
     counts = sorted({s.num_agents for _, s in specs})
     rows = []

@@ -209,7 +209,9 @@ class Runner:
             for i in range(todo):
                 t0 = time.perf_counter()
                 state, metrics = self._chunk(self.state, self.hparams)
-                metrics = jax.device_get(metrics)
+                # vmap puts the member axis first: (M, chunk) -> (chunk, M)
+                metrics = {k: np.swapaxes(np.asarray(v), 0, 1)
+                           for k, v in jax.device_get(metrics).items()}
                 dt = time.perf_counter() - t0
                 self._check_finite(metrics)
                 self.state = state
