@@ -138,28 +138,6 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')} x{len(jax.devices())} on {platform.node()}"
 
 
-def _rows_members_first(metrics: dict, members: list[dict]):
-    """Metric rows of one chunk from ``members_chunk`` output, whose arrays are (M, chunk):
-    ``jit(vmap(update_chunk))`` puts the member axis first. One dict per (update, member)."""
-    import numpy as np
-    host = {k: np.asarray(v) for k, v in metrics.items()}
-    m, chunk = host["update"].shape
-    if m != len(members):
-        raise RuntimeError(f"metrics of shape {host['update'].shape} do not have the "
-                           f"{len(members)} members first")
-    for t in range(chunk):
-        for j in range(m):
-            yield {**members[j], **{k: float(v[j, t]) for k, v in host.items()}}
-
-
-def _patch_runner_rows() -> None:
-    """Work around hepn_jax.train.runner._rows, which reads the (M, chunk) metrics as
-    (chunk, M): it mislabels members (seed / coefficient) whenever M > 1 and fails when the
-    chunk is longer than M. Reported to the trainer's owner; harmless once fixed there."""
-    from hepn_jax.train import runner
-    runner._rows = _rows_members_first
-
-
 def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
           on_block=None, max_seconds: float | None = None) -> str:
     """Bring ``spec`` to its budget; returns 'done', 'skipped', 'busy' or 'paused'.
@@ -176,7 +154,6 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
         return "busy"
     try:
         from hepn_jax.train.runner import Runner, open_run
-        _patch_runner_rows()
         t_start = time.time()
         if st["state"] == "partial":
             runner = open_run(d, total_steps=spec.total_steps, progress=False)
