@@ -312,8 +312,8 @@ class Trainer:
 
     @functools.cached_property
     def members_chunk(self):
-        """``jit(vmap(update_chunk))``; the input state is donated."""
-        return jax.jit(jax.vmap(self.update_chunk), donate_argnums=0)
+        """``jit(vmap(update_chunk))`` (no buffer donation: see the report on CPU hangs)."""
+        return jax.jit(jax.vmap(self.update_chunk))
 
     @functools.cached_property
     def members_evaluate(self):
