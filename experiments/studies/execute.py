@@ -107,6 +107,19 @@ def status(spec, root: str) -> dict:
     return {"state": "new", "env_steps": 0, "target": target}
 
 
+STALE = ("metrics.csv", "metrics.jsonl", "eval.csv", "eval.jsonl", "timing.json", "summary.json")
+
+
+def clear_stale(run_dir: str) -> None:
+    """Remove what an earlier attempt without a usable checkpoint left (for example the metrics
+    CSV of a partial run in a fresh checkout, whose checkpoints are not in git), so a restart
+    does not append to it."""
+    for name in STALE:
+        path = os.path.join(run_dir, name)
+        if os.path.exists(path):
+            os.remove(path)
+
+
 def last_logged_steps(run_dir: str) -> int:
     path = os.path.join(run_dir, "metrics.csv")
     if not os.path.exists(path):
@@ -129,6 +142,27 @@ def _timing(run_dir: str) -> dict:
 
 def wall_seconds(run_dir: str) -> float:
     return float(sum(s["wall_s"] for s in _timing(run_dir)["sessions"]))
+
+
+def code_version() -> dict:
+    """The commit and a SHA-256 of every source file of hepn_jax, recorded with each session,
+    so results can be matched to the code that produced them (the work tree may be ahead of
+    the commit)."""
+    import hashlib
+    import subprocess
+    src = os.path.dirname(os.path.abspath(__import__("hepn_jax").__file__))
+    h = hashlib.sha256()
+    for folder, _, files in sorted(os.walk(src)):
+        for name in sorted(files):
+            if name.endswith(".py"):
+                with open(os.path.join(folder, name), "rb") as f:
+                    h.update(name.encode() + f.read())
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=src, capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return {"commit": commit, "src_sha256": h.hexdigest()[:16]}
 
 
 def _device() -> str:
@@ -160,6 +194,7 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
             log(log_path, f"{spec.run_id}: resumed at update {runner.update} "
                           f"({runner.update * runner.config.batch_steps:,} env steps)")
         else:
+            clear_stale(d)
             runner = Runner(spec.config(), spec.members(), d, resume=False, progress=False)
             log(log_path, f"{spec.run_id}: started ({len(runner.members)} members, "
                           f"{runner.config.num_updates} updates of {runner.config.batch_steps} "
@@ -167,7 +202,7 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
         first_update = runner.update
         c = runner.config
         session = {"start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
-                   "device": _device(), "from_update": first_update}
+                   "device": _device(), "from_update": first_update, **code_version()}
         rates, first_chunk = [], None
         paused = False
         while runner.update < c.num_updates:

@@ -26,6 +26,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from hepn_jax.nets.init import haar_orthogonal
+
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.api import Policy
 
@@ -50,11 +52,10 @@ def _rotations2(angles: jax.Array) -> jax.Array:
 def _random_rotations(key: jax.Array, size: int, dim: int) -> jax.Array:
     if dim == 2:
         return _rotations2(jax.random.uniform(key, (size,), maxval=2.0 * math.pi))
-    # Haar SO(dim): QR of a Gaussian with the sign of R's diagonal fixed, then det forced to +1.
-    q, r = jnp.linalg.qr(jax.random.normal(key, (size, dim, dim)))
-    q = q * jnp.sign(jnp.diagonal(r, axis1=-2, axis2=-1))[..., None, :]
-    flip = jnp.where(jnp.linalg.det(q) < 0, -1.0, 1.0)
-    return q.at[..., :, 0].multiply(flip[..., None])
+    # Haar SO(3): a Haar O(3) draw (no LAPACK: see nets/init.py), det forced to +1.
+    q = haar_orthogonal(key, (size, dim, dim))
+    det = jnp.einsum("...i,...i->...", q[..., :, 0], jnp.cross(q[..., :, 1], q[..., :, 2]))
+    return q.at[..., :, 0].multiply(jnp.where(det < 0, -1.0, 1.0)[..., None])
 
 
 def group_elements(dim: int, kind: str = "c4", key: jax.Array | None = None,

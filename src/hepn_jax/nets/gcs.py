@@ -55,6 +55,7 @@ import jax
 import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
+from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.api import Policy, gaussian_entropy, gaussian_log_prob
 from hepn_jax.nets.mlp import HIDDEN_GAIN, MLPCore, dense
 
@@ -74,7 +75,7 @@ class GraphGenerator(nn.Module):
         scores = dense(1, 0.01, "score")(z)[..., 0]
         left = dense(self.hidden, 1.0, "edge_left")(z)
         right = nn.Dense(self.hidden, use_bias=False, name="edge_right",
-                         kernel_init=nn.initializers.orthogonal(1.0))(z)
+                         kernel_init=orthogonal(1.0))(z)
         pair = nn.relu(left[:, None, :] + right[None, :, :])
         logits = dense(1, 0.01, "edge_out")(pair)[..., 0]
         return logits * (1.0 - jnp.eye(flat.shape[0], dtype=logits.dtype)), scores

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
+from hepn_jax.nets.init import orthogonal
 
 ACTIVATIONS: dict[str, Callable] = {"relu": nn.relu, "tanh": jnp.tanh, "silu": nn.silu}
 
@@ -31,7 +32,7 @@ ACTION_GAIN = 0.01
 
 def dense(features: int, gain: float, name: str | None = None) -> nn.Dense:
     """Dense layer with orthogonal kernel (given gain) and zero bias."""
-    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain),
+    return nn.Dense(features, kernel_init=orthogonal(gain),
                     bias_init=nn.initializers.zeros, name=name)
 
 
