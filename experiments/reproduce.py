@@ -51,8 +51,7 @@ def parse(argv=None):
     return ap.parse_args(argv)
 
 
-# GCS is not measured: its vmapped Trainer.init hangs in this checkout (see RESULTS.md)
-THROUGHPUT_SPLIT = (("hepn", "mlp", "graphsage"), ("epn", "hpn", "esp"))
+THROUGHPUT_SPLIT = (("hepn", "mlp", "graphsage"), ("epn", "hpn", "esp", "gcs"))
 
 
 def results_path(root: str) -> str:
