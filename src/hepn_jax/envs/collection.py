@@ -52,7 +52,6 @@ from flax import struct
 
 from hepn_jax.envs import geometry as geo
 from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
-from hepn_jax.envs.rendezvous import _RANK_GATHER_MAX_N, ranked_neighbours
 
 
 @dataclasses.dataclass(frozen=True)
@@ -241,16 +240,9 @@ class Collection(SwarmEnv):
         c = self.config
         n_agents, k = c.num_agents, c.k_neighbours
         pos, vel = world.pos, world.vel
-        diff, dist = geo.pairwise(pos, c.arena, c.arena_size)
-        adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
-        if n_agents <= _RANK_GATHER_MAX_N:
-            sel, rel_pos, valid = ranked_neighbours(diff, dist, adj, k)
-            rel_pos = rel_pos * valid[..., None]
-            nb_vel = jnp.einsum("ikj,jd->ikd", sel, vel)
-        else:
-            idx, rel_pos, valid = geo.nearest_neighbours(diff, dist, adj, k)
-            nb_vel = vel[idx]
-        rel_vel = (nb_vel - vel[:, None, :]) * valid[..., None]
+        dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(
+            pos, vel, arena=c.arena, size=c.arena_size, comm_radius=c.comm_radius,
+            comm_global=c.comm_global, k=k)
         to_pool, _, inside = self._pool_geometry(world)
         to_obs, d_obs, _ = self._obstacle_geometry(world)
         full = world.remaining > 0

@@ -184,3 +184,17 @@ def nearest_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int)
     valid = jnp.isfinite(neg)
     rel = jnp.take_along_axis(diff, idx[:, :, None], axis=1) * valid[..., None]
     return idx, rel, valid.astype(dist.dtype)
+
+
+def neighbour_table(pos: jax.Array, vel: jax.Array, *, arena: str, size: float,
+                    comm_radius: float, comm_global: bool, k: int):
+    """The communication graph and the k-nearest-neighbour block of every task's flat obs.
+
+    Returns dist (N, N), adj (N, N), rel_pos (N, k, n), rel_vel (N, k, n) (neighbour minus own,
+    zero where invalid) and valid (N, k).
+    """
+    diff, dist = pairwise(pos, arena, size)
+    adj = comm_graph(dist, comm_radius, comm_global)
+    idx, rel_pos, valid = nearest_neighbours(diff, dist, adj, k)
+    rel_vel = (vel[idx] - vel[:, None, :]) * valid[..., None]
+    return dist, adj, rel_pos, rel_vel, valid

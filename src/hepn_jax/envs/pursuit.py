@@ -42,7 +42,6 @@ from flax import struct
 
 from hepn_jax.envs import geometry as geo
 from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
-from hepn_jax.envs.rendezvous import _RANK_GATHER_MAX_N, ranked_neighbours
 
 _COINCIDENT = 1e-4    # candidates this close to p share its bisector: no extra half-plane
 _ON_EVADER = 1e-6     # |xi| below this: no direction (p sits on the evader)
@@ -228,16 +227,9 @@ class Pursuit(SwarmEnv):
         c = self.config
         k = c.k_neighbours
         pos, vel = world.pos, world.vel
-        diff, dist = geo.pairwise(pos, c.arena, c.arena_size)
-        adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
-        if c.num_agents <= _RANK_GATHER_MAX_N:
-            sel, rel_pos, valid = ranked_neighbours(diff, dist, adj, k)
-            rel_pos = rel_pos * valid[..., None]
-            nb_vel = jnp.einsum("ikj,jd->ikd", sel, vel)
-        else:
-            idx, rel_pos, valid = geo.nearest_neighbours(diff, dist, adj, k)
-            nb_vel = vel[idx]
-        rel_vel = (nb_vel - vel[:, None, :]) * valid[..., None]
+        dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(
+            pos, vel, arena=c.arena, size=c.arena_size, comm_radius=c.comm_radius,
+            comm_global=c.comm_global, k=k)
         to_e, d_e = self._evader_dist(world.evader, pos)
         seen = (d_e < c.pursuer_sense_radius).astype(pos.dtype)
         to_e = to_e * seen[:, None]

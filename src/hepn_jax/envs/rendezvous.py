@@ -57,9 +57,8 @@ class RendezvousWorld:
         return self.replace(pos=self.pos @ q.T, vel=self.vel @ q.T)
 
 
-# Kept for modules that switch on it (pursuit, collection): at or below this N they call
-# :func:`ranked_neighbours`. Profiling showed ``lax.top_k`` faster at every N on CPU, so it is 0.
-_RANK_GATHER_MAX_N = 0
+# :func:`ranked_neighbours` is the comparison-based alternative to ``lax.top_k``; profiling showed
+# ``top_k`` (``geometry.neighbour_table``) faster at every N on CPU, so no task uses it.
 
 
 def ranked_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int):
@@ -123,11 +122,9 @@ class Rendezvous(SwarmEnv):
         c = self.config
         n_agents, k = c.num_agents, c.k_neighbours
         pos, vel = world.pos, world.vel
-        diff, dist = geo.pairwise(pos, c.arena, c.arena_size)
-        adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
-        idx, rel_pos, valid = geo.nearest_neighbours(diff, dist, adj, k)
-        nb_vel = vel[idx]
-        rel_vel = (nb_vel - vel[:, None, :]) * valid[..., None]
+        dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(
+            pos, vel, arena=c.arena, size=c.arena_size, comm_radius=c.comm_radius,
+            comm_global=c.comm_global, k=k)
         speed = geo.safe_norm(vel)
         frac = jnp.sum(adj, axis=-1) / (n_agents - 1)
         h = jnp.stack([speed, frac], axis=-1)
