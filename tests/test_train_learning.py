@@ -27,8 +27,7 @@ def learn_config(method, net=None, updates=40, epochs=10):
 
 
 MLP = learn_config("mlp")
-HEPN = learn_config("hepn", {"num_clusters": 2, "init_log_std": 0.5}, epochs=5)
-HEPN_HP = HParams(lr=5e-5)        # see test_hepn_learns
+HEPN = learn_config("hepn", {"num_clusters": 2})
 KEY = jax.random.PRNGKey(0)
 EVAL_KEY = jax.random.PRNGKey(123)
 
@@ -60,19 +59,20 @@ def test_mlp_learns_rendezvous(mlp_run):
 
 
 def test_hepn_learns_rendezvous():
-    # HEPN's action means are products of several EGN gains and far more sensitive to its
-    # parameters than the MLP's (PPO's approx. KL reaches 1e4 in the first update at lr 7e-4), so
-    # this test trains with lr 5e-5, 5 epochs and a wider initial std (reported to the nets
-    # owner). The stochastic training return is noise-dominated at that std; the deterministic
-    # evaluation is the measure.
+    # The MLP's schedule and hyper-parameters (lr 7e-4, 10 epochs): HEPN's gated coordinate
+    # updates and small-gain heads keep every update's approximate KL small (measured < 0.01;
+    # ungated it reached 150), and it gathers the agents at least as well as the MLP does
+    # (measured -23.5 -> -8.9, MLP -23.2 -> -11.5).
     tr = make_train(HEPN)
     assert tr.config.net["x_scale"] == pytest.approx(1 / 20)      # resolved from the arena size
-    hp = HEPN_HP.as_arrays()
+    hp = HParams().as_arrays()
     state, metrics = jax.jit(tr.train)(KEY, hp)
     before, after = _eval_gain(tr, hp, state)
-    # measured -29.5 -> -24.0 and -26.7 (float-level changes in the network move it): weak
-    assert after > before + 2.0, (before, after)
+    assert after > before + 0.25 * abs(before), (before, after)
+    ret = np.asarray(metrics["episode_return"])
+    assert np.nanmean(ret[-5:]) > np.nanmean(ret[:3]) + 5.0, ret
     assert np.all(np.isfinite(np.asarray(metrics["partition_loss"])))
+    assert np.all(np.asarray(metrics["approx_kl"]) < 0.1), metrics["approx_kl"]
 
 
 def test_same_key_same_bits(mlp_run):

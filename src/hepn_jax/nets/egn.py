@@ -18,11 +18,24 @@ Choices made where the paper and spec are silent:
 * phi_m is Linear(F -> M) (``coord_hidden=0``, default) or Linear(F -> C) -> act -> Linear(C -> M)
   (``coord_hidden=C``). phi_x is Linear(width) -> act -> Linear(M), its output bias initialised to
   1 (identity matrix in ``mixing='matrix'``) so a fresh layer starts near x' = x.
+* The output kernels of phi_x and phi_m are initialised ``coord_init_gain`` (default 1e-3) times
+  LeCun-normal, as EGNN (Satorras et al.) initialises its coordinate MLP: a fresh layer is then
+  x' ~= x. With gain 1 the coordinates of a fresh 3-layer HEPN grew by up to 1e4 and PPO's
+  first update blew up (approx. KL ~1e4 at lr 7e-4).
 * phi_h is Linear(width) -> act -> Linear(width) on [h_i, sum_j A_ij m_ij], with a residual
   connection when the input width equals ``width``.
 * ``mixing='scalar'``: phi_x and phi_m give one scalar per column (M' = M). ``mixing='matrix'``:
   they give an M x M' matrix applied on the right of x (M' = ``out_channels``). Both are
   O(n)-equivariant, since Q acts on the left.
+* ``coord_gate='tanh'`` (default) bounds both coordinate coefficients: phi_x = 1 + tanh(raw)
+  (identity + tanh(raw) for ``mixing='matrix'``) and phi_m = tanh(raw); ``'none'`` leaves them
+  linear, as the paper writes them. Ungated, a PPO-trained HEPN produced action means of ~140 on
+  rare observations after ten updates (coordinates grew x7 per layer), so the approximate KL of
+  one update reached 150. The gates act on invariant scalars: equivariance is untouched.
+* ``aggregation='mean'`` (default) feeds phi_h the degree-normalised message sum
+  (1/|N(i)|) sum_j A_ij m_ij, as the x update already is; ``'sum'`` is the paper's sum_j m_ij.
+  With sums, h grew ~8x per layer in a fresh HEPN (degree ~9 on the agent graph, weighted degree
+  ~40 on P^T A P), saturating the cluster softmax at init.
 * ``log_invariants=True`` feeds log1p(d_ij) instead of d_ij to phi_e (a fixed invariant first
   layer, so equivariance is untouched); raw world-unit squared distances reach 1e4.
 * Isolated agents: the 1/|N(i)| factor uses max(deg, eps), and the sum it divides is then 0, so
@@ -53,6 +66,8 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "silu": silu, "relu": nn.relu, "tanh": jnp.tanh, "gelu": nn.gelu, "elu": nn.elu,
 }
 MIXINGS = ("scalar", "matrix")
+AGGREGATIONS = ("mean", "sum")
+COORD_GATES = ("tanh", "none")
 
 
 def activation(name: str) -> Callable[[jax.Array], jax.Array]:
@@ -67,7 +82,7 @@ def column_sq_dists(x: jax.Array) -> jax.Array:
     return jnp.sum(diff * diff, axis=-2)
 
 
-def _edge_stage(act, coord_hidden: int, a, b, c, d, adj, wm, bm, w2m, b2m):
+def _edge_stage(act, coord_hidden: int, gate: bool, a, b, c, d, adj, wm, bm, w2m, b2m):
     """Everything edge-sized (one graph), kept in one function so it can be rematerialised.
 
     a (N, E) incl. bias, b (N, E), c (M, E), d (N, N, M), adj (N, N);
@@ -84,6 +99,8 @@ def _edge_stage(act, coord_hidden: int, a, b, c, d, adj, wm, bm, w2m, b2m):
     phi = s @ wm + bm
     if coord_hidden:
         phi = act(phi) @ w2m + b2m                            # (N, N, k)
+    if gate:
+        phi = jnp.tanh(phi)
     return s_sum, adj[:, :, None] * phi
 
 
@@ -100,9 +117,14 @@ class EGNLayer(nn.Module):
     log_invariants: bool = True
     remat_edges: bool = True
     degree_eps: float = 1e-6
+    coord_init_gain: float = 1e-3
+    aggregation: str = "mean"
+    coord_gate: str = "tanh"
 
-    def _dense(self, name: str, fan_in: int, fan_out: int, bias_init=nn.initializers.zeros):
-        kernel = self.param(name, nn.initializers.lecun_normal(), (fan_in, fan_out))
+    def _dense(self, name: str, fan_in: int, fan_out: int, bias_init=nn.initializers.zeros,
+               gain: float = 1.0):
+        init = nn.initializers.variance_scaling(gain * gain, "fan_in", "truncated_normal")
+        kernel = self.param(name, init, (fan_in, fan_out))
         return kernel, self.param(name + "_bias", bias_init, (fan_out,))
 
     @nn.compact
@@ -110,6 +132,9 @@ class EGNLayer(nn.Module):
         act = activation(self.activation)
         if self.mixing not in MIXINGS:
             raise ValueError(f"invalid config: mixing={self.mixing!r}; allowed: {' | '.join(MIXINGS)}")
+        if self.aggregation not in AGGREGATIONS:
+            raise ValueError(f"invalid config: aggregation={self.aggregation!r}; allowed: "
+                             f"{' | '.join(AGGREGATIONS)}")
         _, _, m_in = x.shape
         m_out = m_in if self.out_channels is None else self.out_channels
         if self.mixing == "scalar" and m_out != m_in:
@@ -125,13 +150,16 @@ class EGNLayer(nn.Module):
         wc = self.param("e_dist", nn.initializers.lecun_normal(), (m_in, e))      # d_ij part
         w2, b2 = self._dense("e_out", e, f)                      # phi_e layer 2 (linear output)
         hid = self.coord_hidden if self.coord_hidden else k
-        u1, c1 = self._dense("m_in", f, hid)                     # phi_m layer 1
+        gain = self.coord_init_gain
+        u1, c1 = self._dense("m_in", f, hid, gain=1.0 if self.coord_hidden else gain)  # phi_m 1
         wxh, bxh = self._dense("x_hidden", d_in, width)          # phi_x
-        if self.mixing == "scalar":
-            wxo, bxo = self._dense("x_out", width, k, nn.initializers.ones)
-        else:
-            eye = jnp.eye(m_in, m_out, dtype=x.dtype).reshape(-1)
-            wxo, bxo = self._dense("x_out", width, k, lambda *_: eye)
+        if self.coord_gate not in COORD_GATES:
+            raise ValueError(f"invalid config: coord_gate={self.coord_gate!r}; allowed: "
+                             f"{' | '.join(COORD_GATES)}")
+        x_base = (jnp.ones((k,), x.dtype) if self.mixing == "scalar"
+                  else jnp.eye(m_in, m_out, dtype=x.dtype).reshape(-1))
+        base_init = nn.initializers.zeros if self.coord_gate == "tanh" else (lambda *_: x_base)
+        wxo, bxo = self._dense("x_out", width, k, base_init, gain=gain)
         whh, bhh = self._dense("h_hidden", d_in + f, width)      # phi_h on [h_i, sum_j m_ij]
         who, bho = self._dense("h_out", width, width)
 
@@ -144,14 +172,15 @@ class EGNLayer(nn.Module):
         wm, bm = w2 @ u1, b2 @ u1 + c1
         w_msg, b_msg = w2 @ whh[d_in:], b2 @ whh[d_in:]
         if self.coord_hidden:
-            w2m, b2m = self._dense("m_out", hid, k)
+            w2m, b2m = self._dense("m_out", hid, k, gain=gain)
         else:
             w2m = b2m = None
 
         d = column_sq_dists(x)
         if self.log_invariants:
             d = jnp.log1p(d)
-        stage = lambda *args: _edge_stage(act, self.coord_hidden, *args)  # noqa: E731
+        gate = self.coord_gate == "tanh"
+        stage = lambda *args: _edge_stage(act, self.coord_hidden, gate, *args)  # noqa: E731
         if self.remat_edges:
             stage = jax.checkpoint(stage)
         s_sum, a_phi = stage(a, b, wc, d, adj, wm, bm, w2m, b2m)
@@ -161,6 +190,8 @@ class EGNLayer(nn.Module):
 
         # x update: x_i phi_x(h_i) + (1/deg) sum_j A_ij (x_i - x_j) phi_m(m_ij).
         gx = act(gx) @ wxo + bxo
+        if gate:                                    # phi_x = identity + tanh(raw), bounded
+            gx = x_base + jnp.tanh(gx)
         if self.mixing == "scalar":
             r = jnp.sum(a_phi, axis=1)                                                # (N, M)
             agg = x * r[:, None, :] - jnp.einsum("ijm,jam->iam", a_phi, x)
@@ -172,7 +203,10 @@ class EGNLayer(nn.Module):
             agg = jnp.einsum("iam,imk->iak", x, r) - jnp.einsum("jam,ijmk->iak", x, phi)
             x_new = jnp.einsum("iam,imk->iak", x, gx) + agg * inv_deg[:, None, None]
 
-        # h update: phi_h(h_i, sum_j m_ij) with sum_j m_ij = W_2 s_sum_i + b_2 deg_i, residual.
+        # h update: phi_h(h_i, sum_j m_ij) with sum_j m_ij = W_2 s_sum_i + b_2 deg_i (divided by
+        # the degree for aggregation='mean'), residual.
+        if self.aggregation == "mean":
+            s_sum, deg = s_sum * inv_deg[:, None], deg * inv_deg
         u = act(hh + s_sum @ w_msg + deg[:, None] * b_msg)
         u = u @ who + bho
         h_new = h + u if d_in == width else u

@@ -21,7 +21,9 @@ Choices made where the paper and spec are silent (all config values):
 * x is multiplied by ``x_scale`` first (a scalar, so equivariance holds); use ~1 / arena size for
   world-unit observations. The norms fed to phi_o go through log1p when ``log_invariants``.
 * An agent without neighbours has x_hat = 0 (no relative information).
-* phi_o is Linear(head_hidden) -> act -> Linear(M).
+* phi_o is Linear(head_hidden) -> act -> Linear(M); its output kernel is orthogonal with gain
+  ``head_init_gain`` (0.01, the MAPPO Gaussian head's gain), so a fresh policy's action means are
+  near zero, as the MLP baseline's are. ``coord_init_gain`` is the EGN layers' (see egn.py).
 """
 from __future__ import annotations
 
@@ -33,7 +35,8 @@ import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets import cluster
-from hepn_jax.nets.egn import ACTIVATIONS, MIXINGS, EGNLayer
+from hepn_jax.nets.egn import ACTIVATIONS, AGGREGATIONS, COORD_GATES, MIXINGS, EGNLayer
+from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.partition import edge_weights, partition_loss_from_weights
 
 
@@ -67,6 +70,10 @@ class HEPNConfig:
     log_invariants: bool = True    # log1p on squared distances / norms fed to MLPs
     remat_edges: bool = True       # recompute the edge stage in the backward pass
     partition_eps: float = 1e-8
+    coord_init_gain: float = 1e-3  # EGN phi_x / phi_m output kernels at init (EGNN's choice)
+    head_init_gain: float = 0.01   # phi_o output kernel at init (MAPPO's action-head gain)
+    aggregation: str = "mean"      # EGN message aggregation for h: 'mean' | 'sum' (paper)
+    coord_gate: str = "tanh"       # EGN phi_x = 1 + tanh, phi_m = tanh | 'none' (paper, linear)
 
     def validate(self) -> "HEPNConfig":
         for name, lo in (("num_clusters", 1), ("low_layers", 1), ("high_layers", 0), ("width", 1),
@@ -79,12 +86,19 @@ class HEPNConfig:
             _fail("pooling", self.pooling, " | ".join(cluster.POOLINGS))
         if self.mixing not in MIXINGS:
             _fail("mixing", self.mixing, " | ".join(MIXINGS))
+        if self.aggregation not in AGGREGATIONS:
+            _fail("aggregation", self.aggregation, " | ".join(AGGREGATIONS))
+        if self.coord_gate not in COORD_GATES:
+            _fail("coord_gate", self.coord_gate, " | ".join(COORD_GATES))
         if not isinstance(self.hierarchical, bool):
             _fail("hierarchical", self.hierarchical, "True | False")
         if not self.x_scale > 0:
             _fail("x_scale", self.x_scale, "a number > 0")
         if not self.partition_eps > 0:
             _fail("partition_eps", self.partition_eps, "a number > 0")
+        for name in ("coord_init_gain", "head_init_gain"):
+            if not getattr(self, name) >= 0:
+                _fail(name, getattr(self, name), "a number >= 0")
         return self
 
 
@@ -102,7 +116,9 @@ class HEPN(nn.Module):
         c = self.config
         return EGNLayer(width=c.width, edge_width=c.edge_width, message_width=c.message_width,
                         coord_hidden=c.coord_hidden, mixing=c.mixing, activation=c.activation,
-                        log_invariants=c.log_invariants, remat_edges=c.remat_edges, name=name)
+                        log_invariants=c.log_invariants, remat_edges=c.remat_edges,
+                        coord_init_gain=c.coord_init_gain, aggregation=c.aggregation,
+                        coord_gate=c.coord_gate, name=name)
 
     @nn.compact
     def __call__(self, obs: Obs):
@@ -137,7 +153,8 @@ class HEPN(nn.Module):
 
         feats = jnp.concatenate([invariants(x0), invariants(x_map), obs.h, h_map], axis=-1)
         h_out = nn.Dense(c.head_hidden, name="head_hidden")(feats)
-        h_out = nn.Dense(x0.shape[-1], name="head_out")(act(h_out))            # (N, M)
+        h_out = nn.Dense(x0.shape[-1], name="head_out", kernel_init=orthogonal(c.head_init_gain))(
+            act(h_out))                                                         # (N, M)
         mean = jnp.einsum("iam,im->ia", x_map - x0, h_out)
         return mean, aux
 

@@ -7,7 +7,8 @@ m_i = W_2 sum_j A_ij s_ij + b_2 deg_i, f_i' = f_i + MLP([f_i, m_i]). Then the sa
 Cluster (softmax read-out, pooling, A_high = P^T A P), message passing on the K-node graph, Node
 Feature Remap, and an MLP action head on [f_i^(0), f_i^(L), f_i,map] -> n. Permutation-equivariant
 over agents; NOT rotation-equivariant (raw coordinates enter MLPs). The partition loss uses
-f^(L), exactly as HEPN uses h^(L).
+f^(L), exactly as HEPN uses h^(L). The action head's output kernel is orthogonal with gain
+``head_init_gain`` (0.01, as HEPN's and the MAPPO MLP's).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import jax.numpy as jnp
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets import cluster
 from hepn_jax.nets.egn import ACTIVATIONS
+from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.partition import edge_weights, partition_loss_from_weights
 
 
@@ -35,6 +37,7 @@ class HPNConfig:
     pooling: str = "mean"
     x_scale: float = 1.0
     partition_eps: float = 1e-8
+    head_init_gain: float = 0.01
 
     def validate(self) -> "HPNConfig":
         for name, lo in (("num_clusters", 1), ("low_layers", 1), ("high_layers", 0), ("width", 1),
@@ -52,6 +55,8 @@ class HPNConfig:
             raise ValueError(f"invalid config: x_scale={self.x_scale!r}; allowed: a number > 0")
         if not self.partition_eps > 0:
             raise ValueError(f"invalid config: partition_eps={self.partition_eps!r}; allowed: > 0")
+        if not self.head_init_gain >= 0:
+            raise ValueError(f"invalid config: head_init_gain={self.head_init_gain!r}; allowed: >= 0")
         return self
 
 
@@ -99,7 +104,7 @@ class HPN(nn.Module):
         f_map = cluster.remap(p, fk)
 
         z = nn.Dense(c.head_hidden, name="head_hidden")(jnp.concatenate([f0, f, f_map], axis=-1))
-        mean = nn.Dense(dim, name="head_out")(act(z))
+        mean = nn.Dense(dim, name="head_out", kernel_init=orthogonal(c.head_init_gain))(act(z))
         w = edge_weights(f, adj, c.partition_eps)
         aux = {"partition_loss": partition_loss_from_weights(p, w, adj, c.partition_eps),
                "P": p, "edge_weights": w, "adj_high": adj_high}
