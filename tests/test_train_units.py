@@ -131,3 +131,15 @@ def test_cli_rejects_bad_input(capsys):
     assert "task" in capsys.readouterr().err
     assert main(["train", "--partition-coef", "-1"]) == 2
     assert "partition_coef" in capsys.readouterr().err
+
+
+def test_sweep_auto_mode_is_the_measured_fastest():
+    from hepn_jax.train.sweep import auto_mode, run_sweep
+    # bench_train.md: pinned processes 1.19x for the MLP; one process 1.6x for HEPN
+    assert auto_mode("mlp", members=4, cores=2) == "processes"
+    assert auto_mode("hepn", members=4, cores=2) == "single"
+    assert auto_mode("epn", members=2, cores=8) == "single"
+    assert auto_mode("mlp", members=1, cores=2) == "single"
+    assert auto_mode("mlp", members=4, cores=1) == "single"
+    with pytest.raises(ValueError, match="mode='fast'.*auto"):
+        run_sweep(SMALL, [(0, HParams())], "/nonexistent", mode="fast")

@@ -72,7 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--coefs", type=float, nargs="+", default=[0, 0.01, 0.05, 0.1, 0.5, 1],
                     help="partition-loss coefficients")
     sw.add_argument("--mode", default="auto", choices=["auto", "single", "shard", "processes"],
-                    help="auto = one pinned process per core when >= 2 members (fastest on 2 cores per the calibration), else single")
+                    help="auto = the mode measured fastest for the method: one process for "
+                         "hepn/epn/hpn, one pinned process per core for the others (>= 2 members "
+                         "and cores), else single")
     sw.add_argument("--processes", type=int, default=2, help="worker processes in mode processes")
     rs = sub.add_parser("resume", help="continue a run from its last checkpoint", formatter_class=fmt)
     rs.add_argument("run_dir")

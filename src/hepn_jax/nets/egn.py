@@ -89,9 +89,10 @@ def _edge_stage(act, coord_hidden: int, gate: bool, a, b, c, d, adj, wm, bm, w2m
     phi_m maps s (E) -> k outputs via wm (E, C|k), bm, and (if coord_hidden) w2m (C, k), b2m.
     Returns S (N, E) = sum_j A_ij s_ij and (N, N, k) A_ij phi_m(m_ij), reduced by the caller.
     """
-    pre = a[:, None, :] + b[None, :, :]
-    for m in range(d.shape[-1]):          # M is 2-5: broadcast FMAs instead of a rank-M matmul
-        pre = pre + d[:, :, m, None] * c[m]
+    # The rank-M term as a contraction: written as M broadcast FMAs, XLA materialised c broadcast
+    # to the full (B, N, N, E) edge shape, once per column and layer (14% of HEPN's fwd+bwd in a
+    # profile); the einsum measured 1.11x faster for the whole HEPN fwd+bwd at N = 10.
+    pre = a[:, None, :] + b[None, :, :] + jnp.einsum("ijm,me->ije", d, c)
     s = act(pre)                                              # (N, N, E)
     # A contraction, not broadcast-multiply-reduce: XLA then never materialises adj broadcast to
     # N x N x E (halved the layer's fwd+bwd time on CPU, profiled).

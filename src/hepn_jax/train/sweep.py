@@ -6,11 +6,13 @@
 * :func:`run_sweep` trains the grid through the :class:`Runner` (progress, metrics, evaluation,
   checkpoints) in one of three modes: ``single`` (one process, one device), ``shard`` (one
   process, the member axis sharded over the devices it sees) or ``processes`` (the grid split over
-  P worker processes, each pinned to one core, results merged). ``auto`` picks ``processes`` when
-  there are >= 2 members and >= 2 cores: on the 2-core development machine the calibration
-  note measured two pinned single-core processes at 1.2-1.45x one process and sharding over 2
-  forced host devices at 1.0-1.25x (experiments/bench_train.py measures the three modes; see
-  experiments/results/bench_train.md for what could be measured here).
+  P worker processes, each pinned to one core, results merged). ``auto`` picks the mode measured
+  fastest for the method on the 2-core CPU (experiments/bench_train.py, 2 seeds, N = 10, quiet
+  machine; experiments/results/bench_train.md): ``processes`` for the MLP-sized actors (MLP:
+  1.19x one process, sharding 1.03x), ``single`` for the networks with N x N edge tensors
+  (HEPN: one process 726 env-steps/s against 452 for two pinned processes and 443 sharded; these
+  are memory-bound, so two processes contend for the memory bandwidth while one process already
+  spreads its large element-wise kernels over both cores). With one member or one core: single.
 
 Member order: coefficient-major, ``member = coef_index * len(seeds) + seed_index``.
 """
@@ -24,6 +26,16 @@ import subprocess
 import sys
 
 MODES = ("auto", "single", "shard", "processes")
+
+
+EDGE_TENSOR_METHODS = ("hepn", "epn", "hpn")   # memory-bound actors: one process is fastest
+
+
+def auto_mode(method: str, members: int, cores: int) -> str:
+    """The sweep mode ``auto`` resolves to (see the module docstring for the measurements)."""
+    if members < 2 or cores < 2 or method in EDGE_TENSOR_METHODS:
+        return "single"
+    return "processes"
 
 
 def sweep_members(seeds, coefs, base=None):
@@ -78,7 +90,7 @@ def run_sweep(config, members, out_dir: str, mode: str = "auto", processes: int 
         raise ValueError(f"invalid config: mode={mode!r}; allowed: {' | '.join(MODES)}")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if mode == "auto":
-        mode = "processes" if len(members) >= 2 and (cores or 1) >= 2 else "single"
+        mode = auto_mode(config.method, len(members), cores or 1)
     config.validate()
     os.makedirs(out_dir, exist_ok=True)
     if mode in ("single", "shard"):
