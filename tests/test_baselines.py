@@ -11,31 +11,16 @@ import numpy as np
 import pytest
 
 from hepn_jax import nets
+from fastjit import fast_jit
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets import esp, gcs
 from hepn_jax.nets.api import Policy
 
 NS = (2, 5, 10, 30, 100)
-# Tests need correct numbers, not fast code: cheaper XLA backend settings cut compile time.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 GRAPH_METHODS = ("graphsage", "gpn", "hepn", "epn", "hpn")
 # esp / gpn build exactly the mlp / graphsage networks (test_aliases_share_their_networks).
 NON_EQUIVARIANT = ("mlp", "graphsage", "gcs", "hpn")
 CORE = ("hepn", "epn", "hpn")
-
-
-def fast_jit(fun):
-    """jax.jit compiled with FAST_COMPILE, one executable per input structure and shapes."""
-    jitted, cache = jax.jit(fun), {}
-
-    def call(*args):
-        leaves, tree = jax.tree.flatten(args)
-        key = (tree, tuple((np.shape(v), np.result_type(v)) for v in leaves))
-        if key not in cache:
-            cache[key] = jitted.lower(*args).compile(compiler_options=FAST_COMPILE)
-        return cache[key](*args)
-
-    return call
 
 
 # --- observations ------------------------------------------------------------------------------

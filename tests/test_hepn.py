@@ -14,6 +14,7 @@ import numpy as np
 import optax
 import pytest
 
+from fastjit import fast_jit
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.api import Policy
 from hepn_jax.nets.egn import EGNLayer
@@ -22,22 +23,6 @@ from hepn_jax.nets.hpn import HPNConfig
 
 M, D, TOL = 2, 3, 1e-4
 METHODS = ("hepn", "epn", "hpn")
-# Tests need correct numbers, not fast code: the cheaper XLA backend settings cut compile time.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-
-
-def fast_jit(fun):
-    """jax.jit compiled with FAST_COMPILE, one executable per input structure and shapes."""
-    jitted, cache = jax.jit(fun), {}
-
-    def call(*args):
-        leaves, tree = jax.tree.flatten(args)
-        key = (tree, tuple((np.shape(v), np.result_type(v)) for v in leaves))
-        if key not in cache:
-            cache[key] = jitted.lower(*args).compile(compiler_options=FAST_COMPILE)
-        return cache[key](*args)
-
-    return call
 
 
 def random_obs(key, num_agents: int, dim: int, p_edge: float = 0.35, isolated: int = 1) -> Obs:

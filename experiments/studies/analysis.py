@@ -23,6 +23,8 @@ from collections import defaultdict
 
 import numpy as np
 
+from hepn_jax.train.plots import save_figure
+
 SMOOTH = 5
 FINAL_FRACTION = 0.1
 CHECKPOINT_WINDOW = 5
@@ -140,15 +142,8 @@ def bar_chart(path: str, groups: list[str], series: dict, title: str, ylabel: st
         ax.bar(pos, means, width, yerr=stds, capsize=2, label=name)
     ax.set_xticks(np.arange(len(groups)))
     ax.set_xticklabels(groups)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, ax, path, title=title, xlabel=None, ylabel=ylabel, grid_axis="y",
+                       legend_size=7)
 
 
 def line_chart(path: str, xs, series: dict, title: str, xlabel: str, ylabel: str,
@@ -169,13 +164,4 @@ def line_chart(path: str, xs, series: dict, title: str, xlabel: str, ylabel: str
     if xticklabels is not None:
         ax.set_xticks(xs)
         ax.set_xticklabels(xticklabels)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, ax, path, title=title, xlabel=xlabel, ylabel=ylabel, legend_size=7)

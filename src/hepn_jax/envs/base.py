@@ -46,6 +46,12 @@ class WorldConfig:
     def k_neighbours(self) -> int:
         return min(self.num_agents - 1, self.max_neighbours)
 
+    @property
+    def graph_kwargs(self) -> dict:
+        """The keyword arguments of :func:`geometry.neighbour_table` for this world."""
+        return dict(arena=self.arena, size=self.arena_size, comm_radius=self.comm_radius,
+                    comm_global=self.comm_global, k=self.k_neighbours)
+
     def validate(self) -> "WorldConfig":
         """Raise ``ValueError`` naming the field and the allowed values; return self."""
         if not isinstance(self.num_agents, int) or self.num_agents < 2:

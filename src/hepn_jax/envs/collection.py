@@ -238,11 +238,9 @@ class Collection(SwarmEnv):
 
     def _observe(self, world: CollectionWorld) -> Obs:
         c = self.config
-        n_agents, k = c.num_agents, c.k_neighbours
+        n_agents = c.num_agents
         pos, vel = world.pos, world.vel
-        dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(
-            pos, vel, arena=c.arena, size=c.arena_size, comm_radius=c.comm_radius,
-            comm_global=c.comm_global, k=k)
+        dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(pos, vel, **c.graph_kwargs)
         to_pool, _, inside = self._pool_geometry(world)
         to_obs, d_obs, _ = self._obstacle_geometry(world)
         full = world.remaining > 0

@@ -225,11 +225,8 @@ class Pursuit(SwarmEnv):
 
     def _observe(self, world: PursuitWorld) -> Obs:
         c = self.config
-        k = c.k_neighbours
         pos, vel = world.pos, world.vel
-        dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(
-            pos, vel, arena=c.arena, size=c.arena_size, comm_radius=c.comm_radius,
-            comm_global=c.comm_global, k=k)
+        dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(pos, vel, **c.graph_kwargs)
         to_e, d_e = self._evader_dist(world.evader, pos)
         seen = (d_e < c.pursuer_sense_radius).astype(pos.dtype)
         to_e = to_e * seen[:, None]

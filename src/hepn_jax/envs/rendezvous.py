@@ -120,11 +120,9 @@ class Rendezvous(SwarmEnv):
 
     def _observe(self, world: RendezvousWorld) -> Obs:
         c = self.config
-        n_agents, k = c.num_agents, c.k_neighbours
+        n_agents = c.num_agents
         pos, vel = world.pos, world.vel
-        dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(
-            pos, vel, arena=c.arena, size=c.arena_size, comm_radius=c.comm_radius,
-            comm_global=c.comm_global, k=k)
+        dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(pos, vel, **c.graph_kwargs)
         speed = geo.safe_norm(vel)
         frac = jnp.sum(adj, axis=-1) / (n_agents - 1)
         h = jnp.stack([speed, frac], axis=-1)

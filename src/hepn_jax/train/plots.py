@@ -77,17 +77,26 @@ def plot_curves(curves: dict, out_png: str, title: str = "", ylabel: str = "epis
         ok = np.isfinite(mean)
         line, = ax.plot(x[ok], mean[ok], label=f"{name} ({len(seeds)} seed{'s' * (len(seeds) > 1)})")
         ax.fill_between(x[ok], low[ok], high[ok], color=line.get_color(), alpha=0.2, linewidth=0)
-    ax.set_xlabel("env steps")
+    return save_figure(fig, ax, out_png, title=title, xlabel="env steps", ylabel=ylabel,
+                       legend=bool(curves))
+
+
+def save_figure(fig, ax, path: str, *, title: str, xlabel: str | None, ylabel: str,
+                grid_axis: str = "both", legend: bool = True, legend_size: int = 8) -> str:
+    """Label, grid and legend ``ax``, then write ``fig`` to ``path`` (folders made) and close it."""
+    import matplotlib.pyplot as plt
+    if xlabel is not None:
+        ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
-    ax.grid(alpha=0.3)
-    if curves:
-        ax.legend(fontsize=8)
+    ax.grid(axis=grid_axis, alpha=0.3)
+    if legend:
+        ax.legend(fontsize=legend_size)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(out_png)), exist_ok=True)
-    fig.savefig(out_png)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path)
     plt.close(fig)
-    return out_png
+    return path
 
 
 def plot_runs(run_dirs, out_png: str, y: str = "episode_return", file: str = "metrics.jsonl",
