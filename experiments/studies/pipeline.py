@@ -146,7 +146,9 @@ def work(queue: list[Item], root: str, scale: str, tasks_of: dict, report_studie
             execute.log(None, f"{name}: deadline reached with {len(pending)} item(s) left")
             break
         took = False
-        for it in pending:
+        # evaluations first: they are cheap, and once their runs are finished they must not wait
+        # behind a long training item further down the priority list
+        for it in sorted(pending, key=lambda item: item.kind != "eval"):
             if it.kind == "eval":
                 if not ready(it, root) or not execute.acquire(os.path.dirname(_eval_marker(root, it))):
                     continue
