@@ -257,6 +257,12 @@ def test_invalid_config_raises_before_compile():
         HEPNConfig(mixing="full").validate()
     with pytest.raises(ValueError, match="width"):
         build("epn", width=0)
+    with pytest.raises(ValueError, match="coord_gate=.*tanh | none"):
+        build("hepn", coord_gate="sigmoid")
+    with pytest.raises(ValueError, match="aggregation=.*mean | sum"):
+        build("epn", aggregation="max")
+    with pytest.raises(ValueError, match="head_init_gain"):
+        build("hepn", head_init_gain=-1.0)
     with pytest.raises(ValueError, match="method"):
         build("egnn")
     assert EPN().config.hierarchical is False and isinstance(build("epn"), HEPN)
@@ -274,3 +280,35 @@ def test_options_sum_pooling_matrix_mixing_equivariant():
     a_q, aux_q, _ = apply_batch("hepn", p, jax.vmap(Obs.transform)(obs, q), **config)
     assert float(jnp.max(rel_err(a_q, jnp.einsum("bij,bnj->bni", q, a)))) < TOL
     np.testing.assert_allclose(aux_q["partition_loss"], aux["partition_loss"], rtol=1e-5, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- trainability
+def test_gated_coordinates_are_bounded_and_ungated_grow():
+    """coord_gate='tanh': |x_i'| <= 2 |x_i| + mean_j |x_i - x_j| for ANY parameters (here
+    large random ones); the paper's linear form has no such bound (what blew up PPO's KL)."""
+    obs = random_obs(jax.random.PRNGKey(31), 8, 2, isolated=0)
+    h = jax.random.normal(jax.random.PRNGKey(32), (8, 16))
+    adj = obs.adj
+    deg = jnp.maximum(jnp.sum(adj, -1), 1e-6)
+    diff = jnp.linalg.norm(obs.x[:, None] - obs.x[None, :], axis=2)          # (N, N, M)
+    bound = 2 * jnp.abs(jnp.linalg.norm(obs.x, axis=1)) + jnp.einsum("ij,ijm->im", adj, diff) / deg[:, None]
+    growth = {}
+    for gate in ("tanh", "none"):
+        layer = EGNLayer(width=16, edge_width=8, message_width=16, coord_gate=gate)
+        variables = random_params(layer.init, obs.x, h, adj, gain=10.0)
+        x_new, _ = layer.apply(variables, obs.x, h, adj)
+        norms = jnp.linalg.norm(x_new, axis=1)                                # (N, M)
+        growth[gate] = float(jnp.max(norms / bound))
+    assert growth["tanh"] <= 1.0 + 1e-5, growth
+    assert growth["none"] > 3.0, growth
+
+
+def test_fresh_hepn_acts_near_zero_like_the_mlp_head():
+    """Small-gain read-outs: a freshly initialised HEPN's action means are ~1e-2, not ~1e4."""
+    obs = batch_obs(jax.random.PRNGKey(41), 16, 10, 2)
+    obs = obs.replace(x=obs.x * 20.0)                        # world-unit magnitudes, x_scale 1/20
+    policy = Policy("hepn", module("hepn", x_scale=1 / 20))
+    for seed in range(3):
+        p = policy.init(jax.random.PRNGKey(seed), jax.tree.map(lambda a: a[0], obs))
+        mean = fast_jit(jax.vmap(lambda o: policy.mean(p, o)[0]))(obs)
+        assert float(jnp.max(jnp.linalg.norm(mean, axis=-1))) < 0.1, seed
