@@ -107,3 +107,24 @@ def test_status_and_results_md_of_an_empty_store(tmp_path):
     assert "0 of" in text and "Not run yet" in text and "not measured" in text
     spec2 = execute.spec_from_json(execute.spec_to_json(spec))
     assert spec2 == spec
+
+
+def test_cached_evaluation_is_redone_when_the_run_was_retrained(tmp_path):
+    from studies import evalreport
+    run = tmp_path / "run"
+    (run / "actors" / "seed0").mkdir(parents=True)
+    (run / "actors" / "seed0" / "actor.msgpack").write_bytes(b"first policy")
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return [{"seed": 0, "eval_return": -float(len(calls))}]
+
+    cache = str(tmp_path / "evals" / "run.json")
+    rows, _, new = evalreport._cached(cache, compute, evalreport.actors_fingerprint(str(run)))
+    assert new and rows[0]["eval_return"] == -1.0
+    rows, _, new = evalreport._cached(cache, compute, evalreport.actors_fingerprint(str(run)))
+    assert not new and rows[0]["eval_return"] == -1.0 and len(calls) == 1
+    (run / "actors" / "seed0" / "actor.msgpack").write_bytes(b"retrained policy")
+    rows, _, new = evalreport._cached(cache, compute, evalreport.actors_fingerprint(str(run)))
+    assert new and rows[0]["eval_return"] == -2.0

@@ -1,12 +1,14 @@
 """The evaluation studies: behaviour (paper Table 3) and zero-shot transfer across team size.
 
 Both evaluate finished runs of the main comparison (N = 10) with :mod:`studies.evaluate` and cache
-every evaluation as ``<root>/<study>/evals/<run id>[-N<n>].json`` (an evaluation is skipped when
-its cache exists, so the studies resume), then rewrite their CSV, markdown table and figures.
+every evaluation as ``<root>/<study>/evals/<run id>[-N<n>].json`` with a fingerprint of the run's
+exported actors (an evaluation is skipped when its cache exists for the same actors, so the studies
+resume, and redone when the run was retrained), then rewrite their CSV, markdown table and figures.
 Runs that are not finished yet are listed as "not run" rather than evaluated half-trained.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -16,18 +18,32 @@ from studies import evaluate as ev
 from studies import execute, paper, plan
 
 
-def _cached(path: str, compute):
-    """(rows, seconds the evaluation took, whether it ran now); computed once, then read."""
+def actors_fingerprint(run_dir: str) -> str:
+    """sha256 over the run's exported actor files (what an evaluation evaluates)."""
+    digest = hashlib.sha256()
+    root = os.path.join(run_dir, "actors")
+    for dirpath, _, files in sorted(os.walk(root)):
+        for name in sorted(files):
+            digest.update(os.path.relpath(os.path.join(dirpath, name), root).encode())
+            with open(os.path.join(dirpath, name), "rb") as f:
+                digest.update(f.read())
+    return digest.hexdigest()
+
+
+def _cached(path: str, compute, fingerprint: str):
+    """(rows, seconds the evaluation took, whether it ran now); computed once per fingerprint."""
     if os.path.exists(path):
         with open(path) as f:
             payload = json.load(f)
-        return payload["rows"], payload["wall_s"], False
+        if payload.get("fingerprint") == fingerprint:
+            return payload["rows"], payload["wall_s"], False
     t0 = time.time()
     rows = compute()
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
-        json.dump({"rows": rows, "wall_s": time.time() - t0}, f, indent=1)
+        json.dump({"rows": rows, "wall_s": time.time() - t0, "fingerprint": fingerprint}, f,
+                  indent=1)
     os.replace(tmp, path)
     return rows, time.time() - t0, True
 
@@ -52,7 +68,8 @@ def behaviour(root, tasks, scale, log_path=None) -> float:
             d = spec.directory(root)
             rows, dt, new = _cached(os.path.join(base, "evals", f"{spec.run_id}.json"),
                                     lambda: ev.evaluate_run(d, episodes=episodes, length=length,
-                                                            metric_steps=steps))
+                                                            metric_steps=steps),
+                                    actors_fingerprint(d))
             if new:
                 execute.log(log_path, f"behaviour: evaluated {spec.run_id} in {dt:.0f}s")
             spent += dt
@@ -119,12 +136,14 @@ def transfer(root, tasks, scale, log_path=None) -> float:
                              + ["FAILED" if state == "failed" else "not run"] * len(counts))
                 continue
             d = spec.directory(root)
+            fingerprint = actors_fingerprint(d)
             cells, points = [], []
             for n in counts:
                 rows, dt, new = _cached(
                     os.path.join(base, "evals", f"{spec.run_id}-N{n}.json"),
                     lambda n=n: ev.evaluate_run(d, num_agents=n, episodes=episodes,
-                                                length=length, metric_steps=steps))
+                                                length=length, metric_steps=steps),
+                    fingerprint)
                 if new:
                     execute.log(log_path, f"transfer: {spec.run_id} at N={n} in {dt:.0f}s")
                 spent += dt
