@@ -7,13 +7,17 @@
     python experiments/reproduce.py behaviour     # Table 3: trained policies, 300-step episodes
     python experiments/reproduce.py transfer      # zero-shot N = 10 -> 5, 20, 30, 50
     python experiments/reproduce.py all           # everything, in the issue's priority order
-    make reproduce STUDY=main ARGS="--tasks rendezvous --workers 2"
+    make reproduce STUDY=main ARGS="--tasks rendezvous"
 
 Every study is resumable: finished runs are skipped, interrupted ones continue from their last
 checkpoint, evaluations are cached. Results go to ``experiments/results/<study>/`` (CSV, markdown
 tables, PNG figures, ``log.txt``, ``timing.md``, ``protocol.md``); the trained runs themselves
 (metrics, config, exported actors, git-ignored checkpoints) to ``experiments/results/runs/``.
-``--workers 2`` runs two worker processes, each pinned to one core, on one shared queue.
+``--workers 2`` runs two worker processes, each pinned to one core, on one shared queue. The
+default, one worker using both cores, is faster for this plan: HEPN-family runs are memory-bound,
+and on the 2-core CPU one HEPN process trained at 726 env-steps/s where two pinned processes
+together reached 452 (experiments/results/bench_train.md); only the MLP-sized methods gain from
+two pinned processes (1.19x), and they are a small part of the plan's compute.
 ``--scale tiny`` shrinks every budget to a smoke test (results under ``--root``).
 """
 from __future__ import annotations

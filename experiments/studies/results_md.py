@@ -140,8 +140,9 @@ def write(root: str, path: str, scale: str = "paper") -> str:
         + ". Everything marked *not run* or *partial* has not been (fully) run yet.*\n",
         "## How to reproduce\n",
         "```\nmake reproduce STUDY=main          # or ablation | sensitivity | agents | "
-        "behaviour | transfer | all\nmake reproduce STUDY=all ARGS=\"--workers 2\"   "
-        "# the whole queue, one worker per core\npython experiments/reproduce.py all --plan   "
+        "behaviour | transfer | all\nmake reproduce STUDY=all   # the whole queue: one worker on "
+        "both cores (fastest for the HEPN-family runs that dominate it)\n"
+        "python experiments/reproduce.py all --plan   "
         "# the queue and the state of every run\n```\n",
         "Every command resumes: finished runs are skipped, interrupted runs continue from their "
         "last checkpoint (checkpoints stay on the machine that trained: `checkpoints/` is "
