@@ -16,8 +16,9 @@ Choices made where the paper and spec are silent:
   (linear) layer composes with W_2: m_ij itself (width F) is never materialised. This is the same
   function, reassociated; it is what keeps the layer memory-cheap.
 * phi_m is Linear(F -> M) (``coord_hidden=0``, default) or Linear(F -> C) -> act -> Linear(C -> M)
-  (``coord_hidden=C``). phi_x is Linear(width) -> act -> Linear(M), its output bias initialised to
-  1 (identity matrix in ``mixing='matrix'``) so a fresh layer starts near x' = x.
+  (``coord_hidden=C``). phi_x is Linear(width) -> act -> Linear(M) around the identity: a fixed
+  base of 1 (identity matrix in ``mixing='matrix'``) plus tanh of the read-out (see
+  ``coord_gate``), or, ungated, the read-out with its bias initialised to that base.
 * The output kernels of phi_x and phi_m are initialised ``coord_init_gain`` (default 1e-3) times
   LeCun-normal, as EGNN (Satorras et al.) initialises its coordinate MLP: a fresh layer is then
   x' ~= x. With gain 1 the coordinates of a fresh 3-layer HEPN grew by up to 1e4 and PPO's
@@ -44,8 +45,9 @@ Choices made where the paper and spec are silent:
 * All node-wise projections of h (phi_e's h_i and h_j parts, phi_x's and phi_h's first layers)
   run as ONE matmul, and phi_h's message part is composed with phi_e's output layer too.
 * ``remat_edges=True`` (default) runs the edge stage (everything N x N x E) under
-  ``jax.checkpoint``, so the backward pass recomputes it instead of storing it: less memory, and
-  in interleaved CPU A/B timings as fast or faster than storing (experiments/bench_nets.py).
+  ``jax.checkpoint``, so the backward pass recomputes it instead of storing it: less memory, at
+  a speed within noise of storing (session 1: 1.8x faster; after the einsum below, 1.06x slower,
+  in interleaved CPU A/B timings).
 """
 from __future__ import annotations
 
