@@ -72,9 +72,14 @@ AGGREGATIONS = ("mean", "sum")
 COORD_GATES = ("tanh", "none")
 
 
+def check_choice(field: str, value, allowed) -> None:
+    """Raise the project's config error unless ``value`` is one of ``allowed``."""
+    if value not in allowed:
+        raise ValueError(f"invalid config: {field}={value!r}; allowed: {' | '.join(allowed)}")
+
+
 def activation(name: str) -> Callable[[jax.Array], jax.Array]:
-    if name not in ACTIVATIONS:
-        raise ValueError(f"invalid config: activation={name!r}; allowed: {' | '.join(ACTIVATIONS)}")
+    check_choice("activation", name, ACTIVATIONS)
     return ACTIVATIONS[name]
 
 
@@ -133,11 +138,9 @@ class EGNLayer(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, h: jax.Array, adj: jax.Array):
         act = activation(self.activation)
-        if self.mixing not in MIXINGS:
-            raise ValueError(f"invalid config: mixing={self.mixing!r}; allowed: {' | '.join(MIXINGS)}")
-        if self.aggregation not in AGGREGATIONS:
-            raise ValueError(f"invalid config: aggregation={self.aggregation!r}; allowed: "
-                             f"{' | '.join(AGGREGATIONS)}")
+        check_choice("mixing", self.mixing, MIXINGS)
+        check_choice("aggregation", self.aggregation, AGGREGATIONS)
+        check_choice("coord_gate", self.coord_gate, COORD_GATES)
         _, _, m_in = x.shape
         m_out = m_in if self.out_channels is None else self.out_channels
         if self.mixing == "scalar" and m_out != m_in:
@@ -156,9 +159,6 @@ class EGNLayer(nn.Module):
         gain = self.coord_init_gain
         u1, c1 = self._dense("m_in", f, hid, gain=1.0 if self.coord_hidden else gain)  # phi_m 1
         wxh, bxh = self._dense("x_hidden", d_in, width)          # phi_x
-        if self.coord_gate not in COORD_GATES:
-            raise ValueError(f"invalid config: coord_gate={self.coord_gate!r}; allowed: "
-                             f"{' | '.join(COORD_GATES)}")
         x_base = (jnp.ones((k,), x.dtype) if self.mixing == "scalar"
                   else jnp.eye(m_in, m_out, dtype=x.dtype).reshape(-1))
         base_init = nn.initializers.zeros if self.coord_gate == "tanh" else (lambda *_: x_base)

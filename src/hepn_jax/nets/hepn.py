@@ -35,7 +35,8 @@ import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets import cluster
-from hepn_jax.nets.egn import ACTIVATIONS, AGGREGATIONS, COORD_GATES, MIXINGS, EGNLayer
+from hepn_jax.nets.egn import (ACTIVATIONS, AGGREGATIONS, COORD_GATES, MIXINGS, EGNLayer,
+                               check_choice)
 from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.partition import edge_weights, partition_loss_from_weights
 
@@ -80,16 +81,10 @@ class HEPNConfig:
                          ("edge_width", 1), ("message_width", 1), ("coord_hidden", 0),
                          ("head_hidden", 1)):
             _check_int(self, name, lo)
-        if self.activation not in ACTIVATIONS:
-            _fail("activation", self.activation, " | ".join(ACTIVATIONS))
-        if self.pooling not in cluster.POOLINGS:
-            _fail("pooling", self.pooling, " | ".join(cluster.POOLINGS))
-        if self.mixing not in MIXINGS:
-            _fail("mixing", self.mixing, " | ".join(MIXINGS))
-        if self.aggregation not in AGGREGATIONS:
-            _fail("aggregation", self.aggregation, " | ".join(AGGREGATIONS))
-        if self.coord_gate not in COORD_GATES:
-            _fail("coord_gate", self.coord_gate, " | ".join(COORD_GATES))
+        for name, allowed in (("activation", ACTIVATIONS), ("pooling", cluster.POOLINGS),
+                              ("mixing", MIXINGS), ("aggregation", AGGREGATIONS),
+                              ("coord_gate", COORD_GATES)):
+            check_choice(name, getattr(self, name), allowed)
         if not isinstance(self.hierarchical, bool):
             _fail("hierarchical", self.hierarchical, "True | False")
         if not self.x_scale > 0:
