@@ -1,4 +1,5 @@
 """Method-specific training terms: ESP augmentation + consistency loss, GCS generator gradients."""
+import dataclasses
 import functools
 
 import jax
@@ -6,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hepn_jax import nets
 from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.trainer import _MB, make_train
 
@@ -75,6 +77,37 @@ def test_esp_group_and_augmented_batch(esp):
     _, m_id = _grads(esp, params, critic, mb.replace(old_log_prob=lp[:1], old_value=mb.old_value[:1]),
                      group[:1], hp1)
     assert float(m_id["esp_actor_consistency"]) == 0.0
+
+
+def test_esp_old_log_prob_choices_and_ratio_bound(esp):
+    """'behaviour': every copy's PPO denominator is the sampled action's log-prob, so the ratio
+    pi(g a | g o) / pi_old(a | o) <= exp(|eps|^2 / 2) even for a far-from-equivariant actor with
+    huge means, where 'recomputed' makes a copy's ratio overflow after a small parameter change."""
+    params, mb = _minibatch(esp, jax.random.PRNGKey(5))
+    group = esp._group(jax.random.PRNGKey(0))
+    # a badly non-equivariant actor: means of order 100 (as the diverged run's grew)
+    big = jax.tree.map(lambda x: x * 40.0, params)
+    big["log_std"] = params["log_std"]
+    mean0, _ = jax.vmap(esp.policy.mean, (None, 0))(big, mb.obs)
+    action = mean0 + jnp.exp(params["log_std"]) * jax.random.normal(jax.random.PRNGKey(6), mean0.shape)
+    from hepn_jax.nets.api import gaussian_log_prob
+    behaviour = gaussian_log_prob(action, mean0, big["log_std"])
+    mb = mb.replace(action=action)
+    old = np.asarray(esp._old_log_probs(big, mb, behaviour, group))
+    np.testing.assert_array_equal(old, np.broadcast_to(np.asarray(behaviour), old.shape))
+    eps2 = np.sum(np.square((np.asarray(action) - np.asarray(mean0))
+                            / np.exp(float(params["log_std"]))), axis=-1)
+    nudged = jax.tree.map(lambda x: x * 1.01, big)
+    nudged["log_std"] = big["log_std"]
+    new, _, _, _ = esp._actor_terms(nudged, mb, group)
+    assert np.all(np.asarray(new) - old <= eps2 / 2 + 1e-3)
+    assert float(jnp.max(jnp.abs(mean0))) > 20.0
+    rec = dataclasses.replace(esp, policy=dataclasses.replace(esp.policy, old_log_prob="recomputed"))
+    old_rec = np.asarray(rec._old_log_probs(big, mb, behaviour, group))
+    np.testing.assert_allclose(old_rec[0], behaviour, rtol=1e-4, atol=1e-3)   # identity copy
+    assert np.max(np.abs(np.asarray(new)[1:] - old_rec[1:])) > 20.0        # |log ratio| > 20
+    with pytest.raises(ValueError, match="old_log_prob"):
+        nets.make("esp", old_log_prob="fresh")
 
 
 def test_esp_trains_finite(esp):

@@ -19,14 +19,15 @@ from studies import evalreport, execute, plan, report
 
 STUDIES = ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer")
 
-# issue 5 priority: Rendezvous main, ablation, sensitivity, behaviour + transfer, then the rest
-PRIORITY = [("main", "rendezvous"), ("ablation", "rendezvous"), ("sensitivity", "rendezvous"),
+# issue 5 priority: every task's main comparison and ablation (with their evaluations) before the
+# sensitivity sweeps, the agent-count study last (its N = 30 runs at the very end)
+PRIORITY = [("main", "rendezvous"), ("ablation", "rendezvous"),
             ("behaviour", "rendezvous"), ("transfer", "rendezvous"),
             ("main", "pursuit"), ("main", "collection"),
-            ("ablation", "pursuit"), ("ablation", "collection"),
             ("behaviour", "pursuit"), ("behaviour", "collection"),
             ("transfer", "pursuit"), ("transfer", "collection"),
-            ("sensitivity", "pursuit"), ("sensitivity", "collection"),
+            ("ablation", "pursuit"), ("ablation", "collection"),
+            ("sensitivity", "rendezvous"), ("sensitivity", "pursuit"), ("sensitivity", "collection"),
             ("agents", "rendezvous"), ("agents", "pursuit"), ("agents", "collection")]
 
 

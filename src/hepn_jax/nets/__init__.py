@@ -63,7 +63,8 @@ _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
          "normalise": (True, _choice(True, False))}
 _ESP = {**_MLP, "group": ("c4", _choice("c4", "d4", "random")), "group_size": (4, _int(1)),
-        "consistency_coef": (0.1, _number(0.0))}
+        "consistency_coef": (0.1, _number(0.0)),
+        "old_log_prob": ("behaviour", _choice("behaviour", "recomputed"))}
 _GCS = {**_MLP, "gen_hidden": (64, _int(1)), "gcs_coef": (1.0, _number(0.0)),
         "acyclic_coef": (1.0, _number(0.0)),
         "acyclicity": ("none", _choice("none", "notears", "poly"))}

@@ -118,15 +118,31 @@ class ESPPolicy(Policy):
     ``group``/``group_size``: the symmetry group (:func:`group_elements` kind and, for 'random',
     how many rotations are drawn per update); ``consistency_coef``: default weight of the
     consistency loss (the trainer's hparam ``esp_coef`` overrides it).
+
+    ``old_log_prob``: the PPO ratio's denominator for a transformed copy (g o, g a).
+    ``'behaviour'`` (default) uses the log-prob the sampled action had when it was taken,
+    log pi_old(a | o): g is orthogonal, so the pushed-forward behaviour density of g a is exactly
+    that, and the ratio pi(g a | g o) / pi_old(a | o) is the importance weight of the data actually
+    collected. Because a is a typical draw of pi_old(. | o), the ratio is bounded above by about
+    exp(|eps|^2 / 2) whatever the network does on g o. ``'recomputed'`` evaluates
+    log pi_old(g a | g o) with the pre-update parameters: where the actor is not equivariant,
+    g a lies many standard deviations from pi_old's mean on g o, tiny parameter changes move the
+    ratio by factors of e^40, and the negative-advantage branch of the clipped surrogate (which
+    PPO leaves unclipped) explodes: with it, the Rendezvous ESP run diverged (approx. KL 1e24,
+    grad norm 1e18) at update 116 of 125 on one seed and reached KL 12 on another
+    (experiments/results/discussion.md). Kept to reproduce that.
     """
 
     group: str = "c4"
     group_size: int = 4
     consistency_coef: float = 0.1
+    old_log_prob: str = "behaviour"
 
     def __post_init__(self):
         if self.group not in GROUP_KINDS:
             _fail("group", self.group, " | ".join(GROUP_KINDS))
+        if self.old_log_prob not in ("behaviour", "recomputed"):
+            _fail("old_log_prob", self.old_log_prob, "behaviour | recomputed")
 
     def group_elements(self, dim: int, key: jax.Array | None = None) -> jax.Array:
         return group_elements(dim, self.group, key=key, size=self.group_size)

@@ -7,8 +7,9 @@ in ``lax.scan``; ``update_chunk`` scans ``chunk`` updates, ``train`` scans every
 jitted call runs many updates with no host round-trip. Every method goes through the same code:
 a method is its network (``nets.make``) plus the policy's ``extra_loss`` (partition loss, GCS
 score function) plus, for ESP, augmentation of every sample by the symmetry group (the group's
-element 0 is the identity; old log-probs and values of the transformed copies are recomputed
-with the pre-update parameters) and the consistency loss weighted by ``esp_coef``.
+element 0 is the identity; the transformed copies' old log-probs are the behaviour log-probs of
+the sampled actions, see ``nets.esp.ESPPolicy.old_log_prob``, and their old values are
+recomputed with the pre-update critic) and the consistency loss weighted by ``esp_coef``.
 
 Choices made where the reference is silent: a minibatch is a set of env steps (each with all N
 agents, so graph networks see whole graphs); with one minibatch the batch is not shuffled; the
@@ -176,6 +177,13 @@ class Trainer:
         ent = gaussian_entropy(actor_params["log_std"], mb.action.shape[-1])
         return lp, ent, {}, cons
 
+    def _old_log_probs(self, actor_params, batch, behaviour_log_prob, group):
+        """ESP: the PPO denominators (G, b, N) of the group copies (ESPPolicy.old_log_prob)."""
+        if self.policy.old_log_prob == "behaviour":
+            return jnp.broadcast_to(behaviour_log_prob[None],
+                                    (group.shape[0],) + behaviour_log_prob.shape)
+        return self._actor_terms(actor_params, batch, group)[0]
+
     def _values(self, critic_params, obs, group):
         if not self.esp:
             return self._critic_b(critic_params, obs)[None]
@@ -247,8 +255,9 @@ class Trainer:
         batch = {"obs": traj.obs, "action": traj.action, "extras": traj.extras,
                  "adv": adv_n, "target": target}
         batch = jax.tree.map(flat, batch)
-        if self.esp:   # old log-probs / values of every group copy under the pre-update params
-            old_lp, _, _, _ = self._actor_terms(state.actor_params, _MB(**batch), group)
+        if self.esp:   # old log-probs / values of every group copy (see ESPPolicy.old_log_prob)
+            old_lp = self._old_log_probs(state.actor_params, _MB(**batch), flat(traj.log_prob),
+                                         group)
             old_v = self._values(state.critic_params, batch["obs"], group)
         else:
             old_lp, old_v = flat(traj.log_prob)[None], flat(traj.value)[None]
