@@ -42,6 +42,8 @@ def test_issue_budgets():
     for task in ("pursuit", "collection"):
         b = plan.budget("main", task)
         assert b.total_steps >= 600_000 and len(b.seeds) >= 3
+    for task in plan.TASKS:        # agent count: half the main budget, the same seeds for all N
+        assert plan.budget("agents", task).total_steps == plan.budget("main", task).total_steps // 2
     with pytest.raises(ValueError, match="scale"):
         plan.budget("main", "rendezvous", "huge")
     with pytest.raises(ValueError, match="study"):

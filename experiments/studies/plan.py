@@ -16,8 +16,11 @@ Choices made where the paper is silent (recorded in every study's ``protocol.md`
   drops above 0.05; it has no effect on methods without a partition).
 * Budgets (issue 5): Rendezvous 400k env steps (the paper's 390k convergence checkpoint), 5 seeds;
   Pursuit and Collection 600k env steps (twice the paper's 300k early checkpoint), 3 seeds.
-  Sensitivity: 3 seeds per coefficient, early checkpoint at the paper's 150k / 300k. Agent count:
-  3 seeds, the tasks' main budgets. The ``tiny`` scale shrinks everything for smoke tests.
+  Sensitivity: 3 seeds per coefficient, early checkpoint at the paper's 150k / 300k. Agent count
+  ("at budgets that fit", issue 5): 3 seeds, half the main budgets (Rendezvous 200k, Pursuit and
+  Collection 300k, the paper's early checkpoint), because at the main budgets the study alone
+  would need ~51 h on the 2 cores (N = 30 HEPN trains at ~110 member-env-steps/s); its "converged"
+  return is the return at that budget. The ``tiny`` scale shrinks everything for smoke tests.
 """
 from __future__ import annotations
 
@@ -62,8 +65,10 @@ def budget(study: str, task: str, scale: str = "paper") -> Budget:
     early = PAPER_CHECKPOINTS[task][0]
     if study in ("main", "ablation", "behaviour", "transfer"):
         return Budget(steps, (0, 1, 2, 3, 4) if rendezvous else (0, 1, 2), early)
-    if study in ("sensitivity", "agents"):
+    if study == "sensitivity":
         return Budget(steps, (0, 1, 2), early)
+    if study == "agents":         # half the main budget: 15 methods x N cells must fit
+        return Budget(steps // 2, (0, 1, 2), early)
     raise ValueError(f"invalid config: study={study!r}; allowed: a training study")
 
 

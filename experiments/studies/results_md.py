@@ -5,11 +5,13 @@ states), except the discussion, which is the hand-written ``results/discussion.m
 verbatim. So RESULTS.md never claims a number that is not in a result file; rerun
 ``python experiments/reproduce.py results`` (the pipeline also does it after every refresh).
 
-The compute plan simulates the queue: the issue's priority order, ``workers`` workers taking the
-next unfinished run when free, each run's time = its remaining member-env-steps / its rate. A
-rate is the run's own measured rate when it has one, else the short measured throughput of its
-method (``results/throughput/``) scaled to its N by (10 / N) ** a, with a = 1.75 for the
-EGN-based methods and 1.2 for the others (the CPU calibration's N = 10 -> 30 cost ratios).
+The compute plan simulates the queue: the issue's priority order, ``workers`` workers (default
+one, as ``reproduce.py`` runs) taking the next unfinished run when free, each run's time = its
+remaining member-env-steps / its rate. A rate is the run's own measured rate when it has one,
+else the median measured rate of the same method's trained runs (any task), else the short
+pinned-core throughput of its method (``results/throughput/``); the last two are scaled to the
+run's N by (N0 / N) ** a, with a = 1.75 for the EGN-based methods and 1.2 for the others (the CPU
+calibration's N = 10 -> 30 cost ratios).
 """
 from __future__ import annotations
 
@@ -30,33 +32,53 @@ STUDY_FILES = {
 }
 
 
-def _rate(spec, root, measured: dict) -> tuple[float | None, str]:
-    d = spec.directory(root)
-    path = os.path.join(d, "timing.json")
-    if os.path.exists(path):
-        with open(path) as f:
-            sessions = json.load(f)["sessions"]
-        rates = [s["member_env_steps_per_s"] for s in sessions if s.get("member_env_steps_per_s")]
-        if rates:
-            return rates[-1], "run"
+def _own_rate(spec, root) -> float | None:
+    """The run's latest measured training rate (member-env-steps/s), if it has trained."""
+    path = os.path.join(spec.directory(root), "timing.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        sessions = json.load(f)["sessions"]
+    rates = [s["member_env_steps_per_s"] for s in sessions if s.get("member_env_steps_per_s")]
+    return rates[-1] if rates else None
+
+
+def _scale(method: str, rate: float, from_n: int, to_n: int) -> float:
+    alpha = 1.75 if method in EGN else 1.2
+    return rate * (from_n / to_n) ** alpha
+
+
+def _rate(spec, root, measured: dict, trained: dict) -> tuple[float | None, str]:
+    """Its own rate; else the median rate of the same method's trained runs (any task, scaled
+    to its N); else the short pinned-core throughput (pessimistic: one core), scaled to its N."""
+    own = _own_rate(spec, root)
+    if own:
+        return own, "run"
+    same = sorted(_scale(spec.method, r, n, spec.num_agents) for n, r in trained.get(spec.method, []))
+    if same:
+        return same[len(same) // 2], "method's runs"
     m = measured.get(spec.method)
     if m is None:
         return None, ""
-    alpha = 1.75 if spec.method in EGN else 1.2
-    return m["member_env_steps_per_s"] * (10 / spec.num_agents) ** alpha, "throughput"
+    return _scale(spec.method, m["member_env_steps_per_s"], 10, spec.num_agents), "throughput"
 
 
-def plan_rows(root: str, scale: str = "paper", workers: int = 2) -> list[dict]:
+def plan_rows(root: str, scale: str = "paper", workers: int = 1) -> list[dict]:
     measured = throughput.load(root)
     queue = [it for it in pipeline.items(pipeline.stages_for("all", plan.TASKS), scale)
              if it.kind == "train"]
+    trained = {}
+    for it in queue:
+        r = _own_rate(it.spec, root)
+        if r:
+            trained.setdefault(it.spec.method, []).append((it.spec.num_agents, r))
     free = [0.0] * workers
     rows = []
     for it in queue:
         spec = it.spec
         st = execute.status(spec, root)
         members = len(spec.members())
-        rate, source = _rate(spec, root, measured)
+        rate, source = _rate(spec, root, measured, trained)
         left = max(0, st["target"] - st["env_steps"]) * members
         hours = left / rate / 3600 if rate else None
         start = None
@@ -74,7 +96,7 @@ def plan_rows(root: str, scale: str = "paper", workers: int = 2) -> list[dict]:
 
 def _plan_md(rows) -> str:
     lines = ["| # | first needed by | run | members | progress (env steps / member) | rate "
-             "(member-env-steps/s) | est. hours left | est. finish (h from now, 2 workers) |",
+             "(member-env-steps/s) | est. hours left | est. finish (h from now, 1 worker) |",
              "|---|---|---|---|---|---|---|---|"]
     for i, r in enumerate(rows, 1):
         rate = f"{r['rate']:,.0f} ({r['rate_source']})" if r["rate"] else "not measured"
@@ -88,7 +110,7 @@ def _plan_md(rows) -> str:
     known = [r["hours_left"] for r in todo if r["hours_left"] is not None]
     finish = max([r["eta_h"] for r in todo if r["eta_h"] is not None], default=0.0)
     lines.append(f"\nRemaining: {len(todo)} runs, {sum(known):.1f} worker-hours for the "
-                 f"{len(known)} with a rate; about {finish:.1f} h of wall-clock with 2 workers"
+                 f"{len(known)} with a rate; about {finish:.1f} h of wall-clock with one worker"
                  + (f" ({len(todo) - len(known)} runs without a rate not counted)"
                     if len(known) < len(todo) else "") + ".")
     return "\n".join(lines) + "\n"
