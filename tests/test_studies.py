@@ -130,3 +130,26 @@ def test_cached_evaluation_is_redone_when_the_run_was_retrained(tmp_path):
     (run / "actors" / "seed0" / "actor.msgpack").write_bytes(b"retrained policy")
     rows, _, new = evalreport._cached(cache, compute, evalreport.actors_fingerprint(str(run)))
     assert new and rows[0]["eval_return"] == -2.0
+
+
+def test_a_killed_training_session_keeps_its_timing_and_resumes(tmp_path):
+    """timing.json is written after every block: a session that dies mid-run still records its
+    wall time, code version and updates, and the next session resumes from its checkpoint."""
+    spec = plan.RunSpec("rendezvous", "mlp", 3, (0,), 320, "tiny")     # 4 updates, 2 chunks
+
+    def killed():
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        execute.train(spec, str(tmp_path), block_chunks=1, on_block=killed)
+    d = spec.directory(str(tmp_path))
+    with open(os.path.join(d, "timing.json")) as f:
+        first = json.load(f)["sessions"]
+    assert len(first) == 1 and first[0]["from_update"] == 0 and first[0]["to_update"] == 2
+    assert first[0]["wall_s"] > 0 and first[0]["src_sha256"]
+    assert execute.status(spec, str(tmp_path))["state"] == "partial"
+    assert execute.train(spec, str(tmp_path), block_chunks=1) == "done"
+    with open(os.path.join(d, "timing.json")) as f:
+        sessions = json.load(f)["sessions"]
+    assert [(s["from_update"], s["to_update"]) for s in sessions] == [(0, 2), (2, 4)]
+    assert execute.wall_seconds(d) == pytest.approx(sum(s["wall_s"] for s in sessions))

@@ -140,6 +140,22 @@ def _timing(run_dir: str) -> dict:
     return {"sessions": []}
 
 
+def _record_session(run_dir: str, index: int | None, entry: dict) -> int:
+    """Write (or overwrite) session ``index`` of timing.json atomically; returns its index. Called
+    after every block, so a session that is killed still leaves its wall time and code version."""
+    timing = _timing(run_dir)
+    if index is None or index >= len(timing["sessions"]):
+        timing["sessions"].append(entry)
+        index = len(timing["sessions"]) - 1
+    else:
+        timing["sessions"][index] = entry
+    path = os.path.join(run_dir, "timing.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(timing, f, indent=2)
+    os.replace(path + ".tmp", path)
+    return index
+
+
 def wall_seconds(run_dir: str) -> float:
     return float(sum(s["wall_s"] for s in _timing(run_dir)["sessions"]))
 
@@ -205,6 +221,14 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
                    "device": _device(), "from_update": first_update, **code_version()}
         rates, first_chunk = [], None
         paused = False
+        slot = None
+
+        def record():
+            return _record_session(d, slot, {
+                **session, "to_update": runner.update, "wall_s": time.time() - t_start,
+                "first_block_chunk_s": first_chunk,
+                "member_env_steps_per_s": (sum(rates) / len(rates)) if rates else None})
+
         while runner.update < c.num_updates:
             t0 = time.time()
             out = runner.run(max_chunks=block_chunks)
@@ -216,6 +240,7 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
                           f"({runner.update * c.batch_steps:,} env steps) return "
                           f"{out['episode_return']:.3f}, {out['steps_per_s']:,.0f} member-env-steps/s, "
                           f"block {time.time() - t0:.0f}s")
+            slot = record()
             if on_block is not None:
                 on_block()
             if max_seconds is not None and time.time() - t_start > max_seconds \
@@ -224,13 +249,7 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
                 paused = True
                 break
         wall = time.time() - t_start
-        timing = _timing(d)
-        timing["sessions"].append({**session, "to_update": runner.update, "wall_s": wall,
-                                   "first_block_chunk_s": first_chunk,
-                                   "member_env_steps_per_s": (sum(rates) / len(rates)) if rates
-                                   else None})
-        with open(os.path.join(d, "timing.json"), "w") as f:
-            json.dump(timing, f, indent=2)
+        record()
         if paused:
             log(log_path, f"{spec.run_id}: paused at update {runner.update} after {wall:.0f}s")
             return "paused"
