@@ -26,6 +26,7 @@ import math
 from typing import Any, Callable
 
 from hepn_jax.nets.api import Policy
+from hepn_jax.nets import esp as esp_choices   # its choice tuples validate the config
 
 METHODS = ("hepn", "epn", "hpn", "gpn", "mlp", "esp", "graphsage", "gcs")
 _ACTIVATIONS = ("relu", "tanh", "silu")
@@ -62,9 +63,9 @@ _MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", 
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
          "normalise": (True, _choice(True, False))}
-_ESP = {**_MLP, "group": ("c4", _choice("c4", "d4", "random")), "group_size": (4, _int(1)),
+_ESP = {**_MLP, "group": ("c4", _choice(*esp_choices.GROUP_KINDS)), "group_size": (4, _int(1)),
         "consistency_coef": (0.1, _number(0.0)),
-        "old_log_prob": ("behaviour", _choice("behaviour", "recomputed"))}
+        "old_log_prob": ("behaviour", _choice(*esp_choices.OLD_LOG_PROBS))}
 _GCS = {**_MLP, "gen_hidden": (64, _int(1)), "gcs_coef": (1.0, _number(0.0)),
         "acyclic_coef": (1.0, _number(0.0)),
         "acyclicity": ("none", _choice("none", "notears", "poly"))}

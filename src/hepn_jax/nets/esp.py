@@ -32,6 +32,7 @@ from hepn_jax.envs.base import Obs
 from hepn_jax.nets.api import Policy
 
 GROUP_KINDS = ("c4", "d4", "random")
+OLD_LOG_PROBS = ("behaviour", "recomputed")   # ESPPolicy.old_log_prob choices
 
 
 def _fail(field, value, allowed):
@@ -141,8 +142,8 @@ class ESPPolicy(Policy):
     def __post_init__(self):
         if self.group not in GROUP_KINDS:
             _fail("group", self.group, " | ".join(GROUP_KINDS))
-        if self.old_log_prob not in ("behaviour", "recomputed"):
-            _fail("old_log_prob", self.old_log_prob, "behaviour | recomputed")
+        if self.old_log_prob not in OLD_LOG_PROBS:
+            _fail("old_log_prob", self.old_log_prob, " | ".join(OLD_LOG_PROBS))
 
     def group_elements(self, dim: int, key: jax.Array | None = None) -> jax.Array:
         return group_elements(dim, self.group, key=key, size=self.group_size)
