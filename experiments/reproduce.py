@@ -6,6 +6,7 @@
     python experiments/reproduce.py agents        # Table 2: N = 5, 15, 20, 30
     python experiments/reproduce.py behaviour     # Table 3: trained policies, 300-step episodes
     python experiments/reproduce.py transfer      # zero-shot N = 10 -> 5, 20, 30, 50
+    python experiments/reproduce.py references    # no action and scripted controllers, same eval
     python experiments/reproduce.py all           # everything, in the priority order
     make reproduce STUDY=main ARGS="--tasks rendezvous"
 
@@ -37,9 +38,10 @@ DEFAULT_ROOT = os.path.join(HERE, "results")
 def parse(argv=None):
     from studies import pipeline, plan
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("study", choices=list(pipeline.STUDIES) + ["all", "results", "throughput"],
-                    help="a study, 'all' (priority order), 'results' (rewrite RESULTS.md) or "
-                         "'throughput' (short measured rate of every method)")
+    ap.add_argument("study", choices=list(pipeline.STUDIES) + ["all", "results", "throughput", "references"],
+                    help="a study, 'all' (priority order), 'results' (rewrite RESULTS.md), "
+                         "'throughput' (short measured rate of every method) or 'references' "
+                         "(scripted reference policies under the evaluation protocol)")
     ap.add_argument("--tasks", nargs="+", default=list(plan.TASKS), choices=list(plan.TASKS))
     ap.add_argument("--scale", default="paper", choices=list(plan.SCALES))
     ap.add_argument("--root", default=DEFAULT_ROOT, help="results folder")
@@ -120,6 +122,11 @@ def main(argv=None) -> int:
         return 0
     if a.study == "throughput":
         return _throughput(a)
+    if a.study == "references":
+        from studies import references
+        print(references.run(a.root, a.tasks))
+        results_md.write(a.root, results_path(a.root), a.scale)
+        return 0
     stages = pipeline.stages_for(a.study, a.tasks)
     tasks_of = _tasks_of(stages)
     queue = pipeline.items(stages, a.scale)

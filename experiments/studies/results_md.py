@@ -29,6 +29,7 @@ STUDY_FILES = {
     "agents": ("table2.md", ["table2_{t}.png"]),
     "behaviour": ("table3.md", ["table3_{t}.png"]),
     "transfer": ("transfer.md", ["transfer_{t}.png"]),
+    "references": ("table.md", []),
 }
 
 
@@ -116,10 +117,15 @@ def _plan_md(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
+BEYOND = {"transfer": "beyond the paper (zero-shot transfer across N).",
+          "references": "beyond the paper (no action and scripted controllers, evaluated like the "
+                        "trained policies: what the returns above mean on our tasks)."}
+
+
 def _study_section(study: str, root: str, rel: str) -> str:
     table, figs = STUDY_FILES[study]
     base = os.path.join(root, study)
-    claim = paper.CLAIMS.get(study, "beyond the paper (zero-shot transfer across N).")
+    claim = paper.CLAIMS.get(study, BEYOND.get(study, ""))
     out = [f"### {study}\n", f"Paper: {claim}\n"]
     path = os.path.join(base, table)
     if os.path.exists(path):
@@ -182,7 +188,8 @@ def write(root: str, path: str, scale: str = "paper") -> str:
         _plan_md(rows),
         "## Results per study (ours next to the paper)\n",
     ]
-    for study in ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer"):
+    for study in ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer",
+                  "references"):
         parts.append(_study_section(study, root, rel))
     disc = os.path.join(root, "discussion.md")
     parts.append("## Discussion: where we agree with the paper and where not\n")

@@ -30,6 +30,7 @@ from flax import struct
 from hepn_jax.nets.api import gaussian_entropy, gaussian_log_prob
 from hepn_jax.train import ppo
 from hepn_jax.train.config import HParams, TrainConfig
+from hepn_jax.train.evaluation import evaluate_policy
 
 
 @struct.dataclass
@@ -341,27 +342,12 @@ class Trainer:
         to a termination), the task metrics at ``eval_metric_steps`` and their episode means.
         """
         c = self.config
-        env_state = jax.vmap(self.env.reset)(jax.random.split(key, c.eval_envs))
-        horizon = min(c.episode_length, c.eval_length)
 
-        def step(carry, t):
-            env_state, alive = carry
-            mean, _ = _vmap_b(self.policy.mean, (None, 0))(actor_params, env_state.obs)
-            env_state = jax.vmap(self.env.step)(env_state, mean)
-            counted = alive * (t < horizon)
-            out = (env_state.reward * counted, env_state.metrics, alive)
-            return (env_state, alive * (1.0 - env_state.done)), out
+        def act(obs):
+            return _vmap_b(self.policy.mean, (None, 0))(actor_params, obs)[0]
 
-        alive0 = jnp.ones((c.eval_envs,), jnp.float32)
-        (_, alive_end), (rew, mets, alive) = jax.lax.scan(step, (env_state, alive0),
-                                                          jnp.arange(c.eval_length))
-        out = {"eval_return": jnp.mean(jnp.sum(rew, axis=0)),
-               "eval_terminated": jnp.mean(1.0 - alive_end)}
-        for name, v in mets.items():             # v: (T, E); step s is index s - 1
-            for s in c.eval_metric_steps:
-                out[f"eval/{name}@{s}"] = jnp.mean(v[s - 1])
-            out[f"eval/{name}_mean"] = jnp.sum(v * alive) / jnp.maximum(jnp.sum(alive), 1.0)
-        return out
+        return evaluate_policy(self.env, act, key, num_envs=c.eval_envs, length=c.eval_length,
+                               horizon=c.episode_length, metric_steps=c.eval_metric_steps)
 
 
 @struct.dataclass

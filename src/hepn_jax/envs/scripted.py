@@ -1,0 +1,76 @@
+"""Scripted reference policies: what a simple hand-written controller scores on each task.
+
+Each ``policy(obs, **gains) -> actions (N, n)`` acts on ONE env's :class:`~hepn_jax.envs.Obs`
+using only what the agents observe, in world-frame vectors (so every policy is O(n)-equivariant
+on the disk arena), and is pure and vmap-able. They put the learnt returns in context (a return
+a controller of a few lines reaches, or fails to reach, within the same protocol), not as
+methods to compare with. ``zero`` (no action) is also what an untrained MAPPO actor does in a
+deterministic evaluation: its Gaussian head starts with means of ~0.
+
+* ``rendezvous``: PD consensus, u = kp * mean of the visible neighbours' relative positions -
+  kd * v (agents with no neighbour only brake).
+* ``pursuit``: chase the evader when it is visible, otherwise head for the arena centre.
+* ``collection``: PD control towards the nearest non-empty pool, pushed away from neighbours
+  closer than 3 (obstacles ignored).
+
+Gains: kp = 0.1, kd = 0.2 make the PD loop of the default dynamics (10 sub-steps of dt = 0.01,
+acceleration 10) critically damped before the action's norm saturates at 1.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from hepn_jax.envs import geometry as geo
+
+
+def zero(obs, num_neighbours: int = 0):
+    """No action."""
+    return jnp.zeros(obs.x.shape[:2], obs.x.dtype)
+
+
+def rendezvous(obs, num_neighbours: int, kp: float = 0.1, kd: float = 0.2):
+    """PD consensus on the k-nearest-neighbour block of the flat observation."""
+    rel = obs.flat_vec[:, 2:2 + num_neighbours]                        # (N, k, n)
+    valid = obs.flat_scalar[:, -num_neighbours:]                       # (N, k)
+    centre = jnp.sum(rel * valid[..., None], 1) / jnp.maximum(jnp.sum(valid, 1), 1.0)[:, None]
+    return kp * centre - kd * obs.x[:, :, 1]
+
+
+def _unit(v):
+    return v / jnp.maximum(geo.safe_norm(v, keepdims=True), 1e-6)
+
+
+def pursuit(obs, num_neighbours: int = 0):
+    """Chase when the evader is seen (``h[:, 0]``), otherwise go to the centre."""
+    pos, to_evader, seen = obs.x[:, :, 0], obs.x[:, :, 2], obs.h[:, :1]
+    return jnp.where(seen > 0, _unit(to_evader), _unit(-pos))
+
+
+def collection(obs, num_neighbours: int, kp: float = 0.1, kd: float = 0.2,
+               keep_out: float = 3.0):
+    """PD control towards the nearest pool that still holds resource, and a unit push away from
+    every neighbour closer than ``keep_out`` (agents touch at 2)."""
+    num_pools = obs.x.shape[-1] - 3                                    # pos, vel, pools, obstacle
+    to_pool = jnp.swapaxes(obs.x[:, :, 2:2 + num_pools], 1, 2)         # (N, P, n)
+    full = obs.h[:, :num_pools] > 0                                    # remaining fraction
+    dist = jnp.where(full, geo.safe_norm(to_pool), jnp.inf)
+    target = jnp.take_along_axis(to_pool, jnp.argmin(dist, 1)[:, None, None], 1)[:, 0]
+    target = jnp.where(jnp.any(full, 1, keepdims=True), target, 0.0)
+    rel = obs.flat_vec[:, 2:2 + num_neighbours]                        # (N, k, n)
+    close = (obs.flat_scalar[:, -num_neighbours:] > 0) & (geo.safe_norm(rel) < keep_out)
+    push = -jnp.sum(_unit(rel) * close[..., None], 1)
+    return kp * target - kd * obs.x[:, :, 1] + push
+
+
+POLICIES = {"rendezvous": rendezvous, "pursuit": pursuit, "collection": collection}
+
+
+def make(task: str, name: str = "scripted"):
+    """``act(obs) -> actions`` for one env: ``name`` is 'scripted' (the task's controller above)
+    or 'zero'."""
+    if name not in ("scripted", "zero"):
+        raise ValueError(f"invalid config: policy={name!r}; allowed: scripted | zero")
+    if task not in POLICIES:
+        raise ValueError(f"invalid config: task={task!r}; allowed: {' | '.join(POLICIES)}")
+    return zero if name == "zero" else POLICIES[task]
