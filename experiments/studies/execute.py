@@ -234,12 +234,14 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
             out = runner.run(max_chunks=block_chunks)
             if first_chunk is None:
                 first_chunk = out["first_chunk_s"]
-            if out["steps_per_s"] == out["steps_per_s"]:      # not NaN
+            timed = out["steps_per_s"] == out["steps_per_s"]   # NaN: only a compiling chunk ran
+            if timed:
                 rates.append(out["steps_per_s"])
+            rate = (f"{out['steps_per_s']:,.0f} member-env-steps/s" if timed
+                    else "rate not measured (compiling chunk only)")
             log(log_path, f"{spec.run_id}: update {runner.update}/{c.num_updates} "
                           f"({runner.update * c.batch_steps:,} env steps) return "
-                          f"{out['episode_return']:.3f}, {out['steps_per_s']:,.0f} member-env-steps/s, "
-                          f"block {time.time() - t0:.0f}s")
+                          f"{out['episode_return']:.3f}, {rate}, block {time.time() - t0:.0f}s")
             slot = record()
             if on_block is not None:
                 on_block()
