@@ -6,6 +6,7 @@ evaluate policies, are in :mod:`studies.evalreport`.
 """
 from __future__ import annotations
 
+import csv
 import json
 import os
 
@@ -68,10 +69,21 @@ def _curves(summaries: dict, key: str = "y", label_by_coef: bool = False) -> dic
     return curves
 
 
-def _plot(curves, path, title, ylabel="training return (5-update moving average)"):
+def _plot(curves, path, title, ylabel="training return (5-update moving average)",
+          references=None):
     from hepn_jax.train import plots
     if curves:
-        plots.plot_curves(curves, path, title=title, ylabel=ylabel)
+        plots.plot_curves(curves, path, title=title, ylabel=ylabel, references=references)
+
+
+def reference_returns(root, task) -> dict:
+    """{label: eval return} of the references study's policies on ``task`` (empty if not run)."""
+    path = os.path.join(root, "references", "references.csv")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return {f"{r['policy']} policy (references)": float(r["eval_return"])
+                for r in csv.DictReader(f) if r["task"] == task}
 
 
 def _curve_rows(task, label, spec, summary, rows_eval):
@@ -174,7 +186,8 @@ def report_main(root, tasks, scale):
             for m, (x, y, seed, _) in an.member_series(evals, "eval_return").items():
                 ev_curves.setdefault(name, {})[seed] = (x, y)
         _plot(ev_curves, os.path.join(base, f"fig3_{task}_eval.png"),
-              f"{paper.TASK_NAMES[task]}: deterministic evaluation", "eval return (mean action)")
+              f"{paper.TASK_NAMES[task]}: deterministic evaluation", "eval return (mean action)",
+              references=reference_returns(root, task))
     an.write_csv(os.path.join(base, "curves.csv"), curve_rows)
     an.write_csv(os.path.join(base, "final_returns.csv"), final_rows)
     header = ["method"] + [f"{paper.TASK_NAMES[t]} converged" for t in tasks] + \

@@ -66,8 +66,9 @@ def aggregate(seeds: dict, spread: str = "std"):
 
 
 def plot_curves(curves: dict, out_png: str, title: str = "", ylabel: str = "episode return",
-                spread: str = "std") -> str:
-    """One figure with one mean line and spread band per label; returns the PNG path."""
+                spread: str = "std", references: dict | None = None) -> str:
+    """One figure with one mean line and spread band per label; returns the PNG path.
+    ``references`` ({label: y}) adds dashed horizontal lines (for example scripted policies)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -77,6 +78,8 @@ def plot_curves(curves: dict, out_png: str, title: str = "", ylabel: str = "epis
         ok = np.isfinite(mean)
         line, = ax.plot(x[ok], mean[ok], label=f"{name} ({len(seeds)} seed{'s' * (len(seeds) > 1)})")
         ax.fill_between(x[ok], low[ok], high[ok], color=line.get_color(), alpha=0.2, linewidth=0)
+    for i, (name, y) in enumerate(sorted((references or {}).items())):
+        ax.axhline(y, color=f"{0.25 + 0.3 * i:.2f}", linestyle="--", linewidth=1, label=name)
     return save_figure(fig, ax, out_png, title=title, xlabel="env steps", ylabel=ylabel,
                        legend=bool(curves))
 
