@@ -6,6 +6,7 @@
     python experiments/reproduce.py agents        # Table 2: N = 5, 15, 20, 30
     python experiments/reproduce.py behaviour     # Table 3: trained policies, 300-step episodes
     python experiments/reproduce.py transfer      # zero-shot N = 10 -> 5, 20, 30, 50
+    python experiments/reproduce.py variants      # HEPN settings (edge width 16, the paper's EGN)
     python experiments/reproduce.py references    # no action and scripted controllers, same eval
     python experiments/reproduce.py all           # everything, in the priority order
     make reproduce STUDY=main ARGS="--tasks rendezvous"

@@ -50,6 +50,22 @@ def test_issue_budgets():
         plan.runs_for("nonsense")
 
 
+def test_variants_differ_from_the_main_hepn_run_only_in_their_net_settings():
+    for task in plan.TASKS:
+        main = dict(plan.runs_for("main", [task]))["hepn"]
+        variants = plan.runs_for("variants", [task])
+        assert [v for v, _ in variants] == list(plan.VARIANTS)
+        for name, spec in variants:
+            assert set(spec.seeds) <= set(main.seeds) and spec.total_steps == main.total_steps
+            assert name in spec.run_id and spec.run_id != main.run_id
+            cfg, ref = spec.config().to_dict(), main.config().to_dict()
+            assert {k: v for k, v in cfg["net"].items()} == {**ref["net"], **dict(spec.net)}
+            assert {**cfg, "net": None} == {**ref, "net": None}
+            assert [h.to_dict() for _, h in spec.members()] == \
+                [h.to_dict() for s, h in main.members() if s in spec.seeds]
+            assert execute.spec_from_json(execute.spec_to_json(spec)) == spec   # worker hand-off
+
+
 def test_runs_are_shared_between_studies():
     main = {m: s.run_id for m, s in plan.runs_for("main", ["rendezvous"])}
     abl = {m: s.run_id for m, s in plan.runs_for("ablation", ["rendezvous"])}

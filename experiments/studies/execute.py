@@ -300,7 +300,8 @@ def spec_to_json(spec) -> str:
 def spec_from_json(text: str):
     from studies.plan import RunSpec
     d = json.loads(text)
-    return RunSpec(**{**d, "seeds": tuple(d["seeds"]), "coefs": tuple(d["coefs"])})
+    return RunSpec(**{**d, "seeds": tuple(d["seeds"]), "coefs": tuple(d["coefs"]),
+                      "net": tuple(tuple(pair) for pair in d.get("net", ()))})
 
 
 def train_isolated(spec, root: str, log_path: str | None = None, on_poll=None,

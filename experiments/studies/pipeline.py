@@ -17,16 +17,18 @@ import time
 
 from studies import evalreport, execute, plan, report
 
-STUDIES = ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer")
+STUDIES = ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer", "variants")
 
 # issue 5 priority: every task's main comparison and ablation (with their evaluations) before the
-# sensitivity sweeps, the agent-count study last (its N = 30 runs at the very end)
+# sensitivity sweeps (the HEPN variants on Rendezvous just before them), the agent-count study
+# last (its N = 30 runs at the very end)
 PRIORITY = [("main", "rendezvous"), ("ablation", "rendezvous"),
             ("behaviour", "rendezvous"), ("transfer", "rendezvous"),
             ("main", "pursuit"), ("main", "collection"),
             ("behaviour", "pursuit"), ("behaviour", "collection"),
             ("transfer", "pursuit"), ("transfer", "collection"),
             ("ablation", "pursuit"), ("ablation", "collection"),
+            ("variants", "rendezvous"),
             ("sensitivity", "rendezvous"), ("sensitivity", "pursuit"), ("sensitivity", "collection"),
             ("agents", "rendezvous"), ("agents", "pursuit"), ("agents", "collection")]
 
@@ -103,6 +105,8 @@ def refresh(study: str, root: str, tasks, scale: str, log_path=None) -> None:
         report.report_sensitivity(root, tasks, scale)
     elif study == "agents":
         report.report_agents(root, tasks, scale)
+    elif study == "variants":
+        report.report_variants(root, tasks, scale)
     elif study == "behaviour":
         extra["evaluation wall-clock (s, all cached evaluations)"] = \
             round(evalreport.behaviour(root, tasks, scale, log_path), 1)

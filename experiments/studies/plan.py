@@ -38,6 +38,13 @@ TRANSFER_METHODS = ("hepn", "graphsage")
 TRANSFER_COUNTS = (5, 10, 20, 30, 50)
 PARTITION_COEF = 0.05
 SCALES = ("paper", "tiny")
+# Beyond the paper: HEPN variants, each on seeds 0-2 with the main study's budget and schedule,
+# compared with the same seeds of the main HEPN run. name: HEPN net overrides
+VARIANTS = {
+    "edge16": (("edge_width", 16),),                          # narrower edge MLP: faster
+    "paper_egn": (("aggregation", "sum"), ("coord_gate", "none")),   # the paper's EGN form
+}
+VARIANT_SEEDS = (0, 1, 2)
 ALIASES = {"gpn": "graphsage"}          # the paper's GPN row is its GraphSAGE run
 
 # the paper's early / convergence checkpoints (Sec. 5.3), env steps
@@ -69,6 +76,8 @@ def budget(study: str, task: str, scale: str = "paper") -> Budget:
         return Budget(steps, (0, 1, 2), early)
     if study == "agents":         # half the main budget: 15 methods x N cells must fit
         return Budget(steps // 2, (0, 1, 2), early)
+    if study == "variants":
+        return Budget(steps, VARIANT_SEEDS, early)
     raise ValueError(f"invalid config: study={study!r}; allowed: a training study")
 
 
@@ -100,6 +109,8 @@ class RunSpec:
     total_steps: int
     scale: str = "paper"
     coefs: tuple = ()             # non-empty: a partition-coefficient sweep (coefficient-major)
+    variant: str = ""             # non-empty: a named variant (study 'variants')
+    net: tuple = ()               # ((field, value), ...) network overrides of the variant
 
     @property
     def run_id(self) -> str:
@@ -109,10 +120,15 @@ class RunSpec:
             rid += f"-seed{self.seeds[0]}"
         if self.coefs:
             rid += "-sweep" + "_".join(f"{c:g}" for c in self.coefs)
+        if self.variant:
+            rid += f"-{self.variant}"
         return rid + ("-tiny" if self.scale == "tiny" else "")
 
     def config(self) -> TrainConfig:
-        return base_config(self.task, self.method, self.num_agents, self.total_steps, self.scale)
+        cfg = base_config(self.task, self.method, self.num_agents, self.total_steps, self.scale)
+        if self.net:
+            cfg = dataclasses.replace(cfg, net={**cfg.net, **dict(self.net)}).validate()
+        return cfg
 
     def members(self):
         """[(seed, HParams)]: seeds, or coefficient-major seeds x coefficients for a sweep."""
@@ -126,11 +142,12 @@ class RunSpec:
         return os.path.join(root, "runs", self.run_id)
 
 
-def _spec(study, task, method, n, scale, coefs=(), seeds=None):
+def _spec(study, task, method, n, scale, coefs=(), seeds=None, variant=""):
     b = budget(study, task, scale)
     return RunSpec(task=task, method=ALIASES.get(method, method), num_agents=n,
                    seeds=tuple(seeds) if seeds is not None else b.seeds,
-                   total_steps=b.total_steps, scale=scale, coefs=tuple(coefs))
+                   total_steps=b.total_steps, scale=scale, coefs=tuple(coefs), variant=variant,
+                   net=VARIANTS[variant] if variant else ())
 
 
 # At N = 30 the EGN edge tensors (N x N per graph) of 3 vmapped seeds need ~20 GB in one
@@ -155,13 +172,16 @@ def runs_for(study: str, tasks=TASKS, scale: str = "paper") -> list[tuple[str, R
             out.append(("hepn", _spec("sensitivity", task, "hepn", _n(10, scale), scale, COEFS)))
         elif study == "agents":
             pass
+        elif study == "variants":
+            out += [(v, _spec("variants", task, "hepn", _n(10, scale), scale, variant=v))
+                    for v in VARIANTS]
         elif study in ("behaviour",):
             out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in MAIN_METHODS]
         elif study == "transfer":
             out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in TRANSFER_METHODS]
         else:
             raise ValueError(f"invalid config: study={study!r}; allowed: main | ablation | "
-                             "sensitivity | agents | behaviour | transfer")
+                             "sensitivity | agents | behaviour | transfer | variants")
     if study == "agents":        # every task at one N before the next N: N = 30 runs come last
         for n in AGENT_COUNTS:
             for task in tasks:

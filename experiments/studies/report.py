@@ -103,7 +103,7 @@ def write_protocol(study: str, root: str, tasks, scale: str) -> str:
              "below (only `method` and `num_agents` differ); no method was tuned.\n"]
     seen = set()
     for label, spec in plan.runs_for(study, tasks, scale):
-        key = (spec.task, spec.num_agents, spec.total_steps, spec.seeds, spec.coefs)
+        key = (spec.task, spec.num_agents, spec.total_steps, spec.seeds, spec.coefs, spec.net)
         if key in seen:
             continue
         seen.add(key)
@@ -111,7 +111,8 @@ def write_protocol(study: str, root: str, tasks, scale: str) -> str:
         cfg.pop("method")
         lines.append(f"## {spec.task}, N = {spec.num_agents}: {spec.total_steps:,} env steps, "
                      f"seeds {list(spec.seeds)}" + (f", coefficients {list(spec.coefs)}"
-                                                    if spec.coefs else ""))
+                                                    if spec.coefs else "")
+                     + (f", variant {spec.variant}" if spec.variant else ""))
         lines.append("\n```json\n" + json.dumps({"config": cfg,
                                                   "hparams": spec.members()[0][1].to_dict()},
                                                  indent=1, sort_keys=True) + "\n```\n")
@@ -315,3 +316,56 @@ def report_agents(root, tasks, scale):
         f.write("# Number of agents (paper Table 2): converged return, ours / paper\n\n")
         f.write(an.markdown(["task", "N"] + [paper.METHOD_NAMES[m] for m in plan.MAIN_METHODS],
                             rows))
+
+
+def _last_rate(spec, root):
+    """The member-env-steps/s of the run's latest training session (timing.json), or None."""
+    path = os.path.join(spec.directory(root), "timing.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        sessions = json.load(f).get("sessions", [])
+    rates = [s.get("member_env_steps_per_s") for s in sessions if s.get("member_env_steps_per_s")]
+    return rates[-1] if rates else None
+
+
+def report_variants(root, tasks, scale):
+    """HEPN variants (plan.VARIANTS) against the same seeds of the main HEPN run."""
+    base = os.path.join(root, "variants")
+    rows, csv_rows = [], []
+    for task in tasks:
+        main_spec = dict(plan.runs_for("main", [task], scale))["hepn"]
+        seeds = set(plan.budget("variants", task, scale).seeds)
+        main = run_summary(main_spec, root)
+        main = {**main, "members": {k: m for k, m in main["members"].items()
+                                    if m["seed"] in seeds}}
+        sums = {"HEPN (main run)": (main, main_spec, "defaults")}
+        for name, spec in plan.runs_for("variants", [task], scale):
+            sums[f"HEPN {name}"] = (run_summary(spec, root), spec,
+                                    ", ".join(f"{k}={v}" for k, v in spec.net))
+        for label, (summ, spec, net) in sums.items():
+            rate = _last_rate(spec, root)
+            rows.append([paper.TASK_NAMES[task], label, net,
+                         _cell(summ)[0] + (_flag(summ["status"]) if summ["members"] else ""),
+                         _cell(summ, "auc")[0],
+                         _cell(summ, "final_eval")[0],
+                         f"{rate:,.0f}" if rate else "not measured"])
+            for mem in summ["members"].values():
+                csv_rows.append({"task": task, "variant": label, "net": net, "seed": mem["seed"],
+                                 "converged_return": mem["converged"],
+                                 "mean_return_over_run": mem["auc"],
+                                 "final_eval_return": mem["final_eval"],
+                                 "env_steps": int(mem["env_steps"])})
+        curves = {label: summ for label, (summ, _, _) in sums.items()}
+        _plot(_curves(curves), os.path.join(base, f"curves_{task}.png"),
+              f"{paper.TASK_NAMES[task]}: HEPN variants (seeds {sorted(seeds)})")
+    an.write_csv(os.path.join(base, "variants.csv"), csv_rows)
+    with open(os.path.join(base, "table.md"), "w") as f:
+        f.write("# HEPN variants (beyond the paper)\n\nEach variant changes only the network "
+                "settings shown, with the main study's budget, schedule and hyper-parameters, on "
+                "the seeds listed; 'HEPN (main run)' is the same seeds of the main comparison's "
+                "HEPN run. Training rate = member-env-steps/s of the run's last session (runs "
+                "with different member counts and machine load: see experiments/bench_train.py "
+                "for controlled ratios).\n\n")
+        f.write(an.markdown(["task", "variant", "net overrides", "converged", "mean over run",
+                             "final eval", "training rate"], rows))

@@ -30,6 +30,7 @@ STUDY_FILES = {
     "behaviour": ("table3.md", ["table3_{t}.png"]),
     "transfer": ("transfer.md", ["transfer_{t}.png"]),
     "references": ("table.md", []),
+    "variants": ("table.md", ["curves_{t}.png"]),
 }
 
 
@@ -119,7 +120,9 @@ def _plan_md(rows) -> str:
 
 BEYOND = {"transfer": "beyond the paper (zero-shot transfer across N).",
           "references": "beyond the paper (no action and scripted controllers, evaluated like the "
-                        "trained policies: what the returns above mean on our tasks)."}
+                        "trained policies: what the returns above mean on our tasks).",
+          "variants": "beyond the paper (HEPN settings: a narrower edge MLP, the paper's own EGN "
+                      "form; same seeds and budget as the main run)."}
 
 
 def _study_section(study: str, root: str, rel: str) -> str:
@@ -189,7 +192,7 @@ def write(root: str, path: str, scale: str = "paper") -> str:
         "## Results per study (ours next to the paper)\n",
     ]
     for study in ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer",
-                  "references"):
+                  "variants", "references"):
         parts.append(_study_section(study, root, rel))
     disc = os.path.join(root, "discussion.md")
     parts.append("## Discussion: where we agree with the paper and where not\n")
