@@ -346,8 +346,7 @@ def report_variants(root, tasks, scale):
         for label, (summ, spec, net) in sums.items():
             rate = _last_rate(spec, root)
             rows.append([paper.TASK_NAMES[task], label, net,
-                         _cell(summ)[0] + (_flag(summ["status"]) if summ["members"] else ""),
-                         _cell(summ, "auc")[0],
+                         _cell(summ)[0], _cell(summ, "auc")[0],
                          _cell(summ, "final_eval")[0],
                          f"{rate:,.0f}" if rate else "not measured"])
             for mem in summ["members"].values():
