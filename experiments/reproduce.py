@@ -9,6 +9,7 @@
     python experiments/reproduce.py variants      # HEPN settings (edge width 16, the paper's EGN)
     python experiments/reproduce.py references    # no action and scripted controllers, same eval
     python experiments/reproduce.py all           # everything, in the priority order
+                                                  # (and the references first, if missing)
     make reproduce STUDY=main ARGS="--tasks rendezvous"
 
 Every study is resumable: finished runs are skipped, interrupted ones continue from their last
@@ -145,6 +146,10 @@ def main(argv=None) -> int:
         return 0
     deadline = a.deadline or (time.time() + 3600 * a.hours if a.hours else None)
     t0 = time.time()
+    if a.study == "all" and a.worker_index is None and not os.path.exists(
+            os.path.join(a.root, "references", "references.csv")):
+        from studies import references       # a minute: what the returns mean, before training
+        references.run(a.root, a.tasks, log=lambda m: execute.log(None, m))
     if a.workers > 1 and a.worker_index is None:
         cmd = [sys.executable, os.path.abspath(__file__), a.study, "--tasks", *a.tasks,
                "--scale", a.scale, "--root", a.root, "--refresh-min", str(a.refresh_min)]
