@@ -9,9 +9,9 @@ Takes about a minute (three compilations), so it is rerun on request, not with e
 """
 from __future__ import annotations
 
-import csv
 import os
 
+from studies import analysis as an
 from studies import evaluate as ev
 
 POLICIES = ("zero", "scripted")
@@ -41,20 +41,14 @@ def run(root: str, tasks, log=print) -> str:
             rows.append(evaluate(task, policy))
             log(f"references: {task} {policy}: eval_return {rows[-1]['eval_return']:.1f}")
     folder = os.path.join(root, "references")
-    os.makedirs(folder, exist_ok=True)
-    fields = sorted({k for r in rows for k in r}, key=lambda k: (k not in ("task", "policy"), k))
-    tmp = os.path.join(folder, "references.csv.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, os.path.join(folder, "references.csv"))
-    lines = ["# Reference policies (N = 10, the behaviour study's evaluation protocol)\n",
-             "| task | policy | eval return | behaviour metrics |", "|---|---|---|---|"]
+    an.write_csv(os.path.join(folder, "references.csv"), rows)
+    table = []
     for r in rows:
         cols = ", ".join(f"{name} {r[key]:.1f}" for name, key in ev.BEHAVIOUR_COLUMNS[r["task"]])
         extra = f", captures {r['eval_terminated']:.2f}" if r["task"] == "pursuit" else ""
-        lines.append(f"| {r['task']} | {r['policy']} | {r['eval_return']:.1f} | {cols}{extra} |")
+        table.append([r["task"], r["policy"], f"{r['eval_return']:.1f}", cols + extra])
+    lines = ["# Reference policies (N = 10, the behaviour study's evaluation protocol)\n",
+             an.markdown(["task", "policy", "eval return", "behaviour metrics"], table)]
     lines.append("\nzero: no action (what an untrained MAPPO actor does in a deterministic "
                  "evaluation). scripted: `hepn_jax.envs.scripted` (Rendezvous PD consensus on "
                  "the visible neighbours; Pursuit chase when the evader is seen, else go to the "

@@ -29,10 +29,15 @@ def zero(obs, num_neighbours: int = 0):
     return jnp.zeros(obs.x.shape[:2], obs.x.dtype)
 
 
+def _neighbours(obs, k: int):
+    """The flat observation's k-nearest-neighbour block: relative positions (N, k, n) and the
+    valid flags (N, k) (every task puts them at the same places)."""
+    return obs.flat_vec[:, 2:2 + k], obs.flat_scalar[:, -k:]
+
+
 def rendezvous(obs, num_neighbours: int, kp: float = 0.1, kd: float = 0.2):
     """PD consensus on the k-nearest-neighbour block of the flat observation."""
-    rel = obs.flat_vec[:, 2:2 + num_neighbours]                        # (N, k, n)
-    valid = obs.flat_scalar[:, -num_neighbours:]                       # (N, k)
+    rel, valid = _neighbours(obs, num_neighbours)
     centre = jnp.sum(rel * valid[..., None], 1) / jnp.maximum(jnp.sum(valid, 1), 1.0)[:, None]
     return kp * centre - kd * obs.x[:, :, 1]
 
@@ -57,8 +62,8 @@ def collection(obs, num_neighbours: int, kp: float = 0.1, kd: float = 0.2,
     dist = jnp.where(full, geo.safe_norm(to_pool), jnp.inf)
     target = jnp.take_along_axis(to_pool, jnp.argmin(dist, 1)[:, None, None], 1)[:, 0]
     target = jnp.where(jnp.any(full, 1, keepdims=True), target, 0.0)
-    rel = obs.flat_vec[:, 2:2 + num_neighbours]                        # (N, k, n)
-    close = (obs.flat_scalar[:, -num_neighbours:] > 0) & (geo.safe_norm(rel) < keep_out)
+    rel, valid = _neighbours(obs, num_neighbours)
+    close = (valid > 0) & (geo.safe_norm(rel) < keep_out)
     push = -jnp.sum(_unit(rel) * close[..., None], 1)
     return kp * target - kd * obs.x[:, :, 1] + push
 
