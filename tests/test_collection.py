@@ -91,9 +91,12 @@ def check_obs(state, c):
     np.testing.assert_allclose(o.x, want_x, atol=1e-4)
     inside = np.linalg.norm(pools[None] - pos[:, None], axis=-1) < c.pool_radius
     in_pool = np.any(inside & (rem > 0)[None], axis=1)
+    unit = c.arena_size if c.obstacle_distance_unit == "arena" else 1.0
     want_h = np.concatenate([np.tile(rem / c.pool_capacity, (c.num_agents, 1)),
-                             in_pool[:, None], d_obs.min(1)[:, None]], 1)
+                             in_pool[:, None], d_obs.min(1)[:, None] / unit], 1)
     np.testing.assert_allclose(o.h, want_h, atol=1e-4)
+    np.testing.assert_allclose(o.state_scalar[c.num_pools + c.num_agents:], want_h[:, -1],
+                               atol=1e-4)
     k = c.k_neighbours
     assert o.flat_vec.shape == (c.num_agents, 2 + 2 * k + c.num_pools + 1, 2)
     assert o.state_vec.shape == (2 * c.num_agents + c.num_pools + c.num_obstacles, 2)
@@ -174,10 +177,19 @@ def test_invalid_config_names_the_field():
         Collection(arena="torus")
     for field, value in [("num_obstacles", -1), ("pool_capacity", 0.0), ("agent_radius", 0.0),
                          ("shaping_coef", -0.1), ("placement_candidates", 0),
-                         ("placement_max_fill", 1.0)]:
+                         ("placement_max_fill", 1.0), ("obstacle_distance_unit", "km")]:
         with pytest.raises(ValueError, match=field):
             Collection(**{field: value})
     Collection(num_pools=6, num_obstacles=0)                           # dense but feasible
+
+
+def test_obstacle_distance_unit_only_rescales_that_scalar():
+    key, world_env = jax.random.PRNGKey(3), Collection(num_agents=4, obstacle_distance_unit="world")
+    arena, world = Collection(num_agents=4).reset(key), world_env.reset(key)
+    check_obs(world, world_env.config)
+    np.testing.assert_allclose(world.obs.h[:, -1], arena.obs.h[:, -1] * 50.0, rtol=1e-6)
+    np.testing.assert_array_equal(world.obs.h[:, :-1], arena.obs.h[:, :-1])
+    np.testing.assert_array_equal(world.obs.x, arena.obs.x)
 
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))

@@ -31,8 +31,9 @@ rules below are THIS PROJECT'S DESIGN (spec: envs.md, "Resource Collection"):
   is empty). The episode terminates when every pool is empty.
 * Observations: x = [pos, vel, vector to each pool centre (pool order fixed at reset), vector to
   the nearest obstacle centre] (M = K + 3); h = [each pool's remaining fraction, in-pool flag
-  (inside a non-empty pool, i.e. mining), centre distance to the nearest obstacle] (D = K + 2).
-  With no obstacles the obstacle vector is zero and its distance the arena diameter. The flat
+  (inside a non-empty pool, i.e. mining), centre distance to the nearest obstacle divided by
+  ``arena_size``] (D = K + 2; ``obstacle_distance_unit='world'`` keeps world units). With no
+  obstacles the obstacle vector is zero and its distance the arena diameter. The flat
   vector is [pos, vel, k nearest neighbours' relative pos, relative vel, pool vectors, obstacle
   vector] and scalars [h, neighbour valid flags]; the global state holds every position, velocity,
   pool and obstacle centre (vectors) and the remaining fractions, in-pool flags and obstacle
@@ -54,6 +55,9 @@ from hepn_jax.envs import geometry as geo
 from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
 
 
+DISTANCE_UNITS = ("arena", "world")
+
+
 @dataclasses.dataclass(frozen=True)
 class CollectionConfig(WorldConfig):
     """Resource Collection constants (this project's design); every number is a default."""
@@ -72,6 +76,10 @@ class CollectionConfig(WorldConfig):
     placement_gap: float = 2.0           # clearance between any two placed discs
     placement_candidates: int = 64       # rejection-sampling candidates per disc
     placement_max_fill: float = 0.5      # max excluded fraction of the arena for any disc
+    # Unit of the obstacle-distance scalar in obs.h / the state: 'arena' divides it by arena_size
+    # (O(1), like every other scalar), 'world' keeps world units (up to ~80 in the default arena:
+    # HEPN's un-normalised scalar input then gave PPO updates with approximate KL up to 1e3).
+    obstacle_distance_unit: str = "arena"
 
     @property
     def disc_radii(self) -> tuple[float, ...]:
@@ -96,6 +104,8 @@ class CollectionConfig(WorldConfig):
             _fail("placement_candidates", self.placement_candidates, "an integer >= 1")
         if not 0 < self.placement_max_fill < 1:
             _fail("placement_max_fill", self.placement_max_fill, "0 < placement_max_fill < 1")
+        if self.obstacle_distance_unit not in DISTANCE_UNITS:
+            _fail("obstacle_distance_unit", self.obstacle_distance_unit, " | ".join(DISTANCE_UNITS))
         for name in ("pool_radius", "obstacle_radius"):
             if getattr(self, name) >= self.arena_size:
                 _fail(name, getattr(self, name), f"a number < arena_size={self.arena_size}")
@@ -243,6 +253,8 @@ class Collection(SwarmEnv):
         dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(pos, vel, **c.graph_kwargs)
         to_pool, _, inside = self._pool_geometry(world)
         to_obs, d_obs, _ = self._obstacle_geometry(world)
+        if c.obstacle_distance_unit == "arena":
+            d_obs = d_obs / c.arena_size
         full = world.remaining > 0
         in_pool = jnp.any(inside & full[None, :], axis=1).astype(pos.dtype)
         frac = world.remaining / c.pool_capacity
