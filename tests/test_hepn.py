@@ -261,12 +261,28 @@ def test_invalid_config_raises_before_compile():
         build("hepn", coord_gate="sigmoid")
     with pytest.raises(ValueError, match="aggregation=.*mean | sum"):
         build("epn", aggregation="max")
+    with pytest.raises(ValueError, match="aggregation=.*mean | sum"):
+        build("hpn", aggregation="max")
     with pytest.raises(ValueError, match="head_init_gain"):
         build("hepn", head_init_gain=-1.0)
     with pytest.raises(ValueError, match="method"):
         build("egnn")
     assert EPN().config.hierarchical is False and isinstance(build("epn"), HEPN)
     assert isinstance(HPNConfig().validate(), HPNConfig)
+
+
+def test_hpn_message_passing_averages_like_hepn():
+    """HPN's default aggregation is HEPN's degree-normalised mean: scaling every edge weight
+    leaves a layer unchanged; the 'sum' option scales the messages with the degree instead."""
+    from hepn_jax.nets.hpn import MessagePassing
+    obs = random_obs(jax.random.PRNGKey(4), 7, 2, p_edge=0.6)
+    f = jax.random.normal(jax.random.PRNGKey(5), (7, 16))
+    for aggregation, same in (("mean", True), ("sum", False)):
+        layer = MessagePassing(width=16, edge_width=8, aggregation=aggregation)
+        p = layer.init(jax.random.PRNGKey(6), f, obs.adj)
+        one, five = layer.apply(p, f, obs.adj), layer.apply(p, f, 5.0 * obs.adj)
+        assert bool(jnp.allclose(one, five, rtol=1e-5, atol=1e-5)) is same, aggregation
+        np.testing.assert_allclose(one[0], layer.apply(p, f, 0.0 * obs.adj)[0], atol=1e-6)
 
 
 def test_options_sum_pooling_matrix_mixing_equivariant():

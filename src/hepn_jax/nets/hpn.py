@@ -3,7 +3,10 @@
 Node features are the concatenated raw vector and scalar features f_i = [vec(x_i) x_scale, h_i],
 embedded to ``width``. A plain message-passing layer (same structure as the EGN's scalar path,
 no geometry): s_ij = act(W_a f_i + W_b f_j + b) (edge width E, node-wise projections broadcast),
-m_i = W_2 sum_j A_ij s_ij + b_2 deg_i, f_i' = f_i + MLP([f_i, m_i]). Then the same Node Feature
+m_i = (W_2 sum_j A_ij s_ij + b_2 deg_i) / deg_i, f_i' = f_i + MLP([f_i, m_i]): the degree-normalised
+mean of HEPN's default ``aggregation='mean'`` (``'sum'`` drops the 1 / deg_i; with it, features
+grew with every layer, a fresh HPN's action means reached ~190 after one PPO update and the
+approximate KL of single updates reached 1e3-1e12 on Rendezvous). Then the same Node Feature
 Cluster (softmax read-out, pooling, A_high = P^T A P), message passing on the K-node graph, Node
 Feature Remap, and an MLP action head on [f_i^(0), f_i^(L), f_i,map] -> n. Permutation-equivariant
 over agents; NOT rotation-equivariant (raw coordinates enter MLPs). The partition loss uses
@@ -20,7 +23,7 @@ import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets import cluster
-from hepn_jax.nets.egn import ACTIVATIONS
+from hepn_jax.nets.egn import ACTIVATIONS, AGGREGATIONS
 from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.partition import edge_weights, partition_loss_from_weights
 
@@ -35,6 +38,7 @@ class HPNConfig:
     head_hidden: int = 64
     activation: str = "silu"
     pooling: str = "mean"
+    aggregation: str = "mean"      # message aggregation: 'mean' (HEPN's default) | 'sum'
     x_scale: float = 1.0
     partition_eps: float = 1e-8
     head_init_gain: float = 0.01
@@ -48,6 +52,9 @@ class HPNConfig:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"invalid config: activation={self.activation!r}; allowed: "
                              + " | ".join(ACTIVATIONS))
+        if self.aggregation not in AGGREGATIONS:
+            raise ValueError(f"invalid config: aggregation={self.aggregation!r}; allowed: "
+                             + " | ".join(AGGREGATIONS))
         if self.pooling not in cluster.POOLINGS:
             raise ValueError(f"invalid config: pooling={self.pooling!r}; allowed: "
                              + " | ".join(cluster.POOLINGS))
@@ -66,6 +73,8 @@ class MessagePassing(nn.Module):
     width: int = 64
     edge_width: int = 32
     activation: str = "silu"
+    aggregation: str = "mean"
+    degree_eps: float = 1e-6
 
     @nn.compact
     def __call__(self, f: jax.Array, adj: jax.Array) -> jax.Array:
@@ -74,6 +83,9 @@ class MessagePassing(nn.Module):
         b = nn.Dense(self.edge_width, use_bias=False, name="e_dst")(f)
         s_sum = jnp.einsum("ij,ije->ie", adj, act(a[:, None, :] + b[None, :, :]))
         deg = jnp.sum(adj, axis=-1, keepdims=True)
+        if self.aggregation == "mean":          # as HEPN's EGN: (1 / |N(i)|) sum_j A_ij m_ij
+            inv_deg = 1.0 / jnp.maximum(deg, self.degree_eps)
+            s_sum, deg = s_sum * inv_deg, deg * inv_deg
         msg = nn.Dense(self.width, use_bias=False, name="e_out")(s_sum)
         msg = msg + deg * self.param("e_out_bias", nn.initializers.zeros, (self.width,))
         u = nn.Dense(self.width, name="hidden")(jnp.concatenate([f, msg], axis=-1))
@@ -92,7 +104,8 @@ class HPN(nn.Module):
         adj = obs.adj.astype(obs.h.dtype)
         raw = jnp.concatenate([obs.x.reshape(num_agents, -1) * c.x_scale, obs.h], axis=-1)
         f0 = nn.Dense(c.width, name="embed")(raw)
-        layer = lambda name: MessagePassing(c.width, c.edge_width, c.activation, name=name)  # noqa: E731
+        layer = lambda name: MessagePassing(c.width, c.edge_width, c.activation,  # noqa: E731
+                                            c.aggregation, name=name)
 
         f = f0
         for i in range(c.low_layers):
