@@ -9,7 +9,7 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 
-from studies import analysis, execute, pipeline, plan, results_md  # noqa: E402
+from studies import analysis, execute, pipeline, plan, results_md, stability  # noqa: E402
 
 
 def test_every_method_of_a_study_gets_the_same_budget_seeds_and_hparams():
@@ -125,6 +125,22 @@ def test_status_and_results_md_of_an_empty_store(tmp_path):
     assert "0 of" in text and "Not run yet" in text and "not measured" in text
     spec2 = execute.spec_from_json(execute.spec_to_json(spec))
     assert spec2 == spec
+
+
+def test_stability_counts_spiking_updates_per_member(tmp_path):
+    spec = plan.runs_for("main", ["rendezvous"])[0][1]
+    os.makedirs(spec.directory(str(tmp_path)))
+    kls = {0: [0.002, 3.0, 0.001, 1e5], 1: [0.001, 0.004, 0.9, float("nan")]}
+    with open(os.path.join(spec.directory(str(tmp_path)), "metrics.jsonl"), "w") as f:
+        for member, values in kls.items():
+            for u, kl in enumerate(values):
+                f.write(json.dumps({"member": member, "seed": member, "update": u + 1,
+                                    "env_steps": 3200 * (u + 1), "approx_kl": kl}) + "\n")
+    rows = stability.run_stability(spec, str(tmp_path))
+    assert [(r["seed"], r["updates"], r["spikes"]) for r in rows] == [(0, 4, 2), (1, 3, 0)]
+    assert rows[0]["max_kl"] == 1e5 and rows[1]["max_kl"] == 0.9
+    text = open(stability.write(str(tmp_path))).read()
+    assert f"`{spec.run_id}` | 7 | 2 / 0 | 1e+05" in text
 
 
 def test_cached_evaluation_is_redone_when_the_run_was_retrained(tmp_path):

@@ -19,7 +19,7 @@ import json
 import os
 import time
 
-from studies import execute, paper, pipeline, plan, throughput
+from studies import execute, paper, pipeline, plan, stability, throughput
 
 EGN = ("hepn", "epn", "hpn")
 STUDY_FILES = {
@@ -31,6 +31,7 @@ STUDY_FILES = {
     "transfer": ("transfer.md", ["transfer_{t}.png"]),
     "references": ("table.md", []),
     "variants": ("table.md", ["curves_{t}.png"]),
+    "stability": ("table.md", []),
 }
 
 
@@ -122,7 +123,9 @@ BEYOND = {"transfer": "beyond the paper (zero-shot transfer across N).",
           "references": "beyond the paper (no action and scripted controllers, evaluated like the "
                         "trained policies: what the returns above mean on our tasks).",
           "variants": "beyond the paper (HEPN settings: a narrower edge MLP, the paper's own EGN "
-                      "form; same seeds and budget as the main run)."}
+                      "form; same seeds and budget as the main run).",
+          "stability": "beyond the paper (how often a PPO update moved a policy far: the check "
+                       "that found the two configuration faults in `results/diverged/`)."}
 
 
 def _study_section(study: str, root: str, rel: str) -> str:
@@ -191,8 +194,9 @@ def write(root: str, path: str, scale: str = "paper") -> str:
         _plan_md(rows),
         "## Results per study (ours next to the paper)\n",
     ]
+    stability.write(root, scale)
     for study in ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer",
-                  "variants", "references"):
+                  "variants", "references", "stability"):
         parts.append(_study_section(study, root, rel))
     disc = os.path.join(root, "discussion.md")
     parts.append("## Discussion: where we agree with the paper and where not\n")
