@@ -39,15 +39,18 @@ def dot(a: jax.Array, b: jax.Array) -> jax.Array:
 def safe_norm(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
     """Euclidean norm with a finite gradient at zero (coincident agents must not give NaN)."""
     sq = sum_sq(v, axis=axis, keepdims=keepdims)
-    safe = jnp.where(sq > _EPS, sq, 1.0)
-    return jnp.where(sq > _EPS, jnp.sqrt(safe), 0.0)
+    return jnp.where(sq > _EPS, jnp.sqrt(jnp.maximum(sq, _EPS)), 0.0)
 
 
 def _cap_scale(v: jax.Array, cap: float) -> jax.Array:
-    """min(1, cap / |v|) per vector (keepdims), via rsqrt and without dividing by zero."""
+    """min(1, cap / |v|) per vector (keepdims), via rsqrt and without dividing by zero.
+
+    No ``where(c, f(where(c, x, 1)), 1)`` guard: XLA:CPU may recompute ``c`` in two fusions with
+    different rounding (FMA contraction), and where the two copies disagree the guarded form
+    returns ``cap * rsqrt(1) = cap`` (a 10x velocity at the speed limit). ``max`` keeps the
+    rsqrt finite and always equal to ~cap / |v| (see :func:`_boundary_components`)."""
     sq = sum_sq(v, keepdims=True)
-    over = sq > cap * cap
-    return jnp.where(over, cap * jax.lax.rsqrt(jnp.where(over, sq, 1.0)), 1.0)
+    return jnp.where(sq > cap * cap, cap * jax.lax.rsqrt(jnp.maximum(sq, _EPS)), 1.0)
 
 
 def squash_action(u: jax.Array) -> jax.Array:
@@ -91,10 +94,15 @@ def _sq(c: list[jax.Array]) -> jax.Array:
 def _boundary_components(p: list, v: list, arena: str, size: float):
     """:func:`apply_boundary` on per-axis component arrays (all ops element-wise, one fusion)."""
     if arena == "disk":
+        # The normal is a unit vector everywhere (rsqrt of max(sq, eps), not of
+        # where(outside, sq, 1)): XLA:CPU recomputes ``outside`` in several fusions, and for an
+        # agent exactly on the wall the copies can disagree by one rounding; the guarded form then
+        # used rsqrt(1) = 1, i.e. "normal" = p, and projected an agent at |p| = 50 to 1,858
+        # (found in a Collection training rollout: one agent-step in 32,000, jit only).
         sq = _sq(p)
         outside = sq > size * size
-        inv = jax.lax.rsqrt(jnp.where(outside, sq, 1.0))
-        normal = [pi * inv for pi in p]                                 # unit normal where outside
+        inv = jax.lax.rsqrt(jnp.maximum(sq, _EPS))
+        normal = [pi * inv for pi in p]                                 # unit normal
         p = [jnp.where(outside, ni * size, pi) for ni, pi in zip(normal, p)]
         v_out = sum(vi * ni for vi, ni in zip(v, normal))
         hit = outside & (v_out > 0)
@@ -142,7 +150,7 @@ def integrate(pos, vel, action, *, arena: str, size: float, dt: float, substeps:
         if clip_each or sub == 0:
             sq = _sq(v)
             over = sq > cap
-            scale = jnp.where(over, max_speed * jax.lax.rsqrt(jnp.where(over, sq, 1.0)), 1.0)
+            scale = jnp.where(over, max_speed * jax.lax.rsqrt(jnp.maximum(sq, _EPS)), 1.0)
             v = [vi * scale for vi in v]
         p = [pi + vi * dt for pi, vi in zip(p, v)]
         p, v = _boundary_components(p, v, arena, size)
