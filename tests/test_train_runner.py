@@ -85,6 +85,18 @@ def test_mismatched_checkpoint_reported(full_run, tmp_path):
         Runner(TINY, MEMBERS, str(tmp_path / "empty"), resume=True, progress=False)
 
 
+def test_far_policy_moves_are_reported(tmp_path, capsys, monkeypatch):
+    from hepn_jax.train import runner
+    r = Runner(TINY, MEMBERS, str(tmp_path / "kl"), progress=False)
+    r.run(max_chunks=1)
+    assert "approximate KL" not in capsys.readouterr().err      # a healthy tiny run: silent
+    monkeypatch.setattr(runner, "KL_WARNING", 0.0)
+    r.run(max_chunks=1)
+    err = capsys.readouterr().err
+    assert "warning: update 3 (member 1, seed 7): approximate KL" in err
+    assert err.count("approximate KL") == 4                        # 2 updates x 2 members
+
+
 def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path):
     d = str(tmp_path / "nan")
     r = Runner(TINY, MEMBERS, d, progress=False)

@@ -16,6 +16,7 @@ import csv
 import json
 import math
 import os
+import sys
 import time
 
 import jax
@@ -27,6 +28,9 @@ from hepn_jax.train.config import HParams, TrainConfig, load_json, save_json
 from hepn_jax.train.trainer import make_train
 
 SKIP_NAN_CHECK = ("episode_return",)   # NaN until the first episode ends, by design
+# An update whose approximate KL exceeds this is reported on stderr (healthy: ~0.001-0.01). Such
+# updates led to the three faults in experiments/results/diverged/; see studies/stability.py.
+KL_WARNING = 1.0
 EVAL_KEY = 0x5EED
 
 
@@ -185,6 +189,13 @@ class Runner:
                 f"{self.members[j][0]}); stopped without saving; last good checkpoint: "
                 f"{'update ' + str(last) if last is not None else 'none'} in {self.ckpt_dir}")
 
+    def _warn_kl(self, metrics: dict):
+        kl = np.asarray(metrics.get("approx_kl", np.zeros((0, 0))))
+        for t, j in zip(*np.nonzero(kl > KL_WARNING)):
+            sys.stderr.write(f"warning: update {int(np.asarray(metrics['update'])[t, j])} (member "
+                             f"{j}, seed {self.members[j][0]}): approximate KL {kl[t, j]:.3g} > "
+                             f"{KL_WARNING:g}: the policy moved far in one update\n")
+
     # --- the loop ------------------------------------------------------------------------------
     def run(self, max_chunks: int | None = None) -> dict:
         """Train until ``config.num_updates`` (or ``max_chunks`` more chunks); returns a summary."""
@@ -214,6 +225,7 @@ class Runner:
                            for k, v in jax.device_get(metrics).items()}
                 dt = time.perf_counter() - t0
                 self._check_finite(metrics)
+                self._warn_kl(metrics)
                 self.state = state
                 self.metrics.write(_rows(metrics, self.labels))
                 if t_compile is None:
