@@ -46,7 +46,7 @@ def _cap_scale(v: jax.Array, cap: float) -> jax.Array:
     """min(1, cap / |v|) per vector (keepdims), via rsqrt and without dividing by zero.
 
     No ``where(c, f(where(c, x, 1)), 1)`` guard: XLA:CPU may recompute ``c`` in two fusions with
-    different rounding (FMA contraction), and where the two copies disagree the guarded form
+    different rounding (e.g. FMA contraction), and where the copies disagree the guarded form
     returns ``cap * rsqrt(1) = cap`` (a 10x velocity at the speed limit). ``max`` keeps the
     rsqrt finite and always equal to ~cap / |v| (see :func:`_boundary_components`)."""
     sq = sum_sq(v, keepdims=True)
@@ -98,7 +98,8 @@ def _boundary_components(p: list, v: list, arena: str, size: float):
         # where(outside, sq, 1)): XLA:CPU recomputes ``outside`` in several fusions, and for an
         # agent exactly on the wall the copies can disagree by one rounding; the guarded form then
         # used rsqrt(1) = 1, i.e. "normal" = p, and projected an agent at |p| = 50 to 1,858
-        # (found in a Collection training rollout: one agent-step in 32,000, jit only).
+        # (found in a Collection training rollout: one agent-step in 32,000, jit only; the jitted
+        # 10-sub-step integrate held 92 such comparisons in 52 fusions for ~25 distinct ones).
         sq = _sq(p)
         outside = sq > size * size
         inv = jax.lax.rsqrt(jnp.maximum(sq, _EPS))
