@@ -77,8 +77,8 @@ class CollectionConfig(WorldConfig):
     placement_candidates: int = 64       # rejection-sampling candidates per disc
     placement_max_fill: float = 0.5      # max excluded fraction of the arena for any disc
     # Unit of the obstacle-distance scalar in obs.h / the state: 'arena' divides it by arena_size
-    # (O(1), like every other scalar), 'world' keeps world units (up to ~80 in the default arena:
-    # HEPN's un-normalised scalar input then gave PPO updates with approximate KL up to 1e3).
+    # (O(1), like every other scalar), 'world' keeps world units (up to ~80 in the default arena;
+    # HEPN feeds scalars un-normalised, and its PPO updates then reached approximate KL ~1e3).
     obstacle_distance_unit: str = "arena"
 
     @property
