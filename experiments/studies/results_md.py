@@ -125,7 +125,7 @@ BEYOND = {"transfer": "beyond the paper (zero-shot transfer across N).",
           "variants": "beyond the paper (HEPN settings: a narrower edge MLP, the paper's own EGN "
                       "form; same seeds and budget as the main run).",
           "stability": "beyond the paper (how often a PPO update moved a policy far: the check "
-                       "that found the two configuration faults in `results/diverged/`)."}
+                       "that found the three faults in `results/diverged/`)."}
 
 
 def _study_section(study: str, root: str, rel: str) -> str:

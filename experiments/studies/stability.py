@@ -3,8 +3,9 @@
 PPO's approximate KL of an update (``approx_kl`` in ``metrics.jsonl``: the mean over the last
 minibatch of (r - 1) - log r, r the new/old probability ratio) stays near 0.001-0.01 for a healthy
 run. An update with KL > ``SPIKE`` (1) means some observations' action means moved by many
-standard deviations in one update; such updates are what the two runs in ``results/diverged/``
-had before their fixes. ``write(root, scale)`` counts them per run and seed for every run of the
+standard deviations in one update; following such updates found the faults recorded in
+``results/diverged/`` (a jit-only glitch at the disk wall, a world-unit observation scalar, an
+ablation that summed where HEPN averages). ``write(root, scale)`` counts them per run and seed for every run of the
 queue that has trained, into ``<root>/stability/table.md`` and ``stability.csv``; it never trains.
 """
 from __future__ import annotations
@@ -56,8 +57,8 @@ def write(root: str, scale: str = "paper") -> str:
         f.write(f"# PPO stability: updates with approximate KL > {SPIKE:g}\n\nPer run (every "
                 "member-update so far): the count per seed/member, the largest approximate KL "
                 "of any update and the median over members of each member's median. Healthy "
-                "updates are ~0.001-0.01; see `results/diverged/` for the two runs stopped "
-                "because of such updates and what fixed them.\n\n")
+                "updates are ~0.001-0.01; see `results/diverged/` for the runs stopped because "
+                "of such updates, the faults they led to and their fixes.\n\n")
         f.write(an.markdown(["run", "member-updates", f"updates with KL > {SPIKE:g} per member",
                              "max KL", "median KL"], table))
     return path
