@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets import cluster
-from hepn_jax.nets.egn import ACTIVATIONS, AGGREGATIONS
+from hepn_jax.nets.egn import ACTIVATIONS, AGGREGATIONS, check_choice
 from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.partition import edge_weights, partition_loss_from_weights
 
@@ -49,15 +49,9 @@ class HPNConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < lo:
                 raise ValueError(f"invalid config: {name}={value!r}; allowed: an integer >= {lo}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"invalid config: activation={self.activation!r}; allowed: "
-                             + " | ".join(ACTIVATIONS))
-        if self.aggregation not in AGGREGATIONS:
-            raise ValueError(f"invalid config: aggregation={self.aggregation!r}; allowed: "
-                             + " | ".join(AGGREGATIONS))
-        if self.pooling not in cluster.POOLINGS:
-            raise ValueError(f"invalid config: pooling={self.pooling!r}; allowed: "
-                             + " | ".join(cluster.POOLINGS))
+        for name, allowed in (("activation", ACTIVATIONS), ("aggregation", AGGREGATIONS),
+                              ("pooling", cluster.POOLINGS)):
+            check_choice(name, getattr(self, name), allowed)
         if not self.x_scale > 0:
             raise ValueError(f"invalid config: x_scale={self.x_scale!r}; allowed: a number > 0")
         if not self.partition_eps > 0:

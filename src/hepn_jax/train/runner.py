@@ -190,7 +190,7 @@ class Runner:
                 f"{'update ' + str(last) if last is not None else 'none'} in {self.ckpt_dir}")
 
     def _warn_kl(self, metrics: dict):
-        kl = np.asarray(metrics.get("approx_kl", np.zeros((0, 0))))
+        kl = np.asarray(metrics["approx_kl"])
         for t, j in zip(*np.nonzero(kl > KL_WARNING)):
             sys.stderr.write(f"warning: update {int(np.asarray(metrics['update'])[t, j])} (member "
                              f"{j}, seed {self.members[j][0]}): approximate KL {kl[t, j]:.3g} > "
