@@ -44,6 +44,8 @@ Choices made where the paper and spec are silent:
   finite values and gradients.
 * All node-wise projections of h (phi_e's h_i and h_j parts, phi_x's and phi_h's first layers)
   run as ONE matmul, and phi_h's message part is composed with phi_e's output layer too.
+* The edge stage's SiLU uses a rational float32 tanh and its rank-M distance term a custom weight
+  gradient (:mod:`kernels`: the same functions, 1.15-1.24x faster fwd+bwd on CPU, session 6).
 * ``remat_edges=True`` (default) runs the edge stage (everything N x N x E) under
   ``jax.checkpoint``, so the backward pass recomputes it instead of storing it: less memory, at
   a speed within noise of storing (session 1: 1.8x faster; after the einsum below, 1.06x slower,
@@ -57,11 +59,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hepn_jax.nets import kernels
+
+
 def silu(x: jax.Array) -> jax.Array:
-    """x * sigmoid(x), with sigmoid(x) = (1 + tanh(x / 2)) / 2: the same function. (On XLA:CPU the
-    profiled edge-tensor pass cost about the same as the logistic form; kept for its simple
-    derivative.)"""
-    return x * (0.5 + 0.5 * jnp.tanh(0.5 * x))
+    """x * sigmoid(x), with sigmoid(x) = (1 + tanh(x / 2)) / 2: the same function, with the
+    rational float32 tanh of :mod:`kernels` (XLA:CPU's own tanh was the slowest pass over the edge
+    tensor)."""
+    return x * (0.5 + 0.5 * kernels.tanh(0.5 * x))
 
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
@@ -99,7 +104,9 @@ def _edge_stage(act, coord_hidden: int, gate: bool, a, b, c, d, adj, wm, bm, w2m
     # The rank-M term as a contraction: written as M broadcast FMAs, XLA materialised c broadcast
     # to the full (B, N, N, E) edge shape, once per column and layer (14% of HEPN's fwd+bwd in a
     # profile); the einsum measured 1.11x faster for the whole HEPN fwd+bwd at N = 10.
-    pre = a[:, None, :] + b[None, :, :] + jnp.einsum("ijm,me->ije", d, c)
+    # (:func:`kernels.edge_linear` is that einsum with a weight gradient that needs no transposed
+    # copy of the edge cotangent.)
+    pre = a[:, None, :] + b[None, :, :] + kernels.edge_linear(d, c)
     s = act(pre)                                              # (N, N, E)
     # A contraction, not broadcast-multiply-reduce: XLA then never materialises adj broadcast to
     # N x N x E (halved the layer's fwd+bwd time on CPU, profiled).
@@ -108,7 +115,7 @@ def _edge_stage(act, coord_hidden: int, gate: bool, a, b, c, d, adj, wm, bm, w2m
     if coord_hidden:
         phi = act(phi) @ w2m + b2m                            # (N, N, k)
     if gate:
-        phi = jnp.tanh(phi)
+        phi = kernels.tanh(phi)
     return s_sum, adj[:, :, None] * phi
 
 

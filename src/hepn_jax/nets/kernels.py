@@ -1,0 +1,71 @@
+"""Two building blocks of the EGN edge stage with hand-written derivatives, for speed on XLA:CPU.
+
+Both compute the same function as the plain JAX expression they replace (to float32 rounding);
+only how XLA evaluates them changes. Measured in one process on HEPN's forward+backward (N = 10,
+4,096 graphs, width 64, edge width 32; ``experiments/bench_nets.py``), session 6:
+
+* :func:`tanh` (used by the EGN's SiLU): XLA:CPU's ``tanh`` fusion over the N x N x E edge tensor
+  took 2.7x as long as a plain element-wise pass over the same tensor (48 ms of a 700 ms step, per
+  EGN layer, in a profile); this rational form (the one Eigen uses for float32: clamp to
+  +-7.905, odd 13/6 polynomial ratio, absolute error <= 3e-7 against ``jnp.tanh``) runs as fast
+  as a memory-bound pass. Its derivative is defined as 1 - tanh^2 (``custom_jvp``), as for the
+  exact function, so the backward pass reuses the forward value instead of differentiating the
+  polynomial. Together with :func:`edge_linear`: 1.15-1.24x on the whole fwd+bwd.
+* :func:`edge_linear` (the rank-M distance term d_ij @ W of phi_e's first layer): autodiff makes
+  the weight gradient a dot over every edge of every graph, for which XLA:CPU first copied the
+  (edges x E) cotangent into the transposed layout its matmul wants (30 ms per layer and step in
+  the profile); here it is an element-wise product reduced over the edges, which XLA fuses
+  without the copy (1.03-1.13x on the whole fwd+bwd).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+_TANH_CLAMP = 7.90531110763549805            # beyond it float32 tanh is +-1 to within 1 ulp
+_TANH_P = (-2.76076847742355e-16, 2.00018790482477e-13, -8.60467152213735e-11,
+           5.12229709037114e-08, 1.48572235717979e-05, 6.37261928875436e-04,
+           4.89352455891786e-03)
+_TANH_Q = (1.19825839466702e-06, 1.18534705686654e-04, 2.26843463243900e-03,
+           4.89352518554385e-03)
+
+
+@jax.custom_jvp
+def tanh(x: jax.Array) -> jax.Array:
+    """float32 tanh as a rational function of x (Eigen's ``generic_fast_tanh_float``)."""
+    x = jnp.clip(x, -_TANH_CLAMP, _TANH_CLAMP)
+    x2 = x * x
+    p = jnp.full_like(x2, _TANH_P[0])
+    for coef in _TANH_P[1:]:
+        p = p * x2 + coef
+    q = jnp.full_like(x2, _TANH_Q[0])
+    for coef in _TANH_Q[1:]:
+        q = q * x2 + coef
+    return x * p / q
+
+
+@tanh.defjvp
+def _tanh_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    t = tanh(x)
+    return t, (1.0 - t * t) * dx
+
+
+@jax.custom_vjp
+def edge_linear(d: jax.Array, w: jax.Array) -> jax.Array:
+    """(N, N, M) @ (M, E) -> (N, N, E): ``einsum('ijm,me->ije', d, w)``."""
+    return jnp.einsum("ijm,me->ije", d, w)
+
+
+def _edge_linear_fwd(d, w):
+    return edge_linear(d, w), (d, w)
+
+
+def _edge_linear_bwd(res, g):
+    d, w = res
+    grad_d = jnp.einsum("ije,me->ijm", g, w)
+    grad_w = jnp.sum(d[..., :, None] * g[..., None, :], axis=(0, 1))      # no dot, no transpose
+    return grad_d, grad_w
+
+
+edge_linear.defvjp(_edge_linear_fwd, _edge_linear_bwd)
