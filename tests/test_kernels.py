@@ -9,11 +9,15 @@ from hepn_jax.nets import egn, kernels
 def test_rational_tanh_matches_tanh_everywhere():
     x = np.concatenate([np.linspace(-20, 20, 200_001), [0.0, 1e-30, -1e-30, 1e-8, 7.9, -7.9]])
     x = jnp.asarray(x, jnp.float32)
-    got, ref = jax.jit(kernels.tanh)(x), jnp.tanh(x)
+    got, ref = jax.jit(kernels.rational_tanh)(x), jnp.tanh(x)
     assert float(jnp.max(jnp.abs(got - ref))) < 5e-7
+    np.testing.assert_array_equal(kernels.tanh(x), ref)                 # evaluated: jnp.tanh
+    # differentiated: the rational form (both jitted: eager and fused rounding differ by an ulp)
+    under_jvp, _ = jax.jit(lambda x: jax.jvp(kernels.tanh, (x,), (jnp.ones_like(x),)))(x)
+    np.testing.assert_allclose(under_jvp, got, rtol=0, atol=1e-7)
     assert np.all(np.abs(np.asarray(got)) <= 1.0)
     np.testing.assert_array_equal(np.sign(got), np.sign(ref))          # odd, sign-exact
-    special = kernels.tanh(jnp.array([jnp.inf, -jnp.inf, jnp.nan]))
+    special = kernels.rational_tanh(jnp.array([jnp.inf, -jnp.inf, jnp.nan]))
     np.testing.assert_allclose(special[:2], [1.0, -1.0], atol=1e-6)
     assert np.isnan(special[2])
 

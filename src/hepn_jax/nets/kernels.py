@@ -1,16 +1,20 @@
 """Two building blocks of the EGN edge stage with hand-written derivatives, for speed on XLA:CPU.
 
-Both compute the same function as the plain JAX expression they replace (to float32 rounding);
-only how XLA evaluates them changes. Measured in one process on HEPN's forward+backward (N = 10,
+Both compute the same function as the plain JAX expression they replace (to float32 rounding,
+<= 3e-7); only how XLA evaluates them changes. Measured in one process on HEPN's forward+backward (N = 10,
 4,096 graphs, width 64, edge width 32; ``experiments/bench_nets.py``), session 6:
 
-* :func:`tanh` (used by the EGN's SiLU): XLA:CPU's ``tanh`` fusion over the N x N x E edge tensor
-  took 2.7x as long as a plain element-wise pass over the same tensor (48 ms of a 700 ms step, per
-  EGN layer, in a profile); this rational form (the one Eigen uses for float32: clamp to
-  +-7.905, odd 13/6 polynomial ratio, absolute error <= 3e-7 against ``jnp.tanh``) runs as fast
-  as a memory-bound pass. Its derivative is defined as 1 - tanh^2 (``custom_jvp``), as for the
-  exact function, so the backward pass reuses the forward value instead of differentiating the
-  polynomial. Together with :func:`edge_linear`: 1.15-1.24x on the whole fwd+bwd.
+* :func:`tanh` (used by the EGN's SiLU): in the backward pass XLA:CPU's ``tanh`` fusion over
+  the N x N x E edge tensor (the rematerialised forward) took 2.7x as long as a plain element-wise
+  pass over the same tensor (48 ms of a 700 ms step, per EGN layer, in a profile), while
+  :func:`rational_tanh` (the form Eigen uses for float32: clamp to +-7.905, odd 13/6 polynomial
+  ratio, absolute error <= 3e-7 against ``jnp.tanh``) runs as fast as a memory-bound pass there.
+  In a forward-only pass (rollouts) the opposite held: XLA fuses its own tanh into the consumers
+  and the rational form's division made HEPN's forward 1.1-1.25x slower. So :func:`tanh`
+  evaluates ``jnp.tanh`` and, when differentiated (``custom_jvp``), computes its value by
+  :func:`rational_tanh` and its derivative as 1 - tanh^2, which the backward pass reuses instead of
+  differentiating the polynomial. Together with :func:`edge_linear`: HEPN fwd+bwd 1.15-1.24x, the
+  forward unchanged (in-process A/B, session 6).
 * :func:`edge_linear` (the rank-M distance term d_ij @ W of phi_e's first layer): autodiff makes
   the weight gradient a dot over every edge of every graph, for which XLA:CPU first copied the
   (edges x E) cotangent into the transposed layout its matmul wants (30 ms per layer and step in
@@ -30,8 +34,7 @@ _TANH_Q = (1.19825839466702e-06, 1.18534705686654e-04, 2.26843463243900e-03,
            4.89352518554385e-03)
 
 
-@jax.custom_jvp
-def tanh(x: jax.Array) -> jax.Array:
+def rational_tanh(x: jax.Array) -> jax.Array:
     """float32 tanh as a rational function of x (Eigen's ``generic_fast_tanh_float``)."""
     x = jnp.clip(x, -_TANH_CLAMP, _TANH_CLAMP)
     x2 = x * x
@@ -44,10 +47,16 @@ def tanh(x: jax.Array) -> jax.Array:
     return x * p / q
 
 
+@jax.custom_jvp
+def tanh(x: jax.Array) -> jax.Array:
+    """tanh: ``jnp.tanh`` when evaluated, :func:`rational_tanh` (and 1 - t^2) when differentiated."""
+    return jnp.tanh(x)
+
+
 @tanh.defjvp
 def _tanh_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    t = tanh(x)
+    t = rational_tanh(x)
     return t, (1.0 - t * t) * dx
 
 
