@@ -101,11 +101,9 @@ def _edge_stage(act, coord_hidden: int, gate: bool, a, b, c, d, adj, wm, bm, w2m
     phi_m maps s (E) -> k outputs via wm (E, C|k), bm, and (if coord_hidden) w2m (C, k), b2m.
     Returns S (N, E) = sum_j A_ij s_ij and (N, N, k) A_ij phi_m(m_ij), reduced by the caller.
     """
-    # The rank-M term as a contraction: written as M broadcast FMAs, XLA materialised c broadcast
-    # to the full (B, N, N, E) edge shape, once per column and layer (14% of HEPN's fwd+bwd in a
-    # profile); the einsum measured 1.11x faster for the whole HEPN fwd+bwd at N = 10.
-    # (:func:`kernels.edge_linear` is that einsum with a weight gradient that needs no transposed
-    # copy of the edge cotangent.)
+    # The rank-M term d_ij @ c with a hand-written gradient (:func:`kernels.edge_linear`): plain
+    # broadcast FMAs made autodiff materialise c at the full (B, N, N, E) edge shape (14% of
+    # HEPN's fwd+bwd in a profile), a plain einsum a transposed copy of the edge cotangent.
     pre = a[:, None, :] + b[None, :, :] + kernels.edge_linear(d, c)
     s = act(pre)                                              # (N, N, E)
     # A contraction, not broadcast-multiply-reduce: XLA then never materialises adj broadcast to

@@ -19,7 +19,12 @@ Both compute the same function as the plain JAX expression they replace (to floa
   the weight gradient a dot over every edge of every graph, for which XLA:CPU first copied the
   (edges x E) cotangent into the transposed layout its matmul wants (30 ms per layer and step in
   the profile); here it is an element-wise product reduced over the edges, which XLA fuses
-  without the copy (1.03-1.13x on the whole fwd+bwd).
+  without the copy (1.03-1.13x on the whole fwd+bwd). With the backward pass its own, the
+  forward is written as M broadcast FMAs, which XLA fuses into the consumer of the edge
+  pre-activation instead of writing the (edges x E) product out from a separate dot: HEPN's
+  forward 1.35-1.45x faster (5 interleaved rounds), fwd+bwd unchanged (0.90-1.05x). (Before the
+  custom backward, the FMA form had been 1.11x slower than the einsum on fwd+bwd: its autodiff
+  gradient materialised the broadcast weights at full edge size.)
 """
 from __future__ import annotations
 
@@ -62,8 +67,11 @@ def _tanh_jvp(primals, tangents):
 
 @jax.custom_vjp
 def edge_linear(d: jax.Array, w: jax.Array) -> jax.Array:
-    """(N, N, M) @ (M, E) -> (N, N, E): ``einsum('ijm,me->ije', d, w)``."""
-    return jnp.einsum("ijm,me->ije", d, w)
+    """(N, N, M) @ (M, E) -> (N, N, E): ``einsum('ijm,me->ije', d, w)``, as M broadcast FMAs."""
+    out = d[..., 0:1] * w[0]
+    for m in range(1, d.shape[-1]):
+        out = out + d[..., m:m + 1] * w[m]
+    return out
 
 
 def _edge_linear_fwd(d, w):
