@@ -44,8 +44,9 @@ Choices made where the paper and spec are silent:
   finite values and gradients.
 * All node-wise projections of h (phi_e's h_i and h_j parts, phi_x's and phi_h's first layers)
   run as ONE matmul, and phi_h's message part is composed with phi_e's output layer too.
-* The edge stage's SiLU uses a rational float32 tanh and its rank-M distance term a custom weight
-  gradient (:mod:`kernels`: the same functions, 1.15-1.24x faster fwd+bwd on CPU, session 6).
+* The SiLU's tanh is differentiated through a rational float32 form and the rank-M distance term
+  has a hand-written weight gradient (:mod:`kernels`: the same functions to <= 3e-7, HEPN fwd+bwd
+  1.15-1.24x and forward 1.35-1.45x faster on CPU, session 6).
 * ``remat_edges=True`` (default) runs the edge stage (everything N x N x E) under
   ``jax.checkpoint``, so the backward pass recomputes it instead of storing it: less memory, at
   a speed within noise of storing (session 1: 1.8x faster; after the einsum below, 1.06x slower,
@@ -63,9 +64,8 @@ from hepn_jax.nets import kernels
 
 
 def silu(x: jax.Array) -> jax.Array:
-    """x * sigmoid(x), with sigmoid(x) = (1 + tanh(x / 2)) / 2: the same function, with the
-    rational float32 tanh of :mod:`kernels` (XLA:CPU's own tanh was the slowest pass over the edge
-    tensor)."""
+    """x * sigmoid(x), with sigmoid(x) = (1 + tanh(x / 2)) / 2: the same function, through
+    :func:`kernels.tanh` (whose backward pass avoids XLA:CPU's slow tanh over the edge tensor)."""
     return x * (0.5 + 0.5 * kernels.tanh(0.5 * x))
 
 

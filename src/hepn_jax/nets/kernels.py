@@ -1,8 +1,9 @@
 """Two building blocks of the EGN edge stage with hand-written derivatives, for speed on XLA:CPU.
 
 Both compute the same function as the plain JAX expression they replace (to float32 rounding,
-<= 3e-7); only how XLA evaluates them changes. Measured in one process on HEPN's forward+backward (N = 10,
-4,096 graphs, width 64, edge width 32; ``experiments/bench_nets.py``), session 6:
+<= 3e-7); only how XLA evaluates them changes. Measured in one process on HEPN's forward and
+forward+backward (N = 10, 4,096 graphs, width 64, edge width 32; ``experiments/bench_nets.py``),
+session 6:
 
 * :func:`tanh` (used by the EGN's SiLU): in the backward pass XLA:CPU's ``tanh`` fusion over
   the N x N x E edge tensor (the rematerialised forward) took 2.7x as long as a plain element-wise
