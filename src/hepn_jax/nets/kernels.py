@@ -14,8 +14,10 @@ session 6:
   and the rational form's division made HEPN's forward 1.1-1.25x slower. So :func:`tanh`
   evaluates ``jnp.tanh`` and, when differentiated (``custom_jvp``), computes its value by
   :func:`rational_tanh` and its derivative as 1 - tanh^2, which the backward pass reuses instead of
-  differentiating the polynomial. Together with :func:`edge_linear`: HEPN fwd+bwd 1.15-1.24x, the
-  forward unchanged (in-process A/B, session 6).
+  differentiating the polynomial. Together with :func:`edge_linear`'s gradient: HEPN fwd+bwd
+  1.15-1.24x (in-process A/B, session 6). A rollout (evaluated) and the PPO loss (differentiated)
+  therefore see tanh values that differ by <= 3e-7, far below the rounding differences between
+  batch shapes that the PPO ratio already absorbs.
 * :func:`edge_linear` (the rank-M distance term d_ij @ W of phi_e's first layer): autodiff makes
   the weight gradient a dot over every edge of every graph, for which XLA:CPU first copied the
   (edges x E) cotangent into the transposed layout its matmul wants (30 ms per layer and step in
