@@ -13,7 +13,7 @@ COEFS  ?= 0 0.01 0.05 0.1 0.5 1
 STUDY  ?= main
 ARGS   ?=
 
-.PHONY: install test train sweep bench reproduce clean
+.PHONY: install test train sweep bench reproduce device-wheels clean
 
 install: $(STAMP)
 
@@ -39,6 +39,14 @@ bench: $(STAMP)
 
 reproduce: $(STAMP)
 	$(PY) experiments/reproduce.py $(STUDY) $(ARGS)
+
+# Wheels for the device tool's GPU image (Python 3.12; it lacks brax and brax's import-time needs);
+# see experiments/device_runs.py. The versions are the ones tested here.
+DEVICE_WHEELS := brax==0.14.2 mujoco==4.0.1 mujoco-core==4.0.1 mujoco-mjx==3.17.0 glfw==2.11.1 jaxopt==0.8.5 trimesh==5.2.5
+device-wheels: $(STAMP)
+	$(PY) -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.12 \
+	  --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
+	  --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl $(DEVICE_WHEELS)
 
 clean:
 	rm -rf $(VENV) runs

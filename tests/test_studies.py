@@ -185,3 +185,18 @@ def test_a_killed_training_session_keeps_its_timing_and_resumes(tmp_path):
         sessions = json.load(f)["sessions"]
     assert [(s["from_update"], s["to_update"]) for s in sessions] == [(0, 2), (2, 4)]
     assert execute.wall_seconds(d) == pytest.approx(sum(s["wall_s"] for s in sessions))
+
+
+def test_device_script_plans_the_paper_budgets_and_rejects_bad_runs():
+    import device_runs
+    runs = device_runs.parse_runs(device_runs.DEFAULT_RUNS, plan.TASKS, ("hepn", "mlp"))
+    assert runs[0] == ("pursuit", "hepn")
+    specs = device_runs.specs(runs, seeds=3, scale="paper")
+    assert {s.total_steps for s in specs} == {2_100_000}
+    assert all(s.seeds == (0, 1, 2) and s.num_agents == 10 for s in specs)
+    # the same schedule and hyper-parameters as the CPU main study, only the budget differs
+    main = dict(plan.runs_for("main", ["pursuit"]))["hepn"]
+    assert {**specs[0].config().to_dict(), "total_steps": 0} == \
+        {**main.config().to_dict(), "total_steps": 0}
+    with pytest.raises(SystemExit, match="pursuit:bogus"):
+        device_runs.parse_runs("pursuit:bogus", plan.TASKS, ("hepn",))
