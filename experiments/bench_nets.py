@@ -10,7 +10,9 @@ For each method of ``hepn_jax.nets.make`` at N = 10 (4096 graphs per minibatch) 
 * % of peak: in-scan FLOP rate over this machine's fp32 matmul rate (2048^3 matmul, same process).
 
 Compile time is reported apart from run time; run time is the median of ``--repeats`` calls.
-``--variants`` adds HEPN configurations (the optimisation log). Writes a markdown table to
+``--variants`` adds HEPN configurations (the optimisation log); ``--interleave R`` times the chosen
+networks' fwd+bwd in R interleaved rounds instead (ratios robust to the machine's drift: session
+7's numbers, ``--methods mlp hepn --variants --interleave 8``). Writes a markdown table to
 ``experiments/results/bench_nets.md`` (``--out``) and prints it.
 
     .venv/bin/python experiments/bench_nets.py [--quick] [--variants] [--methods hepn mlp]
@@ -35,7 +37,7 @@ VARIANTS = {   # name -> HEPN config overrides (the optimisation log's switches)
     "hepn, edge stage stored (no remat)": {"remat_edges": False},
     "hepn, edge width 64": {"edge_width": 64},
     "hepn, phi_m with hidden 32": {"coord_hidden": 32},
-    "hepn, edge width 16": {"edge_width": 16},
+    "hepn, edge width 32 (the studies' setting)": {"edge_width": 32},
     "hepn, relu": {"activation": "relu"},
     "hepn, width 32": {"width": 32, "edge_width": 16, "message_width": 32, "head_hidden": 32},
 }
@@ -141,6 +143,35 @@ def bench_policy(name, policy, num_agents, batch, steps, repeats, peak):
             "compile_s": c_fwd + c_bwd}
 
 
+def interleaved(todo, num_agents, batch, steps, rounds) -> str:
+    """fwd+bwd of every (name, policy) timed in ``rounds`` interleaved rounds (one call each per
+    round): the ratio to the MLP per round is robust to the machine's drifting speed."""
+    calls = {}
+    for name, policy in todo:
+        key = jax.random.PRNGKey(0)
+        params = jax.jit(policy.init)(key, random_obs(key, num_agents))
+        data = make_data(policy, params, key, steps, batch, num_agents)
+        opt, _, _, _, train_scan = build_fns(policy)
+        args = (params, opt.init(params), data)
+        compiled = jax.jit(train_scan).lower(*args).compile()
+        jax.block_until_ready(compiled(*args))
+        calls[name] = (compiled, args)
+    us = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, (compiled, args) in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            us[name].append((time.perf_counter() - t0) / (steps * batch) * 1e6)
+    lines = [f"Interleaved fwd+bwd, N = {num_agents}, {batch} graphs, {rounds} rounds:", "",
+             "| network | us/graph, median (min) | x MLP, median of rounds (range) |",
+             "|---|---|---|"]
+    for name, t in us.items():
+        ratio = [a / b for a, b in zip(t, us["mlp"])]
+        lines.append(f"| {name} | {statistics.median(t):.1f} ({min(t):.1f}) | "
+                     f"{statistics.median(ratio):.2f} ({min(ratio):.2f}-{max(ratio):.2f}) |")
+    return "\n".join(lines)
+
+
 def table(rows, peak) -> str:
     lines = [f"fp32 matmul peak measured in-process: {peak / 1e9:.0f} GFLOP/s (2048^3). "
              "Times are in-scan per graph (all N agents); fwd+bwd includes clip + Adam.", "",
@@ -165,6 +196,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--variants", action="store_true", help="also time the HEPN variants")
     ap.add_argument("--quick", action="store_true", help="B / 8, 2 repeats (smoke run)")
+    ap.add_argument("--interleave", type=int, default=0, metavar="R",
+                    help="instead of the table: fwd+bwd of the networks in R interleaved rounds")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "bench_nets.md"))
     args = ap.parse_args()
     methods = ["mlp"] + [m for m in args.methods if m != "mlp"]
@@ -177,12 +210,17 @@ def main():
         todo = [(m, nets.make(m)) for m in methods]
         if args.variants:
             todo += [(v, nets.make("hepn", **cfg)) for v, cfg in VARIANTS.items()]
+        if args.interleave:
+            text = interleaved(todo, num_agents, batch, args.steps, args.interleave)
+            print(text, flush=True)
+            rows.append(text)
+            continue
         for name, policy in todo:
             rows.append(bench_policy(name, policy, num_agents, batch, args.steps, args.repeats, peak))
             r = rows[-1]
             print(f"N={num_agents} {name}: fwd {r['us_fwd']:.1f} us, fwd+bwd {r['us_bwd']:.1f} us/graph",
                   flush=True)
-    text = table(rows, peak)
+    text = "\n\n".join(rows) if args.interleave else table(rows, peak)
     print(text)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

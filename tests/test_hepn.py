@@ -224,7 +224,7 @@ def test_params_trained_at_10_apply_at_30():
     """Adam steps on N = 10 graphs lower the loss; the same params then run, equivariantly, at 30."""
     train = robustness_batch(jax.random.PRNGKey(41))
     p = random_params(module("hepn").init, random_obs(jax.random.PRNGKey(1), 6, 2), gain=0.3)
-    opt = optax.adam(1e-2)
+    opt = optax.adam(3e-3)          # 1e-2 overshot on step 6 at edge width 16
     state = opt.init(p)
     losses = []
     for _ in range(6):

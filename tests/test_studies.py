@@ -26,9 +26,11 @@ def test_every_method_of_a_study_gets_the_same_budget_seeds_and_hparams():
                 hps = {json.dumps(h.to_dict(), sort_keys=True) for _, s in at_n
                        for _, h in s.members()}
                 assert len(hps) == 1
-                cfgs = {json.dumps({**s.config().to_dict(), "method": None}, sort_keys=True)
-                        for _, s in at_n}
+                cfgs = {json.dumps({**s.config().to_dict(), "method": None, "net": None},
+                                   sort_keys=True) for _, s in at_n}
                 assert len(cfgs) == 1
+                # networks: their defaults, except the edge width the studies pin (STUDY_NET)
+                assert all(s.config().net == plan.STUDY_NET.get(s.method, {}) for _, s in at_n)
 
 
 def test_large_n_runs_train_one_seed_per_program():

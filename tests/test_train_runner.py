@@ -135,3 +135,49 @@ def test_cli_train_leaves_outputs(tmp_path, capsys):
     obs = env.reset(jax.random.PRNGKey(0)).obs
     a = np.asarray(actor.act(obs))
     assert a.shape == (3, 2) and np.all(np.isfinite(a))
+
+
+def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(tmp_path):
+    """Format 1 (before session 7) recorded only the net fields that were set, when HEPN's
+    edge width defaulted to 32 (now 16): a config.json, actor.json or checkpoint of that format
+    must rebuild the network it was trained with, not today's default."""
+    from hepn_jax import nets
+    from hepn_jax.envs import make as make_env
+    from hepn_jax.train import export
+    from hepn_jax.train.config import load_json, save_json
+    from hepn_jax.train.runner import upgrade_meta
+    assert nets.defaults("hepn")["edge_width"] == 16 and nets.NET_FORMAT == 2
+    cfg = dataclasses.replace(TINY, method="hepn", net={"x_scale": 0.02, "num_clusters": 2})
+    path = str(tmp_path / "config.json")
+    save_json(path, cfg, [HParams()], {"seeds": [0]})
+    assert load_json(path)[0].net == cfg.net                         # current format: as saved
+    with open(path) as f:
+        payload = json.load(f)
+    payload.pop("format")
+    with open(path, "w") as f:
+        json.dump(payload, f)
+    assert load_json(path)[0].net == {**cfg.net, "edge_width": 32}   # format 1: its defaults
+    mlp = dataclasses.replace(TINY, net={})
+    save_json(path, mlp, [HParams()], {"seeds": [0]})
+    assert load_json(path)[0].net == {}                              # nothing changed for the MLP
+    # an actor exported in format 1 with edge-32 parameters loads and acts like the edge-32 net
+    env = make_env("rendezvous", num_agents=3)
+    obs = env.reset(jax.random.PRNGKey(0)).obs
+    old = nets.make("hepn", edge_width=32, **cfg.net)
+    params = old.init(jax.random.PRNGKey(1), obs)
+    folder = export.export_actor(str(tmp_path / "actor"), cfg, params)
+    with open(os.path.join(folder, "actor.json")) as f:
+        spec = json.load(f)
+    assert spec["format"] == 2
+    spec["format"] = 1
+    with open(os.path.join(folder, "actor.json"), "w") as f:
+        json.dump(spec, f)
+    actor = export.load_actor(folder)
+    np.testing.assert_allclose(np.asarray(actor.act(obs)), np.asarray(old.mean(params, obs)[0]),
+                               rtol=1e-6, atol=1e-7)
+    # checkpoint metadata: without a format it is compared as the config it was trained with
+    meta = {"config_shapes": {"method": "hepn", "net": {"x_scale": 0.02}}, "seeds": [0]}
+    assert upgrade_meta(meta)["config_shapes"]["net"] == {"x_scale": 0.02, "edge_width": 32}
+    assert upgrade_meta({**meta, "format": 2}) == {**meta, "format": 2}
+    mlp_meta = {"config_shapes": {"method": "mlp", "net": {}}}
+    assert upgrade_meta(mlp_meta) == mlp_meta

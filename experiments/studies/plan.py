@@ -11,7 +11,9 @@ Choices made where the paper is silent (recorded in every study's ``protocol.md`
 
 * Every method gets the trainer's defaults (``TrainConfig``/``HParams``: the on-policy MAPPO
   reference, 16 envs x 200 steps per update, 10 epochs, 1 minibatch, lr 7e-4) and every network
-  its defaults: nothing is tuned for any method. The HParams are identical for all methods; the
+  its defaults: nothing is tuned for any method. One exception, for consistency only: HEPN and EPN
+  keep edge width 32 (``STUDY_NET``), the library default when the studies started (it is 16 since
+  session 7, after the ``variants`` study). The HParams are identical for all methods; the
   partition-loss coefficient is fixed a priori at 0.05 (the paper reports that early reward
   drops above 0.05; it has no effect on methods without a partition).
 * Budgets (issue 5): Rendezvous 400k env steps (the paper's 390k convergence checkpoint), 5 seeds;
@@ -37,6 +39,9 @@ AGENT_COUNTS = (5, 15, 20, 30)
 TRANSFER_METHODS = ("hepn", "graphsage")
 TRANSFER_COUNTS = (5, 10, 20, 30, 50)
 PARTITION_COEF = 0.05
+# Network settings every study pins: the library's HEPN/EPN edge width became 16 in session 7
+# (after the variants study); the studies keep the 32 that all their finished runs trained with.
+STUDY_NET = {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}}
 SCALES = ("paper", "tiny")
 # Beyond the paper: HEPN variants, each on seeds 0-2 with the main study's budget and schedule,
 # compared with the same seeds of the main HEPN run. name: HEPN net overrides
@@ -91,7 +96,7 @@ def base_config(task: str, method: str, num_agents: int, total_steps: int,
         common.update(num_envs=4, rollout_length=20, episode_length=20, num_epochs=2,
                       eval_every=2, eval_envs=2, eval_length=30, eval_metric_steps=(5, 10, 20),
                       checkpoint_every=2, chunk_updates=2)
-    return TrainConfig(**common).validate()
+    return TrainConfig(net=dict(STUDY_NET.get(method, {})), **common).validate()
 
 
 def base_hparams(**overrides) -> HParams:

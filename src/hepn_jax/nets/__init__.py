@@ -94,6 +94,24 @@ def defaults(method: str) -> dict:
     return {k: d for k, (d, _) in _fields(method).items()}
 
 
+# Saved run configs (``config.json``) and exported actors (``actor.json``) record only the network
+# fields that were set, so a default that changes would silently change an old file's network. The
+# files carry a ``format``; loading one of an older format first fills the defaults it was saved
+# under. Format 1 -> 2 (session 7): HEPN's and EPN's ``edge_width`` default went from 32 to 16.
+NET_FORMAT = 2
+LEGACY_DEFAULTS = {1: {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}}}
+
+
+def legacy_defaults(method: str, file_format: int) -> dict:
+    """The network defaults of ``method`` that changed since a file of ``file_format`` was saved,
+    with the values it was saved under (empty for a current file)."""
+    _check_method(method)
+    out = {}
+    for fmt in range(int(file_format), NET_FORMAT):
+        out.update(LEGACY_DEFAULTS.get(fmt, {}).get(method, {}))
+    return out
+
+
 def _check_method(method):
     if method not in METHODS:
         _fail("method", method, " | ".join(METHODS))
@@ -147,4 +165,4 @@ def make_critic(**config):
     return Critic(CriticNet(**config))
 
 
-__all__ = ["METHODS", "Policy", "defaults", "make", "make_critic"]
+__all__ = ["METHODS", "NET_FORMAT", "Policy", "defaults", "legacy_defaults", "make", "make_critic"]

@@ -15,6 +15,11 @@ Choices made where the paper and spec are silent:
   output is linear, sum_j A_ij m_ij = W_2 (sum_j A_ij s_ij) + b_2 deg_i exactly, and phi_m's first
   (linear) layer composes with W_2: m_ij itself (width F) is never materialised. This is the same
   function, reassociated; it is what keeps the layer memory-cheap.
+* The edge width E defaults to 16 (32 until session 7, which the studies keep): HEPN trains
+  1.30-1.41x faster with it, and on Rendezvous (3 seeds x 400k, ``variants`` study) it evaluated at
+  -31.5 +- 2.6 against -35.7 +- 4.5 for 32 (converged training return -64.4 +- 28.2 against
+  -51.8 +- 5.9, one seed still catching up): with 3 seeds, no evidence of a difference either way.
+  Files saved before the change load with 32 (:func:`hepn_jax.nets.legacy_defaults`).
 * phi_m is Linear(F -> M) (``coord_hidden=0``, default) or Linear(F -> C) -> act -> Linear(C -> M)
   (``coord_hidden=C``). phi_x is Linear(width) -> act -> Linear(M) around the identity: a fixed
   base of 1 (identity matrix in ``mixing='matrix'``) plus tanh of the read-out (see
@@ -121,7 +126,7 @@ class EGNLayer(nn.Module):
     """One EGN layer on one graph: ``(x, h, adj) -> (x', h')``; see the module docstring."""
 
     width: int = 64
-    edge_width: int = 32
+    edge_width: int = 16
     message_width: int = 64
     coord_hidden: int = 0
     mixing: str = "scalar"

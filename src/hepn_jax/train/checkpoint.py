@@ -65,11 +65,13 @@ def latest_step(directory: str) -> int | None:
         return mngr.latest_step()
 
 
-def restore(directory: str, like, expect: dict | None = None, step: int | None = None):
+def restore(directory: str, like, expect: dict | None = None, step: int | None = None,
+            upgrade=None):
     """Restore into the structure of ``like`` (arrays or ``jax.eval_shape`` output); (state, meta).
 
     ``expect`` maps meta keys (for example ``config``) to the values this run needs; any
-    difference raises :class:`CheckpointError` before the arrays are read.
+    difference raises :class:`CheckpointError` before the arrays are read. ``upgrade(meta)``, if
+    given, rewrites the saved metadata of an older format before the comparison.
     """
     if not os.path.isdir(directory):
         raise CheckpointError(f"no checkpoint folder at {directory}")
@@ -82,6 +84,8 @@ def restore(directory: str, like, expect: dict | None = None, step: int | None =
         except Exception as e:  # noqa: BLE001 - any failure to read means unusable
             raise CheckpointError(f"checkpoint {directory} step {step}: metadata unreadable "
                                   f"({type(e).__name__}: {e})") from e
+        if upgrade is not None:
+            meta = upgrade(meta)
         for k, want in (expect or {}).items():
             if meta.get(k) != want:
                 raise CheckpointError(f"checkpoint {directory} step {step} does not match this "

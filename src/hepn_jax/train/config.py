@@ -199,16 +199,23 @@ class HParams:
 
 def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | None = None) -> None:
     hp = [h.to_dict() for h in hparams] if isinstance(hparams, (list, tuple)) else hparams.to_dict()
-    payload = {"config": config.to_dict(), "hparams": hp, **(extra or {})}
+    from hepn_jax import nets
+    payload = {"config": config.to_dict(), "hparams": hp, "format": nets.NET_FORMAT, **(extra or {})}
     with open(path, "w") as f:
         json.dump(payload, f, indent=2, sort_keys=True)
 
 
 def load_json(path):
-    """(TrainConfig, HParams or list of HParams, the whole dict) from a saved ``config.json``."""
+    """(TrainConfig, HParams or list of HParams, the whole dict) from a saved ``config.json``;
+    a file of an older ``format`` gets the network defaults it was saved under
+    (:func:`hepn_jax.nets.legacy_defaults`)."""
     with open(path) as f:
         payload = json.load(f)
     config = TrainConfig.from_dict(payload["config"])
+    from hepn_jax import nets
+    legacy = nets.legacy_defaults(config.method, payload.get("format", 1))
+    if legacy:                       # an older file: the network defaults it was trained with
+        config = dataclasses.replace(config, net={**legacy, **config.net})
     hp = payload["hparams"]
     hparams = [HParams.from_dict(h) for h in hp] if isinstance(hp, list) else HParams.from_dict(hp)
     return config, hparams, payload

@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from hepn_jax import nets
+
 
 def export_actor(folder: str, config, actor_params) -> str:
     os.makedirs(folder, exist_ok=True)
@@ -24,7 +26,7 @@ def export_actor(folder: str, config, actor_params) -> str:
     with open(os.path.join(folder, "actor.msgpack"), "wb") as f:
         f.write(serialization.msgpack_serialize(params))
     spec = {"method": config.method, "net": config.net, "task": config.task,
-            "num_agents": config.num_agents, "env": config.env, "format": 1}
+            "num_agents": config.num_agents, "env": config.env, "format": nets.NET_FORMAT}
     with open(os.path.join(folder, "actor.json"), "w") as f:
         json.dump(spec, f, indent=2, sort_keys=True)
     return folder
@@ -34,10 +36,10 @@ class Actor:
     """A loaded policy: ``act(obs)`` -> mean actions; ``make_env()`` builds its task."""
 
     def __init__(self, spec: dict, params):
-        from hepn_jax import nets
         self.spec = spec
         self.params = jax.tree.map(jnp.asarray, params)
-        self.policy = nets.make(spec["method"], **spec["net"])
+        net = {**nets.legacy_defaults(spec["method"], spec.get("format", 1)), **spec["net"]}
+        self.policy = nets.make(spec["method"], **net)
         one = lambda p, o: self.policy.mean(p, o)[0]
         self._one = jax.jit(one)
         self._batch = jax.jit(jax.vmap(one, in_axes=(None, 0)))

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hepn_jax import nets
 from hepn_jax.train import checkpoint as ckpt
 from hepn_jax.train.config import HParams, TrainConfig, load_json, save_json
 from hepn_jax.train.trainer import make_train
@@ -100,6 +101,18 @@ def read_rows(path: str) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+def upgrade_meta(meta: dict) -> dict:
+    """Checkpoint metadata of an older format (no ``format``: saved before the network defaults
+    changed) -> the config it was trained with (:func:`hepn_jax.nets.legacy_defaults`)."""
+    cfg = meta.get("config_shapes")
+    if not isinstance(cfg, dict) or "method" not in cfg:
+        return meta
+    legacy = nets.legacy_defaults(cfg["method"], meta.get("format", 1))
+    if not legacy:
+        return meta
+    return {**meta, "config_shapes": {**cfg, "net": {**legacy, **cfg.get("net", {})}}}
+
+
 class Runner:
     """Train ``members`` = list of (seed, HParams) for ``config`` into ``run_dir``."""
 
@@ -156,13 +169,14 @@ class Runner:
         return {"config_shapes": cfg, "hparams": self.meta["hparams"], "seeds": self.meta["seeds"]}
 
     def _resume(self, like):
-        state, meta = ckpt.restore(self.ckpt_dir, like, expect=self._expect())
+        state, meta = ckpt.restore(self.ckpt_dir, like, expect=self._expect(), upgrade=upgrade_meta)
         self.state = self._place(jax.tree.map(jnp.asarray, state))
         for w in (self.metrics, self.evals):
             w.truncate(self.update)
 
     def save(self):
-        meta = {**self._expect(), "update": self.update, "config_full": self.meta["config"]}
+        meta = {**self._expect(), "update": self.update, "config_full": self.meta["config"],
+                "format": nets.NET_FORMAT}
         ckpt.save(self.ckpt_dir, self.update, self.state, meta, keep=self.config.keep_checkpoints)
 
     def evaluate(self, write: bool = True) -> list[dict]:
