@@ -5,7 +5,7 @@ script as ONE command; everything it produces is written under ``--out`` as it f
 that hits the time limit still returns what it did. The device image has jax (CUDA), flax, optax,
 chex and orbax but not brax and its import-time needs, which travel as wheels:
 
-    # here, once per session (``.whl/`` is git-ignored through .git/info/exclude):
+    # here, once per session (``.whl/``, 18 MB, is git-ignored):
     make device-wheels
     # device run, carry [".whl"], timeout_s 590:
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \\
@@ -15,12 +15,14 @@ chex and orbax but not brax and its import-time needs, which travel as wheels:
 What it does, in order:
 
 1. ``bench_train.md``: ``bench_train.py --methods mlp hepn --no-sweep`` on the device (training
-   throughput with the default schedule, compile apart), to put next to the CPU table.
+   throughput with the default schedule, compile apart; HEPN at the library's edge width 16), to
+   put next to the CPU table.
 2. ``device.json``: the jax version and devices.
 3. The runs of ``--runs`` (default: HEPN and the MLP on Pursuit, then on Collection, 10 agents),
    each with the paper's full budget (2.1M env steps; Rendezvous 400k) and ``--seeds`` seeds
-   (default 3, seeds 0-2 as in the CPU studies; the paper has 5) vmapped in one program, through the studies' own ``execute.train`` with the main
-   study's schedule and hyper-parameters, so the numbers are comparable with every CPU run. A run
+   (default 3, seeds 0-2 as in the CPU studies; the paper has 5) vmapped in one program, through
+   the studies' own ``execute.train`` with the main study's schedule, hyper-parameters and network
+   settings (HEPN edge width 32), so the numbers are comparable with every CPU run. A run
    still going at the deadline is checkpointed and paused: its metrics so far come back, and a
    later call on the same warm machine resumes it.
 4. ``runs.tar.gz``: every run folder without its checkpoints (metrics, evaluation, config,
