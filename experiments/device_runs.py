@@ -26,8 +26,8 @@ What it does, in order:
    still going at the deadline is checkpointed and paused: its metrics so far come back, and a
    later call on the same warm machine resumes it.
 4. ``runs.tar.gz``: every run folder without its checkpoints (metrics, evaluation, config,
-   timing with the device's name, exported actors) plus ``log.txt``. Unpack it into
-   ``experiments/results/runs/`` to add the runs to the repository.
+   timing with the device's name, exported actors) plus ``log.txt``. Unpack its run folders into
+   ``experiments/results/runs/`` (no study reads them yet: a table of them is still to write).
 
 ``--scale tiny`` runs the same steps with tiny budgets on any machine (the CPU check of this
 script).
