@@ -112,6 +112,11 @@ def legacy_defaults(method: str, file_format: int) -> dict:
     return out
 
 
+def with_legacy_defaults(method: str, net: dict, file_format: int) -> dict:
+    """``net`` as saved in a file of ``file_format``, with the defaults it was saved under."""
+    return {**legacy_defaults(method, file_format), **net}
+
+
 def _check_method(method):
     if method not in METHODS:
         _fail("method", method, " | ".join(METHODS))
@@ -165,4 +170,4 @@ def make_critic(**config):
     return Critic(CriticNet(**config))
 
 
-__all__ = ["METHODS", "NET_FORMAT", "Policy", "defaults", "legacy_defaults", "make", "make_critic"]
+__all__ = ["METHODS", "NET_FORMAT", "Policy", "defaults", "legacy_defaults", "make", "with_legacy_defaults", "make_critic"]

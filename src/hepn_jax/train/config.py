@@ -213,9 +213,9 @@ def load_json(path):
         payload = json.load(f)
     config = TrainConfig.from_dict(payload["config"])
     from hepn_jax import nets
-    legacy = nets.legacy_defaults(config.method, payload.get("format", 1))
-    if legacy:                       # an older file: the network defaults it was trained with
-        config = dataclasses.replace(config, net={**legacy, **config.net})
+    net = nets.with_legacy_defaults(config.method, config.net, payload.get("format", 1))
+    if net != config.net:            # an older file: the network defaults it was trained with
+        config = dataclasses.replace(config, net=net)
     hp = payload["hparams"]
     hparams = [HParams.from_dict(h) for h in hp] if isinstance(hp, list) else HParams.from_dict(hp)
     return config, hparams, payload

@@ -38,7 +38,7 @@ class Actor:
     def __init__(self, spec: dict, params):
         self.spec = spec
         self.params = jax.tree.map(jnp.asarray, params)
-        net = {**nets.legacy_defaults(spec["method"], spec.get("format", 1)), **spec["net"]}
+        net = nets.with_legacy_defaults(spec["method"], spec["net"], spec.get("format", 1))
         self.policy = nets.make(spec["method"], **net)
         one = lambda p, o: self.policy.mean(p, o)[0]
         self._one = jax.jit(one)

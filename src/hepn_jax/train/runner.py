@@ -107,10 +107,8 @@ def upgrade_meta(meta: dict) -> dict:
     cfg = meta.get("config_shapes")
     if not isinstance(cfg, dict) or "method" not in cfg:
         return meta
-    legacy = nets.legacy_defaults(cfg["method"], meta.get("format", 1))
-    if not legacy:
-        return meta
-    return {**meta, "config_shapes": {**cfg, "net": {**legacy, **cfg.get("net", {})}}}
+    net = nets.with_legacy_defaults(cfg["method"], cfg.get("net", {}), meta.get("format", 1))
+    return meta if net == cfg.get("net", {}) else {**meta, "config_shapes": {**cfg, "net": net}}
 
 
 class Runner:
