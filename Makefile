@@ -12,6 +12,9 @@ SEEDS  ?= 1
 COEFS  ?= 0 0.01 0.05 0.1 0.5 1
 STUDY  ?= main
 ARGS   ?=
+# pytest-xdist worker processes for `make test` (0: one process); whole files go to one worker,
+# so the compiled functions a file shares are compiled once.
+TEST_WORKERS ?= 2
 
 .PHONY: install test train sweep bench reproduce device-wheels clean
 
@@ -24,7 +27,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile
 
 train: $(STAMP)
 	$(VENV)/bin/hepn-train --task $(TASK) --method $(METHOD) --num-agents $(N) --seeds $(SEEDS) $(if $(STEPS),--total-steps $(STEPS)) $(ARGS)
