@@ -324,7 +324,8 @@ def test_fresh_hepn_acts_near_zero_like_the_mlp_head():
     obs = batch_obs(jax.random.PRNGKey(41), 16, 10, 2)
     obs = obs.replace(x=obs.x * 20.0)                        # world-unit magnitudes, x_scale 1/20
     policy = Policy("hepn", module("hepn", x_scale=1 / 20))
-    for seed in range(3):
-        p = policy.init(jax.random.PRNGKey(seed), jax.tree.map(lambda a: a[0], obs))
-        mean = fast_jit(jax.vmap(lambda o: policy.mean(p, o)[0]))(obs)
+    init = fast_jit(lambda key: policy.init(key, jax.tree.map(lambda a: a[0], obs)))
+    means = fast_jit(jax.vmap(lambda p, o: policy.mean(p, o)[0], in_axes=(None, 0)))
+    for seed in range(3):                                    # one compile each, three inits
+        mean = means(init(jax.random.PRNGKey(seed)), obs)
         assert float(jnp.max(jnp.linalg.norm(mean, axis=-1))) < 0.1, seed
