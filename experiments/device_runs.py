@@ -27,7 +27,8 @@ What it does, in order:
    later call on the same warm machine resumes it.
 4. ``runs.tar.gz``: every run folder without its checkpoints (metrics, evaluation, config,
    timing with the device's name, exported actors) plus ``log.txt``. Unpack its run folders into
-   ``experiments/results/runs/`` (no study reads them yet: a table of them is still to write).
+   ``experiments/results/runs/``: they are the ``fullbudget`` study's runs (same run ids; the
+   CPU queue trains them last), and ``reproduce.py fullbudget --report-only`` tabulates them.
 
 ``--scale tiny`` runs the same steps with tiny budgets on any machine (the CPU check of this
 script).
@@ -45,7 +46,6 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-FULL_BUDGET = {"rendezvous": 400_000, "pursuit": 2_100_000, "collection": 2_100_000}
 DEFAULT_RUNS = "pursuit:hepn,pursuit:mlp,collection:hepn,collection:mlp"
 
 
@@ -71,7 +71,7 @@ def specs(runs, seeds: int, scale: str):
                                total_steps=b.total_steps, scale="tiny"))
         else:
             out.append(RunSpec(task=task, method=method, num_agents=10, seeds=tuple(range(seeds)),
-                               total_steps=FULL_BUDGET[task]))
+                               total_steps=budget("fullbudget", task).total_steps))
     return out
 
 

@@ -8,6 +8,7 @@
     python experiments/reproduce.py transfer      # zero-shot N = 10 -> 5, 20, 30, 50
     python experiments/reproduce.py variants      # HEPN settings (edge width 16, the paper's EGN)
     python experiments/reproduce.py references    # no action and scripted controllers, same eval
+    python experiments/reproduce.py fullbudget    # HEPN, MLP at the paper's 2.1M (Pursuit, Collection)
     python experiments/reproduce.py all           # everything, in the priority order
                                                   # (and the references first, if missing)
     make reproduce STUDY=main ARGS="--tasks rendezvous"

@@ -13,7 +13,7 @@ from studies import analysis, execute, pipeline, plan, results_md, stability  # 
 
 
 def test_every_method_of_a_study_gets_the_same_budget_seeds_and_hparams():
-    for study in ("main", "ablation", "agents"):
+    for study in ("main", "ablation", "agents", "fullbudget"):
         for task in plan.TASKS:
             specs = [(m, s) for m, s in plan.runs_for(study, [task])]
             for n in {s.num_agents for _, s in specs}:
@@ -189,6 +189,27 @@ def test_a_killed_training_session_keeps_its_timing_and_resumes(tmp_path):
     assert execute.wall_seconds(d) == pytest.approx(sum(s["wall_s"] for s in sessions))
 
 
+def test_fullbudget_runs_are_the_main_runs_at_the_paper_budget_queued_last():
+    for task in plan.TASKS:
+        full = dict(plan.runs_for("fullbudget", [task]))
+        if task not in plan.FULLBUDGET_TASKS:
+            assert not full                    # Rendezvous's main runs already have the budget
+            continue
+        assert tuple(full) == plan.FULLBUDGET_METHODS
+        main = dict(plan.runs_for("main", [task]))
+        for m, spec in full.items():
+            assert spec.total_steps == plan.PAPER_CHECKPOINTS[task][1] == 2_100_000
+            assert spec.seeds == main[m].seeds and spec.run_id != main[m].run_id
+            assert {**spec.config().to_dict(), "total_steps": 0} == \
+                {**main[m].config().to_dict(), "total_steps": 0}
+            assert [h.to_dict() for _, h in spec.members()] == \
+                [h.to_dict() for _, h in main[m].members()]
+    queue = [it for it in pipeline.items(pipeline.stages_for("all", plan.TASKS), "paper")
+             if it.kind == "train"]
+    studies = [it.study for it in queue]
+    assert studies[-4:] == ["fullbudget"] * 4 and "fullbudget" not in studies[:-4]
+
+
 def test_device_script_plans_the_paper_budgets_and_rejects_bad_runs():
     import device_runs
     runs = device_runs.parse_runs(device_runs.DEFAULT_RUNS, plan.TASKS, ("hepn", "mlp"))
@@ -200,5 +221,9 @@ def test_device_script_plans_the_paper_budgets_and_rejects_bad_runs():
     main = dict(plan.runs_for("main", ["pursuit"]))["hepn"]
     assert {**specs[0].config().to_dict(), "total_steps": 0} == \
         {**main.config().to_dict(), "total_steps": 0}
+    # the same runs as the fullbudget study, so their folders land in its table
+    full = {(s.task, s.method): s.run_id for t in plan.FULLBUDGET_TASKS
+            for _, s in plan.runs_for("fullbudget", [t])}
+    assert {(s.task, s.method): s.run_id for s in specs} == full
     with pytest.raises(SystemExit, match="pursuit:bogus"):
         device_runs.parse_runs("pursuit:bogus", plan.TASKS, ("hepn",))

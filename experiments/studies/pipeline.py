@@ -17,11 +17,12 @@ import time
 
 from studies import evalreport, execute, plan, report
 
-STUDIES = ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer", "variants")
+STUDIES = ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer", "variants",
+           "fullbudget")
 
 # issue 5 priority: every task's main comparison and ablation (with their evaluations) before the
 # sensitivity sweeps (the HEPN variants on Rendezvous just before them), the agent-count study
-# last (its N = 30 runs at the very end)
+# last (its N = 30 runs at the very end), then the runs beyond the issue's budgets (fullbudget)
 PRIORITY = [("main", "rendezvous"), ("ablation", "rendezvous"),
             ("behaviour", "rendezvous"), ("transfer", "rendezvous"),
             ("main", "pursuit"), ("main", "collection"),
@@ -30,7 +31,8 @@ PRIORITY = [("main", "rendezvous"), ("ablation", "rendezvous"),
             ("ablation", "pursuit"), ("ablation", "collection"),
             ("variants", "rendezvous"),
             ("sensitivity", "rendezvous"), ("sensitivity", "pursuit"), ("sensitivity", "collection"),
-            ("agents", "rendezvous"), ("agents", "pursuit"), ("agents", "collection")]
+            ("agents", "rendezvous"), ("agents", "pursuit"), ("agents", "collection"),
+            ("fullbudget", "pursuit"), ("fullbudget", "collection")]
 
 
 @dataclasses.dataclass
@@ -107,6 +109,8 @@ def refresh(study: str, root: str, tasks, scale: str, log_path=None) -> None:
         report.report_agents(root, tasks, scale)
     elif study == "variants":
         report.report_variants(root, tasks, scale)
+    elif study == "fullbudget":
+        report.report_fullbudget(root, tasks, scale)
     elif study == "behaviour":
         extra["evaluation wall-clock (s, all cached evaluations)"] = \
             round(evalreport.behaviour(root, tasks, scale, log_path), 1)

@@ -22,7 +22,9 @@ Choices made where the paper is silent (recorded in every study's ``protocol.md`
   ("at budgets that fit", issue 5): 3 seeds, half the main budgets (Rendezvous 200k, Pursuit and
   Collection 300k, the paper's early checkpoint), because at the main budgets the study alone
   would need ~51 h on the 2 cores (N = 30 HEPN trains at ~110 member-env-steps/s); its "converged"
-  return is the return at that budget. The ``tiny`` scale shrinks everything for smoke tests.
+  return is the return at that budget. ``fullbudget`` (beyond the issue, queued last): HEPN and
+  the MLP on Pursuit and Collection at the paper's 2.1M, seeds 0-2. The ``tiny`` scale shrinks
+  everything for smoke tests.
 """
 from __future__ import annotations
 
@@ -50,6 +52,11 @@ VARIANTS = {
     "paper_egn": (("aggregation", "sum"), ("coord_gate", "none")),   # the paper's EGN form
 }
 VARIANT_SEEDS = (0, 1, 2)
+# Beyond the issue's CPU budgets: HEPN and the MLP at the paper's full budget on the two tasks
+# where the main study stops at 600k (Rendezvous's main runs already have it). Queued last; the
+# device script (experiments/device_runs.py) trains the same runs, under the same run ids.
+FULLBUDGET_METHODS = ("hepn", "mlp")
+FULLBUDGET_TASKS = ("pursuit", "collection")
 ALIASES = {"gpn": "graphsage"}          # the paper's GPN row is its GraphSAGE run
 
 # the paper's early / convergence checkpoints (Sec. 5.3), env steps
@@ -83,6 +90,8 @@ def budget(study: str, task: str, scale: str = "paper") -> Budget:
         return Budget(steps // 2, (0, 1, 2), early)
     if study == "variants":
         return Budget(steps, VARIANT_SEEDS, early)
+    if study == "fullbudget":      # the paper's convergence checkpoint (Rendezvous: main's 400k)
+        return Budget(steps if rendezvous else PAPER_CHECKPOINTS[task][1], (0, 1, 2), early)
     raise ValueError(f"invalid config: study={study!r}; allowed: a training study")
 
 
@@ -180,13 +189,17 @@ def runs_for(study: str, tasks=TASKS, scale: str = "paper") -> list[tuple[str, R
         elif study == "variants":
             out += [(v, _spec("variants", task, "hepn", _n(10, scale), scale, variant=v))
                     for v in VARIANTS]
+        elif study == "fullbudget":
+            if task in FULLBUDGET_TASKS:
+                out += [(m, _spec("fullbudget", task, m, _n(10, scale), scale))
+                        for m in FULLBUDGET_METHODS]
         elif study in ("behaviour",):
             out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in MAIN_METHODS]
         elif study == "transfer":
             out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in TRANSFER_METHODS]
         else:
             raise ValueError(f"invalid config: study={study!r}; allowed: main | ablation | "
-                             "sensitivity | agents | behaviour | transfer | variants")
+                             "sensitivity | agents | behaviour | transfer | variants | fullbudget")
     if study == "agents":        # every task at one N before the next N: N = 30 runs come last
         for n in AGENT_COUNTS:
             for task in tasks:

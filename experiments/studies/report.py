@@ -368,3 +368,57 @@ def report_variants(root, tasks, scale):
                 "for controlled ratios).\n\n")
         f.write(an.markdown(["task", "variant", "net overrides", "converged", "mean over run",
                              "final eval", "training rate"], rows))
+
+
+def _devices(spec, root) -> str:
+    """The devices a run trained on (from its timing.json sessions), or '' before it trains."""
+    path = os.path.join(spec.directory(root), "timing.json")
+    if not os.path.exists(path):
+        return ""
+    with open(path) as f:
+        sessions = json.load(f).get("sessions", [])
+    return ", ".join(sorted({s.get("device", "?") for s in sessions}))
+
+
+def report_fullbudget(root, tasks, scale):
+    """HEPN and the MLP at the paper's full budget (Pursuit, Collection) next to the same
+    methods' main-study runs (600k, same seeds and schedule) and the paper's Table 1 HEPN value."""
+    base = os.path.join(root, "fullbudget")
+    rows, csv_rows = [], []
+    for task in tasks:
+        specs = plan.runs_for("fullbudget", [task], scale)
+        if not specs:
+            continue
+        main = dict(plan.runs_for("main", [task], scale))
+        curves = {}
+        for method, spec in specs:
+            full, short = run_summary(spec, root), run_summary(main[method], root)
+            paper_value = paper.TABLE1.get(method)
+            rows.append([paper.TASK_NAMES[task], paper.METHOD_NAMES[method],
+                         _cell(full)[0], _cell(full, "final_eval")[0],
+                         _cell(short)[0], _cell(short, "final_eval")[0],
+                         f"{paper_value[paper.TASK_INDEX[task]]:g}" if paper_value else "Fig. 3 only",
+                         _devices(spec, root) or "not run"])
+            curves[f"{paper.METHOD_NAMES[method]}, {spec.total_steps / 1e6:.1f}M"] = full
+            curves[f"{paper.METHOD_NAMES[method]}, main run"] = short
+            for mem in full["members"].values():
+                csv_rows.append({"task": task, "method": method, "seed": mem["seed"],
+                                 "env_steps": int(mem["env_steps"]),
+                                 "converged_return": mem["converged"],
+                                 "final_eval_return": mem["final_eval"],
+                                 "state": full["status"]["state"]})
+        _plot(_curves(curves), os.path.join(base, f"curves_{task}.png"),
+              f"{paper.TASK_NAMES[task]}, N = {specs[0][1].num_agents}: the paper's full budget")
+    an.write_csv(os.path.join(base, "fullbudget.csv"), csv_rows)
+    with open(os.path.join(base, "table.md"), "w") as f:
+        f.write("# The paper's full budget (beyond the issue's CPU budgets)\n\nHEPN and the MLP "
+                "trained to the paper's 2.1M env steps with the main study's schedule, "
+                "hyper-parameters, network settings and seeds; the main runs (600k) of the same "
+                "methods beside them. converged = mean training return over the last 10% of "
+                "updates; final eval = deterministic evaluation at the last checkpoint. The "
+                "device column names where each run trained (the GPU script, "
+                "`experiments/device_runs.py`, writes the same runs).\n\n")
+        f.write(an.markdown(["task", "method", "converged (full)", "final eval (full)",
+                             "converged (main, 600k)", "final eval (main, 600k)",
+                             "paper (Table 1, converged)", "device"], rows))
+    return rows
