@@ -11,12 +11,16 @@
     python experiments/reproduce.py fullbudget    # HEPN, MLP at the paper's 2.1M (Pursuit, Collection)
     python experiments/reproduce.py all           # everything, in the issue's priority order
                                                   # (and the references first, if missing)
+    python experiments/reproduce.py park          # copy unfinished runs' checkpoints to git
     make reproduce STUDY=main ARGS="--tasks rendezvous"
 
 Every study is resumable: finished runs are skipped, interrupted ones continue from their last
 checkpoint, evaluations are cached. Results go to ``experiments/results/<study>/`` (CSV, markdown
 tables, PNG figures, ``log.txt``, ``timing.md``, ``protocol.md``); the trained runs themselves
 (metrics, config, exported actors, git-ignored checkpoints) to ``experiments/results/runs/``.
+Before committing at the end of a working session, ``park`` copies the latest checkpoint of each
+unfinished run to its ``parked/`` folder, which git keeps, so the next session's fresh checkout
+resumes those runs instead of restarting them.
 ``--workers 2`` runs two worker processes, each pinned to one core, on one shared queue. The
 default, one worker using both cores, is faster for this plan: HEPN-family runs are memory-bound,
 and on the 2-core CPU one HEPN process trained at 726 env-steps/s where two pinned processes
@@ -41,8 +45,9 @@ DEFAULT_ROOT = os.path.join(HERE, "results")
 def parse(argv=None):
     from studies import pipeline, plan
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("study", choices=list(pipeline.STUDIES) + ["all", "results", "throughput", "references"],
+    ap.add_argument("study", choices=list(pipeline.STUDIES) + ["all", "results", "throughput", "references", "park"],
                     help="a study, 'all' (priority order), 'results' (rewrite RESULTS.md), "
+                         "'park' (unfinished runs' latest checkpoints to git-kept parked/), "
                          "'throughput' (short measured rate of every method) or 'references' "
                          "(scripted reference policies under the evaluation protocol)")
     ap.add_argument("--tasks", nargs="+", default=list(plan.TASKS), choices=list(plan.TASKS))
@@ -122,6 +127,10 @@ def main(argv=None) -> int:
     from studies import execute, pipeline, results_md
     if a.study == "results":
         print(results_md.write(a.root, results_path(a.root), a.scale))
+        return 0
+    if a.study == "park":
+        for run_id, step in execute.park_all(a.root).items():
+            print(f"parked {run_id} at update {step}")
         return 0
     if a.study == "throughput":
         return _throughput(a)

@@ -189,6 +189,47 @@ def test_a_killed_training_session_keeps_its_timing_and_resumes(tmp_path):
     assert execute.wall_seconds(d) == pytest.approx(sum(s["wall_s"] for s in sessions))
 
 
+def test_a_parked_run_resumes_in_a_fresh_checkout_exactly(tmp_path):
+    """A fresh checkout has only what git keeps (no checkpoints/, no JSONL) and metric rows
+    written after the parked step: resuming from parked/ drops those rows and ends bit for bit
+    where an uninterrupted run ends; the finished run deletes its parked copy."""
+    import shutil
+    spec = plan.RunSpec("rendezvous", "mlp", 3, (0,), 480, "tiny")     # 6 updates, 3 chunks
+    whole, machine, fresh = (str(tmp_path / name) for name in ("whole", "machine", "fresh"))
+    assert execute.train(spec, whole, block_chunks=1) == "done"
+
+    blocks = []
+
+    def killed_after(n):
+        def on_block():
+            blocks.append(1)
+            if len(blocks) == n:
+                raise KeyboardInterrupt
+        return on_block
+
+    with pytest.raises(KeyboardInterrupt):
+        execute.train(spec, machine, block_chunks=1, on_block=killed_after(1))
+    d = spec.directory(machine)
+    assert execute.park_all(machine) == {spec.run_id: 2}
+    with pytest.raises(KeyboardInterrupt):             # trains on past the parked step
+        execute.train(spec, machine, block_chunks=1, on_block=killed_after(2))
+    assert execute.last_logged_steps(d) == 4 * 80
+    kept = spec.directory(fresh)
+    os.makedirs(kept)
+    for name in os.listdir(d):
+        if name in ("config.json", "metrics.csv", "eval.csv", "timing.json"):
+            shutil.copy(os.path.join(d, name), kept)
+    shutil.copytree(os.path.join(d, execute.PARKED), os.path.join(kept, execute.PARKED))
+    assert execute.status(spec, fresh)["state"] == "partial"
+    assert execute.train(spec, fresh, block_chunks=1) == "done"
+    assert not os.path.exists(os.path.join(kept, execute.PARKED))
+    ref = spec.directory(whole)
+    for name in ("metrics.csv", "eval.csv", os.path.join("actors", "seed0", "actor.msgpack")):
+        with open(os.path.join(ref, name), "rb") as a, open(os.path.join(kept, name), "rb") as b:
+            assert a.read() == b.read(), name
+    assert execute.park_all(fresh) == {}                 # nothing unfinished is left to park
+
+
 def test_fullbudget_runs_are_the_main_runs_at_the_paper_budget_queued_last():
     for task in plan.TASKS:
         full = dict(plan.runs_for("fullbudget", [task]))

@@ -9,6 +9,13 @@ A run folder is claimed with a lock file (``.lock``, holding the pid) so that se
 share one queue; a lock whose process is gone is stale and taken over. Wall-clock time is recorded
 per session in ``timing.json`` (resumed runs add up), and each member's final actor is exported to
 ``actors/seed<s>[-beta<c>]/`` (small, kept in the repository; checkpoints are not).
+
+Checkpoints live on the machine only, so a run that a session leaves unfinished would restart in
+a fresh checkout. :func:`park` (``reproduce.py park``, run before the last commit of a session)
+copies the latest checkpoint of every unfinished run to ``parked/<step>/``, which git keeps;
+:func:`train` restores ``checkpoints/`` from it when there is none (the restore verifies every
+leaf's checksum, and the metric rows written after that step are dropped), and a finished run
+deletes its parked copy.
 """
 from __future__ import annotations
 
@@ -17,6 +24,7 @@ import os
 import time
 
 LOCK = ".lock"
+PARKED = "parked"               # git-kept copy of an unfinished run's latest checkpoint
 FAILED = "failed.json"          # written when a run crashed or stalled; delete it to retry
 # a child that used < 2 s of CPU in this long is stalled (env HEPN_STALL_S overrides)
 STALL_S = float(os.environ.get("HEPN_STALL_S", 300))
@@ -100,11 +108,60 @@ def status(spec, root: str) -> dict:
         with open(failed) as f:
             reason = json.load(f).get("reason", "")
         return {"state": "failed", "env_steps": steps, "target": target, "reason": reason}
-    if os.path.isdir(os.path.join(d, "checkpoints")):
-        from hepn_jax.train import checkpoint as ckpt
-        if ckpt.latest_step(os.path.join(d, "checkpoints")) is not None:
-            return {"state": "partial", "env_steps": steps, "target": target}
+    if _latest(os.path.join(d, "checkpoints")) is not None \
+            or _latest(os.path.join(d, PARKED)) is not None:
+        return {"state": "partial", "env_steps": steps, "target": target}
     return {"state": "new", "env_steps": 0, "target": target}
+
+
+def _latest(folder: str) -> int | None:
+    if not os.path.isdir(folder):
+        return None
+    from hepn_jax.train import checkpoint as ckpt
+    return ckpt.latest_step(folder)
+
+
+def _copy_step(src: str, step: int, dst: str) -> None:
+    """Make ``dst`` hold exactly step ``step`` of ``src`` (copied beside it, then renamed)."""
+    import shutil
+    tmp = dst + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(os.path.join(src, str(step)), os.path.join(tmp, str(step)))
+    shutil.rmtree(dst, ignore_errors=True)
+    os.replace(tmp, dst)
+
+
+def park(run_dir: str) -> int | None:
+    """Copy the latest checkpoint of an unfinished run to ``parked/``; returns its step (None:
+    nothing to park)."""
+    step = _latest(os.path.join(run_dir, "checkpoints"))
+    if step is None or os.path.exists(os.path.join(run_dir, "summary.json")):
+        return None
+    if _latest(os.path.join(run_dir, PARKED)) != step:
+        _copy_step(os.path.join(run_dir, "checkpoints"), step, os.path.join(run_dir, PARKED))
+    return step
+
+
+def park_all(root: str) -> dict[str, int]:
+    """:func:`park` every run folder under ``root/runs``; {run id: parked step}."""
+    runs = os.path.join(root, "runs")
+    out = {}
+    for name in sorted(os.listdir(runs)) if os.path.isdir(runs) else []:
+        step = park(os.path.join(runs, name))
+        if step is not None:
+            out[name] = step
+    return out
+
+
+def unpark(run_dir: str) -> int | None:
+    """Restore ``checkpoints/`` from ``parked/`` when the run has no checkpoint of its own (a
+    fresh checkout); returns the restored step."""
+    if _latest(os.path.join(run_dir, "checkpoints")) is not None:
+        return None
+    step = _latest(os.path.join(run_dir, PARKED))
+    if step is not None:
+        _copy_step(os.path.join(run_dir, PARKED), step, os.path.join(run_dir, "checkpoints"))
+    return step
 
 
 STALE = ("metrics.csv", "metrics.jsonl", "eval.csv", "eval.jsonl", "timing.json", "summary.json")
@@ -206,6 +263,8 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
         from hepn_jax.train.runner import Runner, open_run
         t_start = time.time()
         if st["state"] == "partial":
+            if unpark(d) is not None:
+                log(log_path, f"{spec.run_id}: checkpoint restored from {PARKED}/")
             runner = open_run(d, total_steps=spec.total_steps, progress=False)
             log(log_path, f"{spec.run_id}: resumed at update {runner.update} "
                           f"({runner.update * runner.config.batch_steps:,} env steps)")
@@ -262,6 +321,8 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
                    "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         with open(os.path.join(d, "summary.json"), "w") as f:
             json.dump(summary, f, indent=2)
+        import shutil
+        shutil.rmtree(os.path.join(d, PARKED), ignore_errors=True)
         log(log_path, f"{spec.run_id}: done, {summary['env_steps']:,} env steps, "
                       f"{summary['wall_s_total']:.0f}s wall in total")
         return "done"

@@ -82,18 +82,39 @@ class MetricsWriter:
                 fj.write(json.dumps(r) + "\n")
                 w.writerow(r)
 
-    def truncate(self, max_update: int):
-        """Keep only rows with ``update <= max_update`` (used on resume)."""
-        if not os.path.exists(self.jsonl):
-            return
-        with open(self.jsonl) as f:
-            rows = [json.loads(line) for line in f if line.strip()]
-        rows = [r for r in rows if r["update"] <= max_update]
-        os.remove(self.jsonl)
-        if os.path.exists(self.csv):
-            os.remove(self.csv)
+    def reset(self):
+        """Delete both files (a fresh run; the next write starts a new header)."""
+        for path in (self.jsonl, self.csv):
+            if os.path.exists(path):
+                os.remove(path)
         self.columns = None
-        self.write(rows)
+
+    def truncate(self, max_update: int):
+        """Keep only rows with ``update <= max_update`` (used on resume). Each file is cut on
+        its own, so a CSV without its JSONL twin (a fresh checkout keeps only the CSV) is cut
+        too; kept rows are left byte for byte as they were."""
+        if os.path.exists(self.jsonl):
+            with open(self.jsonl) as f:
+                lines = [line for line in f if line.strip()
+                         and json.loads(line)["update"] <= max_update]
+            _rewrite(self.jsonl, lines)
+        if os.path.exists(self.csv):
+            with open(self.csv, newline="") as f:
+                lines = f.read().splitlines(keepends=True)
+            header = next(csv.reader(lines[:1]), None)
+            if header is None:
+                return
+            col = header.index("update")
+            body = [line for line, row in zip(lines[1:], csv.reader(lines[1:]))
+                    if int(float(row[col])) <= max_update]
+            _rewrite(self.csv, lines[:1] + body)
+            self.columns = header
+
+
+def _rewrite(path: str, lines: list[str]) -> None:
+    with open(path + ".tmp", "w", newline="") as f:
+        f.writelines(lines)
+    os.replace(path + ".tmp", path)
 
 
 def read_rows(path: str) -> list[dict]:
@@ -151,7 +172,7 @@ class Runner:
             save_json(os.path.join(run_dir, "config.json"), self.config,
                       [h for _, h in self.members], {"seeds": self.meta["seeds"]})
             for w in (self.metrics, self.evals):
-                w.truncate(-1)
+                w.reset()
 
     # --- helpers -------------------------------------------------------------------------------
     def _place(self, tree):

@@ -70,7 +70,7 @@ def _merge(out_dir: str, parts: list[str], sizes: list[int]):
     from hepn_jax.train.runner import MetricsWriter, read_rows
     for name in ("metrics", "eval"):
         writer = MetricsWriter(out_dir, name)
-        writer.truncate(-1)
+        writer.reset()
         offset = 0
         rows = []
         for part, size in zip(parts, sizes):
