@@ -59,7 +59,10 @@ def _number(lo: float = -math.inf) -> Callable:
 
 # field -> (default, validator), per method family (defaults must match the classes').
 _COMMON = {"init_log_std": (-0.5, _number())}
-_MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS))}
+# fast_backward: the same function with a faster gradient (hand-written LayerNorm VJP, saved
+# forward values; nets.mlp); False gives flax's LayerNorm under plain autodiff.
+_MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS)),
+        "fast_backward": (True, _choice(True, False))}
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
          "normalise": (True, _choice(True, False))}
@@ -143,7 +146,8 @@ def make(method: str, **config) -> Policy:
         return Policy(method, hepn.build(method, **cfg), log_std)
     if method in ("mlp", "esp"):
         from hepn_jax.nets.mlp import MLPActor
-        module = MLPActor(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"))
+        module = MLPActor(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"),
+                          cfg.pop("fast_backward"))
         if method == "mlp":
             return Policy(method, module, log_std)
         from hepn_jax.nets.esp import ESPPolicy
@@ -152,16 +156,18 @@ def make(method: str, **config) -> Policy:
         from hepn_jax.nets.graphsage import GraphSAGE
         return Policy(method, GraphSAGE(**cfg), log_std)
     from hepn_jax.nets.gcs import GCSNet, GCSPolicy
-    module = GCSNet(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"), cfg.pop("gen_hidden"))
+    module = GCSNet(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"), cfg.pop("gen_hidden"),
+                    cfg.pop("fast_backward"))
     return GCSPolicy(method, module, log_std, **cfg)
 
 
 _CRITIC = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
-           "activation": ("relu", _choice(*_ACTIVATIONS))}
+           "activation": ("relu", _choice(*_ACTIVATIONS)), "fast_backward": (True, _choice(True, False))}
 
 
 def make_critic(**config):
-    """The centralised MAPPO critic (nets.critic.Critic): fields hidden=64, layers=2, activation."""
+    """The centralised MAPPO critic (nets.critic.Critic): fields hidden=64, layers=2, activation,
+    fast_backward=True."""
     from hepn_jax.nets.critic import Critic, CriticNet
     for key, value in config.items():
         if key not in _CRITIC:

@@ -17,18 +17,19 @@ import jax
 import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
-from hepn_jax.nets.mlp import MLPCore
+from hepn_jax.nets.mlp import core
 
 
 class CriticNet(nn.Module):
     hidden: int = 64
     layers: int = 2
     activation: str = "relu"
+    fast_backward: bool = True            # same function, faster gradient (nets.mlp)
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
-        v = MLPCore(out=1, hidden=self.hidden, layers=self.layers, activation=self.activation,
-                    out_gain=1.0, name="mlp")(obs.state)
+        v = core(out=1, hidden=self.hidden, layers=self.layers, activation=self.activation,
+                 out_gain=1.0, fast_backward=self.fast_backward, name="mlp")(obs.state)
         return v[..., 0]
 
 

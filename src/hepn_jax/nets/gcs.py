@@ -57,7 +57,7 @@ import jax.numpy as jnp
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.api import Policy, gaussian_entropy, gaussian_log_prob
-from hepn_jax.nets.mlp import HIDDEN_GAIN, MLPCore, dense
+from hepn_jax.nets.mlp import HIDDEN_GAIN, core, dense, layer_norm_class
 
 ACYCLICITY = ("none", "notears", "poly")
 
@@ -87,12 +87,14 @@ class GCSActor(nn.Module):
     hidden: int = 64
     layers: int = 2
     activation: str = "relu"
+    fast_backward: bool = True
 
     @nn.compact
     def __call__(self, flat: jax.Array, parents: jax.Array, n: int):
-        z = jnp.concatenate([nn.LayerNorm(name="input_norm")(flat), parents], axis=-1)
-        return MLPCore(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
-                       input_norm=False, name="mlp")(z)
+        norm = layer_norm_class(self.fast_backward)(name="input_norm")
+        z = jnp.concatenate([norm(flat), parents], axis=-1)
+        return core(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
+                    input_norm=False, fast_backward=self.fast_backward, name="mlp")(z)
 
 
 class GCSNet(nn.Module):
@@ -102,12 +104,14 @@ class GCSNet(nn.Module):
     layers: int = 2
     activation: str = "relu"
     gen_hidden: int = 64
+    fast_backward: bool = True
 
     @nn.compact
     def __call__(self, obs: Obs):
         num, n = obs.flat_vec.shape[0], obs.flat_vec.shape[-1]
         logits, scores = GraphGenerator(self.gen_hidden, name="generator")(obs.flat)
-        actor = GCSActor(self.hidden, self.layers, self.activation, name="actor")
+        actor = GCSActor(self.hidden, self.layers, self.activation, self.fast_backward,
+                         name="actor")
         mean = actor(obs.flat, jnp.zeros((num, num * n), obs.flat.dtype), n)
         return mean, {"edge_logits": logits, "order_scores": scores}
 
@@ -115,7 +119,7 @@ class GCSNet(nn.Module):
 def standalone_parts(net: GCSNet):
     """Unbound copies of ``net``'s generator and actor, applied to their own parameter subtrees."""
     return (GraphGenerator(net.gen_hidden, parent=None),
-            GCSActor(net.hidden, net.layers, net.activation, parent=None))
+            GCSActor(net.hidden, net.layers, net.activation, net.fast_backward, parent=None))
 
 
 def plackett_luce_log_prob(scores: jax.Array, order: jax.Array) -> jax.Array:

@@ -7,6 +7,13 @@ blocks, 0.01 for the action read-out as in the reference Gaussian head), biases 
 are shared by all agents (one MLP applied row-wise), so the module is permutation-equivariant over
 agents but, acting on raw world-frame coordinates, not rotation-equivariant.
 
+``fast_backward=True`` (default) changes how the gradient is computed, not the function: the
+LayerNorms are :class:`hepn_jax.nets.layernorm.LayerNorm` (flax's forward, bit for bit, with a
+hand-written backward pass) and :func:`core` builds the MLP under
+``jax.checkpoint(policy=everything_saveable)``, which saves every forward value for the backward
+pass instead of letting it recompute some. Together: the actor's fwd+bwd 1.44x faster on CPU
+(32,000 agents, session 9); gradients agree with plain autodiff to float32 rounding.
+
 The flat observation's length depends on the neighbour table size k = min(N - 1, 10), so an MLP
 trained at one N applies at another only when k is the same (N >= 11 everywhere).
 """
@@ -21,6 +28,7 @@ import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.init import orthogonal
+from hepn_jax.nets.layernorm import LayerNorm
 
 ACTIVATIONS: dict[str, Callable] = {"relu": nn.relu, "tanh": jnp.tanh, "silu": nn.silu}
 
@@ -48,16 +56,34 @@ class MLPCore(nn.Module):
     activation: str = "relu"
     out_gain: float = ACTION_GAIN
     input_norm: bool = True
+    fast_backward: bool = True
 
     @nn.compact
     def __call__(self, z: jax.Array) -> jax.Array:
         act = ACTIVATIONS[self.activation]
+        norm = layer_norm_class(self.fast_backward)
         if self.input_norm:
-            z = nn.LayerNorm(name="input_norm")(z)
+            z = norm(name="input_norm")(z)
         for i in range(self.layers):
             z = dense(self.hidden, HIDDEN_GAIN, name=f"dense_{i}")(z)
-            z = nn.LayerNorm(name=f"norm_{i}")(act(z))
+            z = norm(name=f"norm_{i}")(act(z))
         return dense(self.out, self.out_gain, name="out")(z)
+
+
+def layer_norm_class(fast_backward: bool):
+    """:class:`~hepn_jax.nets.layernorm.LayerNorm` or flax's (the same function)."""
+    return LayerNorm if fast_backward else nn.LayerNorm
+
+
+# MLPCore with every forward value saved for the backward pass (same parameters and names).
+_SAVED_CORE = nn.remat(MLPCore, policy=jax.checkpoint_policies.everything_saveable)
+
+
+def core(*, fast_backward: bool = True, **fields) -> MLPCore:
+    """An :class:`MLPCore`; with ``fast_backward`` it runs under ``jax.checkpoint`` with the
+    ``everything_saveable`` policy and uses the hand-written LayerNorm backward (module doc)."""
+    cls = _SAVED_CORE if fast_backward else MLPCore
+    return cls(fast_backward=fast_backward, **fields)
 
 
 class MLPActor(nn.Module):
@@ -66,10 +92,11 @@ class MLPActor(nn.Module):
     hidden: int = 64
     layers: int = 2
     activation: str = "relu"
+    fast_backward: bool = True
 
     @nn.compact
     def __call__(self, obs: Obs):
         n = obs.flat_vec.shape[-1]
-        mean = MLPCore(out=n, hidden=self.hidden, layers=self.layers,
-                       activation=self.activation, name="mlp")(obs.flat)
+        mean = core(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
+                    fast_backward=self.fast_backward, name="mlp")(obs.flat)
         return mean, {}
