@@ -12,7 +12,9 @@ LayerNorms are :class:`hepn_jax.nets.layernorm.LayerNorm` (flax's forward, bit f
 hand-written backward pass) and :func:`core` builds the MLP under
 ``jax.checkpoint(policy=everything_saveable)``, which saves every forward value for the backward
 pass instead of letting it recompute some. Together: the actor's fwd+bwd 1.44x faster on CPU
-(32,000 agents, session 9); gradients agree with plain autodiff to float32 rounding.
+(32,000 agents, session 9), MAPPO training 1.08x for the MLP and 1.17x for ESP (interleaved A/B,
+``experiments/results/bench_train.md``); gradients agree with plain autodiff to float32 rounding.
+``fast_backward=False`` is flax's LayerNorm under plain autodiff.
 
 The flat observation's length depends on the neighbour table size k = min(N - 1, 10), so an MLP
 trained at one N applies at another only when k is the same (N >= 11 everywhere).
