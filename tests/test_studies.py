@@ -228,6 +228,8 @@ def test_a_parked_run_resumes_in_a_fresh_checkout_exactly(tmp_path):
         with open(os.path.join(ref, name), "rb") as a, open(os.path.join(kept, name), "rb") as b:
             assert a.read() == b.read(), name
     assert execute.park_all(fresh) == {}                 # nothing unfinished is left to park
+    shutil.copytree(os.path.join(d, execute.PARKED), os.path.join(kept, execute.PARKED))
+    assert execute.park_all(fresh) == {} and not os.path.exists(os.path.join(kept, execute.PARKED))
 
 
 def test_fullbudget_runs_are_the_main_runs_at_the_paper_budget_queued_last():

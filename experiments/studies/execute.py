@@ -133,9 +133,13 @@ def _copy_step(src: str, step: int, dst: str) -> None:
 
 def park(run_dir: str) -> int | None:
     """Copy the latest checkpoint of an unfinished run to ``parked/``; returns its step (None:
-    nothing to park)."""
+    nothing to park). A finished run's parked copy is deleted."""
+    if os.path.exists(os.path.join(run_dir, "summary.json")):      # finished: nothing to keep
+        import shutil
+        shutil.rmtree(os.path.join(run_dir, PARKED), ignore_errors=True)
+        return None
     step = _latest(os.path.join(run_dir, "checkpoints"))
-    if step is None or os.path.exists(os.path.join(run_dir, "summary.json")):
+    if step is None:
         return None
     if _latest(os.path.join(run_dir, PARKED)) != step:
         _copy_step(os.path.join(run_dir, "checkpoints"), step, os.path.join(run_dir, PARKED))
