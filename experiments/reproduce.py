@@ -21,11 +21,11 @@ tables, PNG figures, ``log.txt``, ``timing.md``, ``protocol.md``); the trained r
 Before committing at the end of a working session, ``park`` copies the latest checkpoint of each
 unfinished run to its ``parked/`` folder, which git keeps, so the next session's fresh checkout
 resumes those runs instead of restarting them.
-``--workers 2`` runs two worker processes, each pinned to one core, on one shared queue. The
-default, one worker using both cores, is faster for this plan: HEPN-family runs are memory-bound,
-and on the 2-core CPU one HEPN process trained at 726 env-steps/s where two pinned processes
-together reached 452 (experiments/results/bench_train.md); only the MLP-sized methods gain from
-two pinned processes (1.19x), and they are a small part of the plan's compute.
+``--workers 2`` runs two worker processes, each pinned to one core, on one shared queue. In
+session 9's sweep measurements (experiments/results/bench_train.md), two pinned processes beat
+one process using both cores for every method: HEPN 1.09-1.10x, EPN 1.24x, HPN 1.18x, MLP
+1.11-1.15x. Session 2 had found one process faster for HEPN (726 env-steps/s against 452 for two
+pinned processes), at edge width 32 and before ``nets/kernels.py``.
 ``--scale tiny`` shrinks every budget to a smoke test (results under ``--root``).
 """
 from __future__ import annotations

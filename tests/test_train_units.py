@@ -135,10 +135,10 @@ def test_cli_rejects_bad_input(capsys):
 
 def test_sweep_auto_mode_is_the_measured_fastest():
     from hepn_jax.train.sweep import auto_mode, run_sweep
-    # bench_train.md: pinned processes 1.19x for the MLP; one process 1.6x for HEPN
+    # bench_train.md, session 9: pinned processes 1.09-1.24x for MLP, HEPN, EPN and HPN
     assert auto_mode("mlp", members=4, cores=2) == "processes"
-    assert auto_mode("hepn", members=4, cores=2) == "single"
-    assert auto_mode("epn", members=2, cores=8) == "single"
+    assert auto_mode("hepn", members=4, cores=2) == "processes"
+    assert auto_mode("epn", members=2, cores=8) == "processes"
     assert auto_mode("mlp", members=1, cores=2) == "single"
     assert auto_mode("mlp", members=4, cores=1) == "single"
     with pytest.raises(ValueError, match="mode='fast'.*auto"):

@@ -7,12 +7,13 @@
   checkpoints) in one of three modes: ``single`` (one process, one device), ``shard`` (one
   process, the member axis sharded over the devices it sees) or ``processes`` (the grid split over
   P worker processes, each pinned to one core, results merged). ``auto`` picks the mode measured
-  fastest for the method on the 2-core CPU (experiments/bench_train.py, 2 seeds, N = 10, quiet
-  machine; experiments/results/bench_train.md): ``processes`` for the MLP-sized actors (MLP:
-  1.19x one process, sharding 1.03x), ``single`` for the networks with N x N edge tensors
-  (HEPN: one process 726 env-steps/s against 452 for two pinned processes and 443 sharded; these
-  are memory-bound, so two processes contend for the memory bandwidth while one process already
-  spreads its large element-wise kernels over both cores). With one member or one core: single.
+fastest on the 2-core CPU (experiments/bench_train.py, 2 seeds, N = 10, studies paused;
+experiments/results/bench_train.md): ``processes`` for every method. Session 9, against one
+process with the seeds vmapped: HEPN 1.09-1.10x (two runs; sharded 1.06-1.08x), EPN 1.24x
+(sharded 1.04x), HPN 1.18x (sharded 1.14x), MLP 1.11-1.15x (sharded 1.06-1.13x). Session 2 had
+found one process fastest for HEPN (two processes 0.62x, sharded 0.61x), at edge width 32 and
+before ``nets/kernels.py``, when its edge stage was memory-bound. With one member or one core:
+single.
 
 Member order: coefficient-major, ``member = coef_index * len(seeds) + seed_index``.
 """
@@ -28,12 +29,10 @@ import sys
 MODES = ("auto", "single", "shard", "processes")
 
 
-EDGE_TENSOR_METHODS = ("hepn", "epn", "hpn")   # memory-bound actors: one process is fastest
-
-
 def auto_mode(method: str, members: int, cores: int) -> str:
-    """The sweep mode ``auto`` resolves to (see the module docstring for the measurements)."""
-    if members < 2 or cores < 2 or method in EDGE_TENSOR_METHODS:
+    """The sweep mode ``auto`` resolves to (see the module docstring for the measurements; the
+    same for every method since session 9)."""
+    if members < 2 or cores < 2:
         return "single"
     return "processes"
 
