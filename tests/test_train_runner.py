@@ -181,3 +181,28 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     assert upgrade_meta({**meta, "format": 2}) == {**meta, "format": 2}
     mlp_meta = {"config_shapes": {"method": "mlp", "net": {}}}
     assert upgrade_meta(mlp_meta) == mlp_meta
+
+
+def test_sweep_in_pinned_processes_equals_the_single_process_sweep(tmp_path):
+    """``make sweep``'s default mode splits the members over worker processes and merges their
+    files: the merged metrics and evaluations are the single-process sweep's, member for member
+    (to float rounding: the programs batch different member counts)."""
+    import csv
+    from hepn_jax.train.sweep import run_sweep
+    cfg = dataclasses.replace(TINY, total_steps=2 * TINY.batch_steps)                 # 2 updates
+    members = [(0, HParams(partition_coef=0.0)), (1, HParams(lr=1e-3)), (2, HParams())]
+    out = {}
+    for mode in ("single", "processes"):
+        summary = run_sweep(cfg, members, str(tmp_path / mode), mode=mode, progress=False)
+        assert summary["mode"] == mode and summary["members"] == 3
+        out[mode] = {name: list(csv.DictReader(open(tmp_path / mode / f"{name}.csv")))
+                     for name in ("metrics", "eval")}
+    for name, rows in out["single"].items():
+        other = out["processes"][name]
+        assert [(r["member"], r["seed"], r["update"]) for r in rows] == \
+               [(r["member"], r["seed"], r["update"]) for r in other]
+        for a, b in zip(rows, other):
+            for key, value in a.items():
+                np.testing.assert_allclose(float(b[key]), float(value), rtol=1e-3, atol=1e-4,
+                                           err_msg=f"{name} {key} member {a['member']}")
+    assert out["single"]["metrics"][0]["policy_loss"] != out["single"]["metrics"][2]["policy_loss"]
