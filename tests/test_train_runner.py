@@ -124,6 +124,7 @@ def test_cli_train_leaves_outputs(tmp_path, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert os.path.abspath(d) in out
+    assert " env-steps/s; " in out and "nan" not in out       # the second chunk is timed
     for name in ("metrics.csv", "metrics.jsonl", "eval.csv", "learning_curve.png", "episode.gif",
                  "config.json", "actor/actor.json", "actor/actor.msgpack"):
         assert os.path.getsize(os.path.join(d, name)) > 0, name

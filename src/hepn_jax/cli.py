@@ -129,9 +129,11 @@ def finish(runner, gif: bool = True, gif_steps: int = 200, member: int = 0) -> d
 
 
 def _report(run_dir, summary, extra):
+    rate = summary["steps_per_s"]
+    rate = (f"{rate:,.0f} env-steps/s" if rate == rate      # NaN: only compiling chunks ran
+            else "rate not measured (every chunk included compilation)")
     print(f"\ntrained {summary['env_steps']:,} env steps x {summary['members']} member(s); "
-          f"{summary['steps_per_s']:,.0f} env-steps/s; last episode return "
-          f"{summary['episode_return']:.3f}")
+          f"{rate}; last episode return {summary['episode_return']:.3f}")
     for k, v in extra.items():
         print(f"  {k}: {v}")
     print(f"run folder: {os.path.abspath(run_dir)}")
