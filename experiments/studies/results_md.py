@@ -179,7 +179,7 @@ def write(root: str, path: str, scale: str = "paper") -> str:
         "## How to reproduce\n",
         "```\nmake reproduce STUDY=main          # or ablation | sensitivity | agents | "
         "behaviour | transfer | all\nmake reproduce STUDY=all   # the whole queue: one worker on "
-        "both cores (fastest for the HEPN-family runs that dominate it)\n"
+        "both cores (as fast as two pinned workers for this queue, session 9)\n"
         "python experiments/reproduce.py all --plan   "
         "# the queue and the state of every run\n```\n",
         "Every command resumes: finished runs are skipped, interrupted runs continue from their "
