@@ -115,6 +115,23 @@ def test_lock_is_exclusive_and_stale_locks_are_taken_over(tmp_path):
     assert not os.path.exists(os.path.join(d, execute.LOCK))
 
 
+def test_runs_of_many_members_train_one_at_a_time_across_workers(tmp_path):
+    """Two 18-member sweeps do not fit in memory together: while another live process holds the
+    large-run lock, a sweep is 'busy' (its worker moves on, nothing is spawned); the main study's
+    3-member runs never take that lock."""
+    sweeps = [sp for _, sp in plan.runs_for("sensitivity", ("rendezvous",))]
+    assert sweeps and all(len(sp.members()) >= execute.BIG_MEMBERS for sp in sweeps)
+    assert all(len(sp.members()) < execute.BIG_MEMBERS for _, sp in plan.runs_for("main"))
+    big = tmp_path / "runs" / execute.BIG_LOCK_DIR
+    big.mkdir(parents=True)
+    (big / execute.LOCK).write_text("1")                  # pid 1: alive, not this process
+    assert execute.train_isolated(sweeps[0], str(tmp_path)) == "busy"
+    assert not os.path.exists(sweeps[0].directory(str(tmp_path)))
+    (big / execute.LOCK).write_text("999999999")          # its process is gone: taken over
+    assert execute.acquire(str(big)) and execute.acquire(str(big))
+    execute.release(str(big))
+
+
 def test_status_and_results_md_of_an_empty_store(tmp_path):
     spec = plan.runs_for("main", ["rendezvous"])[0][1]
     assert execute.status(spec, str(tmp_path))["state"] == "new"

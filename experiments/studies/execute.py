@@ -26,6 +26,11 @@ import time
 LOCK = ".lock"
 PARKED = "parked"               # git-kept copy of an unfinished run's latest checkpoint
 FAILED = "failed.json"          # written when a run crashed or stalled; delete it to retry
+# Runs of this many members or more train one at a time across workers (``--workers 2``): an
+# 18-member HEPN sensitivity sweep holds ~11.6 GB, and in session 9 a second one started beside
+# it was killed by the OOM killer on the 24 GB machine.
+BIG_MEMBERS = 12
+BIG_LOCK_DIR = ".big-run"
 # a child that used < 2 s of CPU in this long is stalled (env HEPN_STALL_S overrides)
 STALL_S = float(os.environ.get("HEPN_STALL_S", 300))
 
@@ -378,10 +383,24 @@ def train_isolated(spec, root: str, log_path: str | None = None, on_poll=None,
     """:func:`train` in a child process, watched: a child that crashes, or that stops using the
     CPU for ``stall_s`` (a hung XLA execution), is ended and the run is marked failed
     (``failed.json``) so the queue moves on. ``on_poll()`` runs in this process every poll."""
-    import subprocess
-    import sys
     if status(spec, root)["state"] in ("done", "failed"):
         return "skipped"
+    if len(spec.members()) < BIG_MEMBERS:
+        return _train_child(spec, root, log_path, on_poll, max_seconds, poll_s, stall_s)
+    big = os.path.join(root, "runs", BIG_LOCK_DIR)
+    if not acquire(big):
+        log(log_path, f"{spec.run_id}: waits (another worker trains a run of >= {BIG_MEMBERS} "
+                      f"members; two do not fit in memory)")
+        return "busy"
+    try:
+        return _train_child(spec, root, log_path, on_poll, max_seconds, poll_s, stall_s)
+    finally:
+        release(big)
+
+
+def _train_child(spec, root, log_path, on_poll, max_seconds, poll_s, stall_s) -> str:
+    import subprocess
+    import sys
     script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                           "reproduce.py")
     cmd = [sys.executable, script, "_run", "--root", root, "--spec", spec_to_json(spec)]
