@@ -25,7 +25,10 @@ resumes those runs instead of restarting them.
 session 9's sweep measurements (experiments/results/bench_train.md), two pinned processes beat
 one process using both cores for every method: HEPN 1.09-1.10x, EPN 1.24x, HPN 1.18x, MLP
 1.11-1.15x. Session 2 had found one process faster for HEPN (726 env-steps/s against 452 for two
-pinned processes), at edge width 32 and before ``nets/kernels.py``.
+pinned processes), at edge width 32 and before ``nets/kernels.py``. For this queue the two were
+level in session 9 (1,007 member-env-steps/s for two runs on two workers, 953-1,102 for one run on
+both cores), and two 18-member sensitivity sweeps do not fit in the 24 GB together (~11.6 GB each;
+the second was OOM-killed), so runs of 12 or more members train one at a time across workers.
 ``--scale tiny`` shrinks every budget to a smoke test (results under ``--root``).
 """
 from __future__ import annotations
