@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 
 LOCK = ".lock"
@@ -128,7 +129,6 @@ def _latest(folder: str) -> int | None:
 
 def _copy_step(src: str, step: int, dst: str) -> None:
     """Make ``dst`` hold exactly step ``step`` of ``src`` (copied beside it, then renamed)."""
-    import shutil
     tmp = dst + ".tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(os.path.join(src, str(step)), os.path.join(tmp, str(step)))
@@ -140,8 +140,7 @@ def park(run_dir: str) -> int | None:
     """Copy the latest checkpoint of an unfinished run to ``parked/``; returns its step (None:
     nothing to park). A finished run's parked copy is deleted."""
     if os.path.exists(os.path.join(run_dir, "summary.json")):      # finished: nothing to keep
-        import shutil
-        shutil.rmtree(os.path.join(run_dir, PARKED), ignore_errors=True)
+        drop_parked(run_dir)
         return None
     step = _latest(os.path.join(run_dir, "checkpoints"))
     if step is None:
@@ -149,6 +148,10 @@ def park(run_dir: str) -> int | None:
     if _latest(os.path.join(run_dir, PARKED)) != step:
         _copy_step(os.path.join(run_dir, "checkpoints"), step, os.path.join(run_dir, PARKED))
     return step
+
+
+def drop_parked(run_dir: str) -> None:
+    shutil.rmtree(os.path.join(run_dir, PARKED), ignore_errors=True)
 
 
 def park_all(root: str) -> dict[str, int]:
@@ -333,8 +336,7 @@ def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
                    "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         with open(os.path.join(d, "summary.json"), "w") as f:
             json.dump(summary, f, indent=2)
-        import shutil
-        shutil.rmtree(os.path.join(d, PARKED), ignore_errors=True)
+        drop_parked(d)
         log(log_path, f"{spec.run_id}: done, {summary['env_steps']:,} env steps, "
                       f"{summary['wall_s_total']:.0f}s wall in total")
         return "done"

@@ -35,8 +35,7 @@ def _stats(x: jax.Array):
 @jax.custom_vjp
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
     """Normalise the last axis of ``x``, then scale and shift (flax's order of operations)."""
-    mean, r = _stats(x)
-    return (x - mean) * (r * scale) + bias
+    return _forward(x, scale, bias)[0]
 
 
 def _forward(x, scale, bias):
