@@ -79,6 +79,14 @@ def test_runs_are_shared_between_studies():
     assert ids[:5] == [main[m] for m in plan.MAIN_METHODS]   # Rendezvous main comes first
     agents = [it for it in queue if it.kind == "train" and it.study == "agents"]
     assert {it.spec.num_agents for it in agents[-15:]} == {30}  # the N = 30 runs come last
+    train = [it for it in queue if it.kind == "train"]
+    pos = {(it.study, it.task, it.spec.num_agents): i for i, it in enumerate(train)}
+    # agent counts 5-20 before the Pursuit/Collection sweeps, N = 30 after every issue run
+    assert pos[("agents", "collection", 20)] < pos[("sensitivity", "pursuit", 10)]
+    assert pos[("sensitivity", "collection", 10)] < min(
+        i for i, it in enumerate(train) if it.study == "agents" and it.spec.num_agents == 30)
+    assert pos[("sensitivity", "rendezvous", 10)] < pos[("agents", "rendezvous", 5)]
+    assert len(agents) == len(plan.AGENT_COUNTS[:-1]) * 15 + 15 * 3   # N = 30 split by seed
 
 
 def test_sweep_members_are_coefficient_major_in_one_run():

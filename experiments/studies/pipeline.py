@@ -21,17 +21,20 @@ STUDIES = ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer",
            "fullbudget")
 
 # issue 5 priority: every task's main comparison and ablation (with their evaluations) before the
-# sensitivity sweeps (the HEPN variants on Rendezvous just before them), the agent-count study
-# last (its N = 30 runs at the very end), then the runs beyond the issue's budgets (fullbudget)
+# sensitivity sweeps (the HEPN variants on Rendezvous just before them); then the agent-count
+# study at N = 5, 15, 20 (paper Table 2 tests a claim of the paper, "HEPN stable as N grows", the
+# Pursuit and Collection sweeps do not; reordered in session 10), the Pursuit and Collection
+# sweeps, the agent-count runs at N = 30 at the very end (``plan.LAST_AGENT_COUNTS``, deferred by
+# :func:`items`), then the runs beyond the issue's budgets (fullbudget)
 PRIORITY = [("main", "rendezvous"), ("ablation", "rendezvous"),
             ("behaviour", "rendezvous"), ("transfer", "rendezvous"),
             ("main", "pursuit"), ("main", "collection"),
             ("behaviour", "pursuit"), ("behaviour", "collection"),
             ("transfer", "pursuit"), ("transfer", "collection"),
             ("ablation", "pursuit"), ("ablation", "collection"),
-            ("variants", "rendezvous"),
-            ("sensitivity", "rendezvous"), ("sensitivity", "pursuit"), ("sensitivity", "collection"),
+            ("variants", "rendezvous"), ("sensitivity", "rendezvous"),
             ("agents", "rendezvous"), ("agents", "pursuit"), ("agents", "collection"),
+            ("sensitivity", "pursuit"), ("sensitivity", "collection"),
             ("fullbudget", "pursuit"), ("fullbudget", "collection")]
 
 
@@ -58,22 +61,36 @@ def stages_for(study: str, tasks) -> list[tuple[str, str]]:
 
 def items(stages, scale: str) -> list[Item]:
     """Queue items of ``stages``; the agent-count stages are expanded together, N by N over
-    their tasks (so the N = 30 runs come last)."""
-    out, seen = [], set()
+    their tasks, and the runs at ``plan.LAST_AGENT_COUNTS`` (N = 30) wait until every other
+    stage of the issue's studies is queued: they come last, before only ``fullbudget``."""
+    out, seen, deferred = [], set(), []
     agent_tasks = [t for s, t in stages if s == "agents"]
+    last = {plan._n(n, scale) for n in plan.LAST_AGENT_COUNTS}
+
+    def add(study, task, spec):
+        if spec.run_id not in seen:
+            seen.add(spec.run_id)
+            out.append(Item("train", study, task, spec=spec))
+
     for study, task in stages:
+        if study == "fullbudget":
+            for item in deferred:
+                add(item.study, item.task, item.spec)
+            deferred = []
         if study == "agents":
             if task != agent_tasks[0]:
                 continue
             specs = [s for _, s in plan.runs_for("agents", agent_tasks, scale)]
+            deferred += [Item("train", study, s.task, spec=s) for s in specs if s.num_agents in last]
+            specs = [s for s in specs if s.num_agents not in last]
         else:
             specs = [s for _, s in plan.runs_for(study, [task], scale)]
         for spec in specs:
-            if spec.run_id not in seen:
-                seen.add(spec.run_id)
-                out.append(Item("train", study, task, spec=spec))
+            add(study, spec.task if study == "agents" else task, spec)
         if study in ("behaviour", "transfer"):
             out.append(Item("eval", study, task, needs=tuple(specs)))
+    for item in deferred:
+        add(item.study, item.task, item.spec)
     return out
 
 

@@ -38,6 +38,7 @@ MAIN_METHODS = ("hepn", "mlp", "esp", "graphsage", "gcs")
 ABLATION_METHODS = ("hepn", "epn", "hpn", "gpn")
 COEFS = (0.0, 0.01, 0.05, 0.1, 0.5, 1.0)
 AGENT_COUNTS = (5, 15, 20, 30)
+LAST_AGENT_COUNTS = (30,)      # queued after every other run of the issue (pipeline.items)
 TRANSFER_METHODS = ("hepn", "graphsage")
 TRANSFER_COUNTS = (5, 10, 20, 30, 50)
 PARTITION_COEF = 0.05
