@@ -67,30 +67,30 @@ def items(stages, scale: str) -> list[Item]:
     agent_tasks = [t for s, t in stages if s == "agents"]
     last = {plan._n(n, scale) for n in plan.LAST_AGENT_COUNTS}
 
-    def add(study, task, spec):
+    def add(study, spec):
         if spec.run_id not in seen:
             seen.add(spec.run_id)
-            out.append(Item("train", study, task, spec=spec))
+            out.append(Item("train", study, spec.task, spec=spec))
 
     for study, task in stages:
         if study == "fullbudget":
-            for item in deferred:
-                add(item.study, item.task, item.spec)
+            for spec in deferred:
+                add("agents", spec)
             deferred = []
         if study == "agents":
             if task != agent_tasks[0]:
                 continue
             specs = [s for _, s in plan.runs_for("agents", agent_tasks, scale)]
-            deferred += [Item("train", study, s.task, spec=s) for s in specs if s.num_agents in last]
+            deferred += [s for s in specs if s.num_agents in last]
             specs = [s for s in specs if s.num_agents not in last]
         else:
             specs = [s for _, s in plan.runs_for(study, [task], scale)]
         for spec in specs:
-            add(study, spec.task if study == "agents" else task, spec)
+            add(study, spec)
         if study in ("behaviour", "transfer"):
             out.append(Item("eval", study, task, needs=tuple(specs)))
-    for item in deferred:
-        add(item.study, item.task, item.spec)
+    for spec in deferred:
+        add("agents", spec)
     return out
 
 
