@@ -1,7 +1,8 @@
 """Environment throughput: env-steps/s and agent-steps/s of the batched training step.
 
-For each task at N = 10 with 1, 64, 1024 and 4096 parallel envs, and at N = 30 and 100 with 1024
-envs: a jitted ``lax.scan`` of 128 ``TrainingWrapper.step`` calls (observation included: the
+For each task at N = 10 with 1, 64, 1024 and 4096 parallel envs, at N = 30 and 100 with 1024
+envs, and at N = 10 with 1024 and 4096 envs with ``max_neighbours=0`` (no neighbour rows in the
+flat obs, which graph methods never read): a jitted ``lax.scan`` of 128 ``TrainingWrapper.step`` calls (observation included: the
 whole State, obs and final_obs too, is the scan carry; episode_length 100, so every env
 auto-resets once inside the timed scan). Random actions are drawn once before timing (a pool of 8
 batches cycled through) so the RNG is not what is measured. Compile time is reported apart; run
@@ -30,8 +31,8 @@ from hepn_jax import envs
 T, POOL, EPISODE = 128, 8, 100
 
 
-def bench_jax(task: str, n_agents: int, n_envs: int, reps: int = 3):
-    env = envs.make(task, num_agents=n_agents)
+def bench_jax(task: str, n_agents: int, n_envs: int, reps: int = 3, **env_kwargs):
+    env = envs.make(task, num_agents=n_agents, **env_kwargs)
     wrapped = envs.TrainingWrapper(env, episode_length=EPISODE)
     keys = jax.random.split(jax.random.PRNGKey(0), n_envs)
     actions = jax.random.normal(jax.random.PRNGKey(1), (POOL, n_envs, n_agents, env.config.dim))
@@ -85,7 +86,7 @@ def numpy_rendezvous_step(pos, vel, u, c):
     metrics = (0.5 * dist.sum((1, 2)), dist.max((1, 2)), adj.mean((1, 2)))
     k = min(n - 1, c.max_neighbours)
     key = np.where(eye | (adj == 0), np.inf, dist)
-    idx = np.argsort(key, axis=-1, kind="stable")[..., :k]
+    idx = np.argsort(key, axis=-1, kind="stable")[..., :k] if k else np.zeros((b, n, 0), int)
     valid = np.take_along_axis(adj, idx, axis=-1)
     rel_pos = np.take_along_axis(diff, idx[..., None], axis=2) * valid[..., None]
     rel_vel = (vel[np.arange(b)[:, None, None], idx] - vel[:, :, None]) * valid[..., None]
@@ -97,8 +98,8 @@ def numpy_rendezvous_step(pos, vel, u, c):
     return pos, vel, reward, metrics, obs
 
 
-def bench_numpy(n_agents: int, n_envs: int, steps: int):
-    c = envs.make("rendezvous", num_agents=n_agents).config
+def bench_numpy(n_agents: int, n_envs: int, steps: int, **env_kwargs):
+    c = envs.make("rendezvous", num_agents=n_agents, **env_kwargs).config
     rng = np.random.default_rng(0)
     pos = rng.uniform(-30, 30, (n_envs, n_agents, 2)).astype(np.float32)
     vel = np.zeros_like(pos)
@@ -114,23 +115,27 @@ def main():
     parser.add_argument("--quick", action="store_true", help="only N=10 at 1 and 64 envs")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_envs.md"))
     args = parser.parse_args()
-    sizes = [(10, 1), (10, 64), (10, 1024), (10, 4096), (30, 1024), (100, 1024)]
+    # (N, envs, max_neighbours): the default flat obs keeps 10 nearest neighbours; 0 keeps none
+    # (graph methods never read them), which skips the step's top_k
+    sizes = [(10, 1, 10), (10, 64, 10), (10, 1024, 10), (10, 4096, 10), (30, 1024, 10),
+             (100, 1024, 10), (10, 1024, 0), (10, 4096, 0)]
     if args.quick:
         sizes = sizes[:2]
     rows = []
     numpy_cache = {}
-    for n_agents, n_envs in sizes:
+    for n_agents, n_envs, m in sizes:
         np_steps = max(2, min(T, 20000 // n_envs))
-        numpy_cache[(n_agents, n_envs)] = bench_numpy(n_agents, n_envs, np_steps)
+        numpy_cache[(n_agents, n_envs, m)] = bench_numpy(n_agents, n_envs, np_steps,
+                                                         max_neighbours=m)
     for task in envs.TASKS:
-        for n_agents, n_envs in sizes:
-            compile_s, eps, eps_cpu = bench_jax(task, n_agents, n_envs)
+        for n_agents, n_envs, m in sizes:
+            compile_s, eps, eps_cpu = bench_jax(task, n_agents, n_envs, max_neighbours=m)
             ratio = ""
             np_eps = ""
             if task == "rendezvous":
-                base = numpy_cache[(n_agents, n_envs)]
+                base = numpy_cache[(n_agents, n_envs, m)]
                 np_eps, ratio = f"{base:,.0f}", f"{eps / base:.1f}x"
-            rows.append(f"| {task} | {n_agents} | {n_envs} | {compile_s:.1f} | {eps:,.0f} | "
+            rows.append(f"| {task} | {n_agents} | {n_envs} | {m} | {compile_s:.1f} | {eps:,.0f} | "
                         f"{eps * n_agents:,.0f} | {eps_cpu * n_agents:,.0f} | {np_eps} | "
                         f"{ratio} |")
             print(rows[-1], flush=True)
@@ -141,9 +146,9 @@ def main():
         f"load average {os.getloadavg()[0]:.1f} at the end of the run; agent-steps/CPU-s divides "
         "by the process's CPU time instead of wall time).",
         "",
-        "| task | N | envs | compile s | env-steps/s | agent-steps/s | agent-steps/CPU-s | "
-        "NumPy env-steps/s | JAX / NumPy |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| task | N | envs | max_neighbours | compile s | env-steps/s | agent-steps/s | "
+        "agent-steps/CPU-s | NumPy env-steps/s | JAX / NumPy |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     table = "\n".join(header + rows) + "\n"
     print("\n" + table)

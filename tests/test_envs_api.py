@@ -137,12 +137,39 @@ def test_brax_registry_and_make():
     ({"arena_size": 0.0}, "arena_size"),
     ({"comm_radius": -1.0}, "comm_radius"),
     ({"comm_radus": 3.0}, "comm_radus"),
+    ({"max_neighbours": -1}, "max_neighbours"),
 ])
 def test_invalid_config_names_field(task, kwargs, field):
     kwargs = {"num_agents": 4, **kwargs}
     with pytest.raises(ValueError, match=field) as err:
         envs.make(task, **kwargs)
     assert "allowed" in str(err.value)
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_no_neighbour_rows_changes_only_the_flat_block(task):
+    """max_neighbours=0 drops the flat obs's neighbour rows (no top_k) and nothing else."""
+    full, lean = (envs.make(task, num_agents=N, max_neighbours=m) for m in (10, 0))
+    k = full.config.k_neighbours
+    keys = jax.random.split(jax.random.PRNGKey(5), 8)
+    actions = jax.random.normal(jax.random.PRNGKey(6), (3, 8, N, full.config.dim))
+
+    def roll(env):
+        def body(s, a):
+            s = jax.vmap(env.step)(s, a)
+            return s, s
+        return jax.lax.scan(body, jax.vmap(env.reset)(keys), actions)[1]
+    a, b = jax.device_get(jax.jit(roll, static_argnums=0)(full)), \
+        jax.device_get(jax.jit(roll, static_argnums=0)(lean))
+    for name in ("x", "h", "adj", "state_vec", "state_scalar"):
+        np.testing.assert_array_equal(getattr(a.obs, name), getattr(b.obs, name), err_msg=name)
+    np.testing.assert_array_equal(a.reward, b.reward)
+    np.testing.assert_array_equal(a.pipeline_state.pos, b.pipeline_state.pos)
+    # flat_vec rows: [pos, vel, k rel_pos, k rel_vel, task rows]; flat_scalar: [h, k valid]
+    keep = np.r_[0:2, 2 + 2 * k:a.obs.flat_vec.shape[-2]]
+    np.testing.assert_array_equal(a.obs.flat_vec[..., keep, :], b.obs.flat_vec)
+    np.testing.assert_array_equal(a.obs.flat_scalar[..., :-k], b.obs.flat_scalar)
+    assert lean.observation_size == full.observation_size - k * (2 * full.config.dim + 1)
 
 
 def test_invalid_task_and_arena_per_task():

@@ -38,7 +38,8 @@ class WorldConfig:
     damping: float = 0.01
     accel: float = 10.0
     max_speed: float = 10.0
-    max_neighbours: int = 10          # flat obs keeps k = min(N - 1, max_neighbours) neighbours
+    max_neighbours: int = 10          # flat obs keeps k = min(N - 1, max_neighbours) neighbours;
+                                      # 0: none (graph methods never read them; ~2.4x faster step)
 
     allowed_arenas: ClassVar[tuple[str, ...]] = ("disk", "square")
 
@@ -68,8 +69,8 @@ class WorldConfig:
             _fail("damping", self.damping, "0 <= damping < 1")
         if not isinstance(self.substeps, int) or self.substeps < 1:
             _fail("substeps", self.substeps, "an integer >= 1")
-        if not isinstance(self.max_neighbours, int) or self.max_neighbours < 1:
-            _fail("max_neighbours", self.max_neighbours, "an integer >= 1")
+        if not isinstance(self.max_neighbours, int) or self.max_neighbours < 0:
+            _fail("max_neighbours", self.max_neighbours, "an integer >= 0")
         return self
 
 

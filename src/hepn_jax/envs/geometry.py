@@ -185,8 +185,12 @@ def nearest_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int)
     """The k nearest other agents of each agent among its graph neighbours.
 
     Returns idx (N, k), rel (N, k, n) relative positions (zero where invalid) and valid (N, k).
+    ``k = 0`` gives empty tables and no ``top_k`` (the step's most expensive op).
     """
     n = dist.shape[0]
+    if k == 0:
+        return (jnp.zeros((n, 0), jnp.int32), jnp.zeros((n, 0) + diff.shape[-1:], diff.dtype),
+                jnp.zeros((n, 0), dist.dtype))
     masked = jnp.where(adj > 0, dist, jnp.inf)
     masked = jnp.where(jnp.eye(n, dtype=bool), jnp.inf, masked)
     neg, idx = jax.lax.top_k(-masked, k)
