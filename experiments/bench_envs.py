@@ -12,7 +12,8 @@ the Rendezvous step (dynamics, reward, metrics and the same observation with its
 k-nearest-neighbour table), vectorised over envs and agents, runs on the same sizes in the same
 process; the table prints JAX / NumPy.
 
-Usage: python experiments/bench_envs.py [--quick]   (writes experiments/results/bench_envs.md)
+Usage: python experiments/bench_envs.py [--quick]
+(adds its table at the top of experiments/results/bench_envs.md, earlier runs kept below it)
 """
 from __future__ import annotations
 
@@ -154,7 +155,9 @@ def main():
     print("\n" + table)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(table)
+    earlier = out.read_text() if out.exists() else ""     # newest run first, history kept below
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    out.write_text(f"# Run of {stamp}\n\n{table}" + (f"\n{earlier}" if earlier else ""))
 
 
 if __name__ == "__main__":
