@@ -159,8 +159,7 @@ def test_no_neighbour_rows_changes_only_the_flat_block(task):
             s = jax.vmap(env.step)(s, a)
             return s, s
         return jax.lax.scan(body, jax.vmap(env.reset)(keys), actions)[1]
-    a, b = jax.device_get(jax.jit(roll, static_argnums=0)(full)), \
-        jax.device_get(jax.jit(roll, static_argnums=0)(lean))
+    a, b = (jax.device_get(jax.jit(roll, static_argnums=0)(env)) for env in (full, lean))
     for name in ("x", "h", "adj", "state_vec", "state_scalar"):
         np.testing.assert_array_equal(getattr(a.obs, name), getattr(b.obs, name), err_msg=name)
     np.testing.assert_array_equal(a.reward, b.reward)
