@@ -6,8 +6,9 @@ flat obs, which graph methods never read): a jitted ``lax.scan`` of 128 ``Traini
 calls (observation included: the whole State, obs and final_obs too, is the scan carry;
 episode_length 100, so every env auto-resets once inside the timed scan). Random actions are
 drawn once before timing (a pool of 8 batches cycled through) so the RNG is not what is
-measured. Compile time is reported apart; run time is the best of 3; agent-steps per CPU-second (process CPU time) is printed too, being less
-sensitive than wall time to other processes sharing the cores. A plain NumPy implementation of
+measured. Compile time is reported apart; run time is the best of 3; agent-steps per CPU-second
+(process CPU time) is printed too, being less sensitive than wall time to other processes
+sharing the cores. A plain NumPy implementation of
 the Rendezvous step (dynamics, reward, metrics and the same observation with its
 k-nearest-neighbour table), vectorised over envs and agents, runs on the same sizes in the same
 process; the table prints JAX / NumPy.

@@ -39,7 +39,8 @@ class WorldConfig:
     accel: float = 10.0
     max_speed: float = 10.0
     max_neighbours: int = 10          # flat obs keeps k = min(N - 1, max_neighbours) neighbours;
-                                      # 0: none (graph methods never read them; 2.2-2.6x faster step)
+                                      # 0: none (graph methods never read them;
+                                      # 2.2-2.6x faster step)
 
     allowed_arenas: ClassVar[tuple[str, ...]] = ("disk", "square")
 
