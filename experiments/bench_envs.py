@@ -11,7 +11,9 @@ measured. Compile time is reported apart; run time is the best of 3; agent-steps
 sharing the cores. A plain NumPy implementation of
 the Rendezvous step (dynamics, reward, metrics and the same observation with its
 k-nearest-neighbour table), vectorised over envs and agents, runs on the same sizes in the same
-process; the table prints JAX / NumPy.
+process; the table prints JAX / NumPy. A second table times the two neighbour searches
+(``neighbour_search="rank"`` and ``"top_k"``, identical tables) in interleaved rounds at N = 10
+(4096 envs) and N = 30 (1024 envs), for every task.
 
 Usage: python experiments/bench_envs.py [--quick]
 (adds its table at the top of experiments/results/bench_envs.md, earlier runs kept below it)
@@ -29,11 +31,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from hepn_jax import envs
+from hepn_jax.envs import geometry as geo
 
 T, POOL, EPISODE = 128, 8, 100
 
 
-def bench_jax(task: str, n_agents: int, n_envs: int, reps: int = 3, **env_kwargs):
+def _compiled_scan(task: str, n_agents: int, n_envs: int, **env_kwargs):
+    """(compile seconds, run()) for a jitted scan of T TrainingWrapper steps."""
     env = envs.make(task, num_agents=n_agents, **env_kwargs)
     wrapped = envs.TrainingWrapper(env, episode_length=EPISODE)
     keys = jax.random.split(jax.random.PRNGKey(0), n_envs)
@@ -50,13 +54,34 @@ def bench_jax(task: str, n_agents: int, n_envs: int, reps: int = 3, **env_kwargs
     compiled = jax.jit(run).lower(state, actions).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(state, actions))
+    return compile_s, lambda: jax.block_until_ready(compiled(state, actions))
+
+
+def bench_jax(task: str, n_agents: int, n_envs: int, reps: int = 3, **env_kwargs):
+    compile_s, run = _compiled_scan(task, n_agents, n_envs, **env_kwargs)
     best, best_cpu = float("inf"), float("inf")
     for _ in range(reps):
         t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(compiled(state, actions))
+        run()
         best = min(best, time.perf_counter() - t0)
         best_cpu = min(best_cpu, time.process_time() - c0)
     return compile_s, T * n_envs / best, T * n_envs / best_cpu
+
+
+def ab_search(task: str, n_agents: int, n_envs: int, rounds: int = 5):
+    """Interleaved rounds of the same scan with neighbour_search "rank" and "top_k": the
+    per-round speed-up of rank (time of top_k / time of rank), robust to the machine's drift."""
+    runs = {s: _compiled_scan(task, n_agents, n_envs, neighbour_search=s)[1]
+            for s in ("rank", "top_k")}
+    ratios = []
+    for _ in range(rounds):
+        took = {}
+        for s, run in runs.items():
+            t0 = time.perf_counter()
+            run()
+            took[s] = time.perf_counter() - t0
+        ratios.append(took["top_k"] / took["rank"])
+    return ratios
 
 
 # --- plain NumPy Rendezvous (batched over envs and agents) ------------------------------------
@@ -118,7 +143,7 @@ def main():
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_envs.md"))
     args = parser.parse_args()
     # (N, envs, max_neighbours): the default flat obs keeps 10 nearest neighbours; 0 keeps none
-    # (graph methods never read them), which skips the step's top_k
+    # (graph methods never read them), which skips the step's neighbour search
     sizes = [(10, 1, 10), (10, 64, 10), (10, 1024, 10), (10, 4096, 10), (30, 1024, 10),
              (100, 1024, 10), (10, 1024, 0), (10, 4096, 0)]
     if args.quick:
@@ -153,6 +178,18 @@ def main():
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     table = "\n".join(header + rows) + "\n"
+    if not args.quick:
+        ab = ["", f"Neighbour search, rank against top_k (the default \"auto\" ranks up to "
+              f"N = {geo.RANK_SEARCH_MAX_AGENTS}): identical tables; speed-up of the whole scan, "
+              "median and range of 5 interleaved rounds.", "",
+              "| task | N | envs | rank / top_k speed | range |", "|---|---|---|---|---|"]
+        for task in envs.TASKS:
+            for n_agents, n_envs in [(10, 4096), (30, 1024)]:
+                r = sorted(ab_search(task, n_agents, n_envs))
+                ab.append(f"| {task} | {n_agents} | {n_envs} | {r[len(r) // 2]:.2f}x | "
+                          f"{r[0]:.2f}-{r[-1]:.2f}x |")
+                print(ab[-1], flush=True)
+        table += "\n".join(ab) + "\n"
     print("\n" + table)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -138,6 +138,7 @@ def test_brax_registry_and_make():
     ({"comm_radius": -1.0}, "comm_radius"),
     ({"comm_radus": 3.0}, "comm_radus"),
     ({"max_neighbours": -1}, "max_neighbours"),
+    ({"neighbour_search": "sort"}, "neighbour_search"),
 ])
 def test_invalid_config_names_field(task, kwargs, field):
     kwargs = {"num_agents": 4, **kwargs}

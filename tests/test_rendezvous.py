@@ -6,7 +6,6 @@ import pytest
 
 from hepn_jax import envs
 from hepn_jax.envs import geometry as geo
-from hepn_jax.envs.rendezvous import ranked_neighbours
 
 
 def np_step(pos, vel, u, c):
@@ -164,15 +163,25 @@ def test_extreme_swarm_sizes(n_agents):
     assert np.all(np.diff(dist, axis=-1)[np.isfinite(np.diff(dist, axis=-1))] >= -1e-4)
 
 
-def test_ranked_neighbours_match_top_k():
-    pos = jax.random.normal(jax.random.PRNGKey(2), (12, 2)) * 20
-    diff, dist = geo.pairwise(pos, "disk", 50.0)
-    adj = geo.comm_graph(dist, 25.0)
-    _, rel_a, valid_a = ranked_neighbours(diff, dist, adj, 6)
-    _, rel_b, valid_b = geo.nearest_neighbours(diff, dist, adj, 6)
-    np.testing.assert_array_equal(valid_a, valid_b)
-    np.testing.assert_allclose(rel_a, rel_b, atol=1e-6)
-    assert 0 < float(valid_a.mean()) < 1                               # some rows padded
+@pytest.mark.parametrize("arena", ["disk", "torus"])
+def test_rank_search_gives_top_k_tables(arena):
+    """Comparison ranks and lax.top_k give identical idx, rel and valid, ties included."""
+    rng = np.random.default_rng(0)
+    for n, k in [(2, 1), (10, 9), (17, 10), (33, 10)]:
+        pos = rng.uniform(-50, 50, (64, n, 2)).astype(np.float32)
+        pos[:8, 1] = pos[:8, 0]                                       # coincident agents
+        pos[8:16] = np.round(pos[8:16] / 20) * 20                     # lattice: exact ties
+        pos = jnp.asarray(pos)
+        diff, dist = jax.vmap(lambda p: geo.pairwise(p, arena, 50.0))(pos)
+        adj = jax.vmap(lambda d: geo.comm_graph(d, 40.0))(dist)
+        tables = [jax.jit(jax.vmap(lambda a, b, c, s=s: geo.nearest_neighbours(a, b, c, k, s)))(
+            diff, dist, adj) for s in ("rank", "top_k", "auto")]
+        for got in tables[::2]:
+            for x, y in zip(got, tables[1]):
+                np.testing.assert_array_equal(x, y)
+        assert 0 < float(tables[0][2].mean()) < 1                    # some slots padded
+    with pytest.raises(ValueError, match="neighbour_search"):
+        geo.nearest_neighbours(diff[0], dist[0], adj[0], 2, "sort")
 
 
 def test_invalid_rendezvous_fields():

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State
 from flax import struct
 
-from hepn_jax.envs.geometry import ARENAS
+from hepn_jax.envs.geometry import ARENAS, NEIGHBOUR_SEARCHES
 
 
 def _fail(field: str, value: Any, allowed: str) -> None:
@@ -41,6 +41,8 @@ class WorldConfig:
     max_neighbours: int = 10          # flat obs keeps k = min(N - 1, max_neighbours) neighbours;
                                       # 0: none (graph methods never read them;
                                       # 2.2-2.6x faster step)
+    neighbour_search: str = "auto"    # how the table is found, not what it holds: "rank" |
+                                      # "top_k" | "auto" (rank up to N = 32; geometry.py)
 
     allowed_arenas: ClassVar[tuple[str, ...]] = ("disk", "square")
 
@@ -52,7 +54,8 @@ class WorldConfig:
     def graph_kwargs(self) -> dict:
         """The keyword arguments of :func:`geometry.neighbour_table` for this world."""
         return dict(arena=self.arena, size=self.arena_size, comm_radius=self.comm_radius,
-                    comm_global=self.comm_global, k=self.k_neighbours)
+                    comm_global=self.comm_global, k=self.k_neighbours,
+                    search=self.neighbour_search)
 
     def validate(self) -> "WorldConfig":
         """Raise ``ValueError`` naming the field and the allowed values; return self."""
@@ -72,6 +75,8 @@ class WorldConfig:
             _fail("substeps", self.substeps, "an integer >= 1")
         if not isinstance(self.max_neighbours, int) or self.max_neighbours < 0:
             _fail("max_neighbours", self.max_neighbours, "an integer >= 0")
+        if self.neighbour_search not in NEIGHBOUR_SEARCHES:
+            _fail("neighbour_search", self.neighbour_search, " | ".join(NEIGHBOUR_SEARCHES))
         return self
 
 

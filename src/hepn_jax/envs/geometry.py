@@ -181,26 +181,57 @@ def comm_graph(dist: jax.Array, radius: float, fully_connected: bool = False) ->
     return (dist < radius).astype(dist.dtype) * off_diag
 
 
-def nearest_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int):
+NEIGHBOUR_SEARCHES = ("auto", "rank", "top_k")
+RANK_SEARCH_MAX_AGENTS = 32   # "auto" ranks up to this N, then top_k (measured crossover, README)
+
+
+def _rank_search(key: jax.Array, k: int) -> jax.Array:
+    """Column indices (N, k) of each row's k smallest keys, ties by index: ``top_k``'s order.
+
+    rank[i, j] counts the l that precede j in row i, (N, N, N) comparisons reduced over l;
+    slot r then holds the j of rank r, one (N, k, N) reduction. Each is one fused XLA kernel,
+    where ``lax.top_k`` on CPU is a single-threaded custom call (2.5x slower on the whole table
+    at N = 10, 4096 envs). The work is O(N^3), so "auto" stops at RANK_SEARCH_MAX_AGENTS.
+    """
+    n = key.shape[-1]
+    order = jnp.arange(n, dtype=jnp.int32)
+    kj, kl = key[:, :, None], key[:, None, :]
+    before = (kl < kj) | ((kl == kj) & (order[None, None, :] < order[None, :, None]))
+    rank = jnp.sum(before.astype(jnp.int32), axis=-1)                       # (N, N)
+    hit = rank[:, None, :] == jnp.arange(k, dtype=jnp.int32)[None, :, None]  # (N, k, N)
+    return jnp.sum(jnp.where(hit, order, 0), axis=-1)
+
+
+def nearest_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int,
+                       search: str = "auto"):
     """The k nearest other agents of each agent among its graph neighbours.
 
     Returns idx (N, k), rel (N, k, n) relative positions (zero where invalid) and valid (N, k).
-    ``k = 0`` gives empty tables and no ``top_k`` (the step's most expensive op).
+    Rows are sorted by distance, ties by index; slots past the agent's degree are invalid.
+    ``search`` picks the algorithm, not the result: "rank" (comparison ranks), "top_k"
+    (``lax.top_k``) or "auto" (rank for N <= RANK_SEARCH_MAX_AGENTS); all give identical tables.
+    ``k = 0`` gives empty tables and no search.
     """
     n = dist.shape[0]
+    if search not in NEIGHBOUR_SEARCHES:
+        raise ValueError(f"invalid config: neighbour_search={search!r}; allowed: "
+                         + " | ".join(NEIGHBOUR_SEARCHES))
     if k == 0:
         return (jnp.zeros((n, 0), jnp.int32), jnp.zeros((n, 0) + diff.shape[-1:], diff.dtype),
                 jnp.zeros((n, 0), dist.dtype))
-    masked = jnp.where(adj > 0, dist, jnp.inf)
-    masked = jnp.where(jnp.eye(n, dtype=bool), jnp.inf, masked)
-    neg, idx = jax.lax.top_k(-masked, k)
-    valid = jnp.isfinite(neg)
+    key = jnp.where((adj > 0) & ~jnp.eye(n, dtype=bool), dist, jnp.inf)
+    if search == "rank" or (search == "auto" and n <= RANK_SEARCH_MAX_AGENTS):
+        idx = _rank_search(key, k)
+        valid = jnp.isfinite(jnp.take_along_axis(key, idx, axis=1))
+    else:
+        neg, idx = jax.lax.top_k(-key, k)
+        valid = jnp.isfinite(neg)
     rel = jnp.take_along_axis(diff, idx[:, :, None], axis=1) * valid[..., None]
     return idx, rel, valid.astype(dist.dtype)
 
 
 def neighbour_table(pos: jax.Array, vel: jax.Array, *, arena: str, size: float,
-                    comm_radius: float, comm_global: bool, k: int):
+                    comm_radius: float, comm_global: bool, k: int, search: str = "auto"):
     """The communication graph and the k-nearest-neighbour block of every task's flat obs.
 
     Returns dist (N, N), adj (N, N), rel_pos (N, k, n), rel_vel (N, k, n) (neighbour minus own,
@@ -208,6 +239,6 @@ def neighbour_table(pos: jax.Array, vel: jax.Array, *, arena: str, size: float,
     """
     diff, dist = pairwise(pos, arena, size)
     adj = comm_graph(dist, comm_radius, comm_global)
-    idx, rel_pos, valid = nearest_neighbours(diff, dist, adj, k)
+    idx, rel_pos, valid = nearest_neighbours(diff, dist, adj, k, search)
     rel_vel = (vel[idx] - vel[:, None, :]) * valid[..., None]
     return dist, adj, rel_pos, rel_vel, valid

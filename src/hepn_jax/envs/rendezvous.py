@@ -17,8 +17,8 @@ Choices made where the spec and paper are silent:
   ``mean_neighbour_fraction`` and ``mean_speed``.
 
 Speed (profiled with XLA cost analysis on CPU): the dynamics run on per-axis component arrays
-(see :func:`geometry.integrate`); the neighbour table uses ``lax.top_k``, which measured faster
-than a comparison-rank or ``lax.sort`` formulation at N = 10.
+(see :func:`geometry.integrate`); the neighbour table is found by comparison ranks up to
+N = 32 and by ``lax.top_k`` above (:func:`geometry.nearest_neighbours`).
 """
 from __future__ import annotations
 
@@ -55,31 +55,6 @@ class RendezvousWorld:
     def transform(self, q: jax.Array) -> "RendezvousWorld":
         """The world with the orthogonal map ``q`` applied to every vector."""
         return self.replace(pos=self.pos @ q.T, vel=self.vel @ q.T)
-
-
-# :func:`ranked_neighbours` is the comparison-based alternative to ``lax.top_k``; profiling showed
-# ``top_k`` (``geometry.neighbour_table``) faster at every N on CPU, so no task uses it.
-
-
-def ranked_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int):
-    """Same neighbours as :func:`geometry.nearest_neighbours`, found by comparisons, no top_k.
-
-    Returns a one-hot selection ``sel`` (N, k, N) besides ``rel`` (N, k, n) and ``valid`` (N, k),
-    so callers can gather further per-agent quantities with one contraction. Graph neighbours
-    come first by distance, ties by index.
-    """
-    n = dist.shape[0]
-    eye = jnp.eye(n, dtype=bool)
-    key = jnp.where(eye, jnp.inf, jnp.where(adj > 0, dist, jnp.inf))
-    order = jnp.arange(n)
-    before = (key[:, None, :] < key[:, :, None]) | (
-        (key[:, None, :] == key[:, :, None]) & (order[None, None, :] < order[None, :, None]))
-    before = before & ~eye[:, None, :]
-    rank = jnp.sum(before, axis=-1) + jnp.where(eye, n, 0)            # (N, N): rank of j for i
-    sel = (rank[:, None, :] == jnp.arange(k)[None, :, None]).astype(dist.dtype)  # (N, k, N)
-    valid = jnp.einsum("ikj,ij->ik", sel, adj)
-    rel = jnp.einsum("ikj,ijd->ikd", sel, diff) * valid[..., None]   # zero where invalid
-    return sel, rel, valid
 
 
 class Rendezvous(SwarmEnv):
