@@ -40,7 +40,7 @@ class WorldConfig:
     max_speed: float = 10.0
     max_neighbours: int = 10          # flat obs keeps k = min(N - 1, max_neighbours) neighbours;
                                       # 0: none (graph methods never read them;
-                                      # 2.2-2.6x faster step)
+                                      # 1.7-2.2x faster step)
     neighbour_search: str = "auto"    # how the table is found, not what it holds: "rank" |
                                       # "top_k" | "auto" (rank up to N = 32; geometry.py)
 
