@@ -182,7 +182,10 @@ def comm_graph(dist: jax.Array, radius: float, fully_connected: bool = False) ->
 
 
 NEIGHBOUR_SEARCHES = ("auto", "rank", "top_k")
+# every neighbour index is in [0, N) by construction: no bounds checks or NaN fill in the gathers
+_IN_BOUNDS = "promise_in_bounds"
 RANK_SEARCH_MAX_AGENTS = 32   # "auto" ranks up to this N, then top_k (measured crossover, README)
+RANK_MIDDLE_AXIS_MAX = 20     # the rank reductions' layout switch (see _rank_search)
 
 
 def _rank_search(key: jax.Array, k: int) -> jax.Array:
@@ -192,13 +195,23 @@ def _rank_search(key: jax.Array, k: int) -> jax.Array:
     slot r then holds the j of rank r, one (N, k, N) reduction. Each is one fused XLA kernel,
     where ``lax.top_k`` on CPU is a single-threaded custom call (2.5x slower on the whole table
     at N = 10, 4096 envs). The work is O(N^3), so "auto" stops at RANK_SEARCH_MAX_AGENTS.
+    Up to N = RANK_MIDDLE_AXIS_MAX both reductions run over the middle axis of their
+    (vmapped) arrays, above it over the minor one: the same numbers, laid out for XLA:CPU
+    (whole env step 1.11-1.45x faster at N = 10-20 with the middle axis, 0.85x at N = 30).
     """
     n = key.shape[-1]
     order = jnp.arange(n, dtype=jnp.int32)
-    kj, kl = key[:, :, None], key[:, None, :]
+    slots = jnp.arange(k, dtype=jnp.int32)
+    if n <= RANK_MIDDLE_AXIS_MAX:
+        kl, kj = key[:, :, None], key[:, None, :]                            # [i, l, j]
+        before = (kl < kj) | ((kl == kj) & (order[None, :, None] < order[None, None, :]))
+        rank = jnp.sum(before.astype(jnp.int32), axis=1)                    # (N, N) [i, j]
+        hit = rank[:, :, None] == slots[None, None, :]                      # [i, j, r]
+        return jnp.sum(jnp.where(hit, order[None, :, None], 0), axis=1)
+    kj, kl = key[:, :, None], key[:, None, :]                                # [i, j, l]
     before = (kl < kj) | ((kl == kj) & (order[None, None, :] < order[None, :, None]))
-    rank = jnp.sum(before.astype(jnp.int32), axis=-1)                       # (N, N)
-    hit = rank[:, None, :] == jnp.arange(k, dtype=jnp.int32)[None, :, None]  # (N, k, N)
+    rank = jnp.sum(before.astype(jnp.int32), axis=-1)                       # (N, N) [i, j]
+    hit = rank[:, None, :] == slots[None, :, None]                          # [i, r, j]
     return jnp.sum(jnp.where(hit, order, 0), axis=-1)
 
 
@@ -222,11 +235,11 @@ def nearest_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int,
     key = jnp.where((adj > 0) & ~jnp.eye(n, dtype=bool), dist, jnp.inf)
     if search == "rank" or (search == "auto" and n <= RANK_SEARCH_MAX_AGENTS):
         idx = _rank_search(key, k)
-        valid = jnp.isfinite(jnp.take_along_axis(key, idx, axis=1))
+        valid = jnp.isfinite(jnp.take_along_axis(key, idx, axis=1, mode=_IN_BOUNDS))
     else:
         neg, idx = jax.lax.top_k(-key, k)
         valid = jnp.isfinite(neg)
-    rel = jnp.take_along_axis(diff, idx[:, :, None], axis=1) * valid[..., None]
+    rel = jnp.take_along_axis(diff, idx[:, :, None], axis=1, mode=_IN_BOUNDS) * valid[..., None]
     return idx, rel, valid.astype(dist.dtype)
 
 
@@ -240,5 +253,5 @@ def neighbour_table(pos: jax.Array, vel: jax.Array, *, arena: str, size: float,
     diff, dist = pairwise(pos, arena, size)
     adj = comm_graph(dist, comm_radius, comm_global)
     idx, rel_pos, valid = nearest_neighbours(diff, dist, adj, k, search)
-    rel_vel = (vel[idx] - vel[:, None, :]) * valid[..., None]
+    rel_vel = (vel.at[idx].get(mode=_IN_BOUNDS) - vel[:, None, :]) * valid[..., None]
     return dist, adj, rel_pos, rel_vel, valid
