@@ -56,3 +56,21 @@ def test_agents_on_the_wall_stay_in_the_arena_and_under_the_speed_limit():
     p, v = jax.jit(jax.vmap(lambda p, v, a: geo.integrate(p, v, a, **KW)))(pos, vel, act)
     assert float(jnp.max(jnp.linalg.norm(p, axis=-1))) <= C.arena_size + 1e-3
     assert float(jnp.max(jnp.linalg.norm(v, axis=-1))) <= C.max_speed + 1e-3
+
+
+def test_materialize_is_the_identity_bit_for_bit():
+    """The env's action barrier returns its input exactly: signed zeros, infinities, NaN and
+    ordinary values, eagerly and under jit/vmap. Subnormals come back unchanged or as the zero
+    of their sign (XLA:CPU flushes them in some kernels, as it does in the action squash)."""
+    special = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 1e-45, -1e-40, 3.4e38, 1.0, -2.5],
+                       np.float32)
+    x = np.concatenate([special, np.random.default_rng(0).normal(size=990).astype(np.float32)])
+    x = x.reshape(10, 50, 2)
+    sub = (np.abs(x) < np.finfo(np.float32).tiny) & (x != 0)
+    for f in (geo.materialize, jax.jit(geo.materialize), jax.jit(jax.vmap(geo.materialize))):
+        out = np.asarray(f(jnp.asarray(x)))
+        assert out.dtype == np.float32
+        same = (out.view(np.uint32) == x.view(np.uint32)) | (np.isnan(out) & np.isnan(x))
+        assert same[~sub].all()
+        flushed = (out == 0) & (np.signbit(out) == np.signbit(x))
+        assert (same | flushed)[sub].all()

@@ -53,6 +53,18 @@ def _cap_scale(v: jax.Array, cap: float) -> jax.Array:
     return jnp.where(sq > cap * cap, cap * jax.lax.rsqrt(jnp.maximum(sq, _EPS)), 1.0)
 
 
+def materialize(x: jax.Array) -> jax.Array:
+    """``x``, computed once. An exact identity (x / 1 == x, NaN / 2 is NaN; a subnormal may
+    flush to zero, as it does in the action squash anyway) whose divide XLA rates as expensive,
+    so XLA does not duplicate it, or what produced ``x``, into each consumer.
+
+    Without it XLA:CPU fuses whatever produced the action (a benchmark's dynamic slice of its
+    action pool, a policy's Gaussian sample from raw random bits) into each of the integrator's
+    ~50 sub-step kernels and recomputes it there: the integrator alone ran 1.46x slower.
+    """
+    return x / jnp.where(jnp.isnan(x), 2.0, 1.0).astype(x.dtype)
+
+
 def squash_action(u: jax.Array) -> jax.Array:
     """Scale each action vector by min(1, 1/|u|): norm <= 1, direction kept (never per axis)."""
     return u * _cap_scale(u, 1.0)
