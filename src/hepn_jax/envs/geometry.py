@@ -59,8 +59,8 @@ def materialize(x: jax.Array) -> jax.Array:
     so XLA does not duplicate it, or what produced ``x``, into each consumer.
 
     Without it XLA:CPU fuses whatever produced the action (a benchmark's dynamic slice of its
-    action pool, a policy's Gaussian sample from raw random bits) into each of the integrator's
-    ~50 sub-step kernels and recomputes it there: the integrator alone ran 1.46x slower.
+    action pool, a policy's Gaussian sample from raw random bits) into the integrator's 21
+    velocity-update kernels and recomputes it in each: the integrator alone ran 1.46x slower.
     """
     return x / jnp.where(jnp.isnan(x), 2.0, 1.0).astype(x.dtype)
 
