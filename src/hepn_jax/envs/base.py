@@ -16,8 +16,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State
 from flax import struct
 
-from hepn_jax.envs import geometry as geo
-from hepn_jax.envs.geometry import ARENAS, NEIGHBOUR_SEARCHES
+from hepn_jax.envs.geometry import ARENAS, NEIGHBOUR_SEARCHES, materialize
 
 
 def _fail(field: str, value: Any, allowed: str) -> None:
@@ -159,7 +158,7 @@ class SwarmEnv(Env):
 
     def step(self, state: State, action: jax.Array) -> State:
         self.check_action(action)
-        action = geo.materialize(jnp.asarray(action).astype(jnp.float32))   # computed once
+        action = materialize(jnp.asarray(action).astype(jnp.float32))   # float32, computed once
         world, reward, terminated, metrics = self._step_world(state.pipeline_state, action)
         obs = self._observe(world)
         return state.replace(pipeline_state=world, obs=obs, reward=reward.astype(jnp.float32),

@@ -223,7 +223,7 @@ class Collection(SwarmEnv):
 
     def _step_world(self, world: CollectionWorld, action: jax.Array):
         c = self.config
-        pos, vel = geo.integrate(world.pos, world.vel, action.astype(jnp.float32), arena=c.arena,
+        pos, vel = geo.integrate(world.pos, world.vel, action, arena=c.arena,
                                  size=c.arena_size, dt=c.dt, substeps=c.substeps,
                                  damping=c.damping, accel=c.accel, max_speed=c.max_speed)
         moved = world.replace(pos=pos, vel=vel, t=world.t + 1)

@@ -209,7 +209,7 @@ class Pursuit(SwarmEnv):
                                      c.arena_size, c.max_candidates)
         step = c.evader_speed * direction
         evader, _ = geo.apply_boundary(world.evader + step, step, c.arena, c.arena_size)
-        pos, vel = geo.integrate(world.pos, world.vel, action.astype(jnp.float32), arena=c.arena,
+        pos, vel = geo.integrate(world.pos, world.vel, action, arena=c.arena,
                                  size=c.arena_size, dt=c.dt, substeps=c.substeps,
                                  damping=c.damping, accel=c.accel, max_speed=c.max_speed)
         moved = geo.displacement(world.evader, evader, c.arena, c.arena_size)

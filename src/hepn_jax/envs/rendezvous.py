@@ -71,7 +71,6 @@ class Rendezvous(SwarmEnv):
 
     def _step_world(self, world: RendezvousWorld, action: jax.Array):
         c = self.config
-        action = action.astype(jnp.float32)
         pos, vel = geo.integrate(world.pos, world.vel, action, arena=c.arena, size=c.arena_size,
                                  dt=c.dt, substeps=c.substeps, damping=c.damping, accel=c.accel,
                                  max_speed=c.max_speed)
