@@ -36,6 +36,25 @@ def dot(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.sum(a * b, axis=-1)
 
 
+def total(x: jax.Array, axis: int | tuple[int, ...] | None = None) -> jax.Array:
+    """``jnp.sum(x, axis)`` of a float array, computed as a dot with a vector of ones.
+
+    XLA:CPU runs a reduce over a vmapped env's small axes as a slow kernel: in the scanned
+    Rendezvous step (N = 10, 4096 envs) the (4096, 10, 10) pair sum of the reward took 3.7 of
+    ~26 ms. As a matrix-vector product it is a BLAS call. ``precision=HIGHEST`` keeps it a
+    float32 sum on accelerators (whose default may round the operands to bf16/tf32); only the
+    summation order, i.e. the last bits, differs from ``jnp.sum``.
+    """
+    axes = tuple(range(x.ndim)) if axis is None else (axis,) if isinstance(axis, int) else axis
+    axes = tuple(sorted(a % x.ndim for a in axes))
+    keep = [a for a in range(x.ndim) if a not in axes]
+    size = 1
+    for a in axes:
+        size *= x.shape[a]
+    rows = jnp.transpose(x, keep + list(axes)).reshape([x.shape[a] for a in keep] + [size])
+    return jnp.dot(rows, jnp.ones((size,), x.dtype), precision=jax.lax.Precision.HIGHEST)
+
+
 def safe_norm(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
     """Euclidean norm with a finite gradient at zero (coincident agents must not give NaN)."""
     sq = sum_sq(v, axis=axis, keepdims=keepdims)

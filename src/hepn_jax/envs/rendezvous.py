@@ -80,15 +80,16 @@ class Rendezvous(SwarmEnv):
         pairs = n_agents * (n_agents - 1) / 2.0
         capped = jnp.minimum(dist, c.comm_radius) / c.comm_radius
         u = geo.squash_action(action)
-        reward = -0.5 * jnp.sum(capped) / pairs - c.action_penalty * jnp.mean(u * u)
+        reward = (-0.5 * geo.total(capped) / pairs
+                  - c.action_penalty * geo.total(u * u) / u.size)
         adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
-        total = 0.5 * jnp.sum(dist)
+        total = 0.5 * geo.total(dist)
         metrics = {
             "pairwise_distance_sum": total,
             "mean_pairwise_distance": total / pairs,
             "max_pairwise_distance": jnp.max(dist),
-            "mean_neighbour_fraction": jnp.sum(adj) / (n_agents * (n_agents - 1)),
-            "mean_speed": jnp.mean(geo.safe_norm(vel)),
+            "mean_neighbour_fraction": geo.total(adj) / (n_agents * (n_agents - 1)),
+            "mean_speed": geo.total(geo.safe_norm(vel)) / n_agents,
         }
         return world, reward, jnp.zeros((), bool), metrics
 
@@ -98,7 +99,7 @@ class Rendezvous(SwarmEnv):
         pos, vel = world.pos, world.vel
         dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(pos, vel, **c.graph_kwargs)
         speed = geo.safe_norm(vel)
-        frac = jnp.sum(adj, axis=-1) / (n_agents - 1)
+        frac = geo.total(adj, axis=-1) / (n_agents - 1)
         h = jnp.stack([speed, frac], axis=-1)
         x = jnp.stack([pos, vel], axis=-1)
         flat_vec = jnp.concatenate([pos[:, None], vel[:, None], rel_pos, rel_vel], axis=1)
