@@ -116,8 +116,15 @@ def test_sweep_element_equals_single_run(mlp_run, sweep_run):
         single = jax.device_get(train(jax.random.PRNGKey(seed), hp.as_arrays()))
         element = jax.tree.map(lambda x: x[i], sweep_run)
         _assert_same_run(single[1], element[1])
-        np.testing.assert_allclose(np.nanmean(single[1]["episode_return"][-5:]),
-                                   np.nanmean(element[1]["episode_return"][-5:]), rtol=0.1)
+        # 40 updates later the rounding has grown chaotically (session 15, member 1: 0.01 at
+        # update 5, 1.6 at the end; seed-to-seed std of the final return 1.2 and 2.3 for the two
+        # members), so the final returns are compared on the scale of what the run learned. The
+        # first updates above catch a wrong key or hyper-parameter; this catches an element that
+        # stops learning or diverges later in the run.
+        ret, other = (np.asarray(m["episode_return"]) for m in (single[1], element[1]))
+        gain = np.nanmean(ret[-5:]) - np.nanmean(ret[:3])
+        assert gain > 5.0, ret
+        assert abs(np.nanmean(other[-5:]) - np.nanmean(ret[-5:])) < 0.3 * gain, (ret, other)
     # the two members really differ, from the first update on
     assert not np.allclose(sweep_run[1]["policy_loss"][0, :3], sweep_run[1]["policy_loss"][1, :3],
                            rtol=1e-3, atol=1e-4)
