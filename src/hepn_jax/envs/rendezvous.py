@@ -18,7 +18,8 @@ Choices made where the spec and paper are silent:
 
 Speed (profiled with XLA cost analysis on CPU): the dynamics run on per-axis component arrays
 (see :func:`geometry.integrate`); the neighbour table is found by comparison ranks up to
-N = 32 and by ``lax.top_k`` above (:func:`geometry.nearest_neighbours`).
+N = 32 and by ``lax.top_k`` above (:func:`geometry.nearest_neighbours`); the reward's and
+metrics' sums are dots with ones (:func:`geometry.total`, whole step 1.15x).
 """
 from __future__ import annotations
 
