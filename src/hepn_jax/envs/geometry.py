@@ -6,6 +6,8 @@ normalises or perturbs a vector per axis unless the arena itself is axis-aligned
 """
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -48,9 +50,7 @@ def total(x: jax.Array, axis: int | tuple[int, ...] | None = None) -> jax.Array:
     axes = tuple(range(x.ndim)) if axis is None else (axis,) if isinstance(axis, int) else axis
     axes = tuple(sorted(a % x.ndim for a in axes))
     keep = [a for a in range(x.ndim) if a not in axes]
-    size = 1
-    for a in axes:
-        size *= x.shape[a]
+    size = math.prod(x.shape[a] for a in axes)
     rows = jnp.transpose(x, keep + list(axes)).reshape([x.shape[a] for a in keep] + [size])
     return jnp.dot(rows, jnp.ones((size,), x.dtype), precision=jax.lax.Precision.HIGHEST)
 
