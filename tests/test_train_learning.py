@@ -132,7 +132,7 @@ def test_sweep_element_equals_single_run(mlp_run, sweep_run):
 
 SHARD_SCRIPT = textwrap.dedent("""
     import os, sys, json
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     import jax, jax.numpy as jnp, numpy as np
     sys.path[:0] = json.loads(sys.argv[2])
     from test_train_learning import MLP, SWEEP_HP, SWEEP_SEEDS
@@ -148,10 +148,9 @@ SHARD_SCRIPT = textwrap.dedent("""
 
 def test_sharded_sweep_matches(sweep_run, tmp_path):
     out = tmp_path / "shard.npz"
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     paths = [os.path.dirname(__file__)] + sys.path
     proc = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(out), json.dumps(paths)],
-                          env=env, capture_output=True, text=True, timeout=600)
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = np.load(out)
     for i in range(len(SWEEP_SEEDS)):
