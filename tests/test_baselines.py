@@ -24,8 +24,10 @@ CORE = ("hepn", "epn", "hpn")
 
 
 # --- observations ------------------------------------------------------------------------------
+@functools.partial(jax.jit, static_argnames=("num", "dim", "m", "d", "p_edge", "zero"))
 def make_obs(key, num, dim=2, m=3, d=4, p_edge=0.4, zero=False) -> Obs:
-    """A random structured observation; flat sizes depend on N like the tasks' (k = min(N-1, 10))."""
+    """A random structured observation; flat sizes depend on N like the tasks' (k = min(N-1, 10)).
+    Jitted: one compile per shape instead of one per random draw."""
     k = min(num - 1, 10)
     ks = jax.random.split(key, 8)
     adj = jnp.triu((jax.random.uniform(ks[0], (num, num)) < p_edge).astype(jnp.float32), 1)
@@ -441,9 +443,15 @@ def test_fast_backward_changes_the_gradient_computation_not_the_function(method)
     fast, plain = build(), build(fast_backward=False)
     obs = stack(*[make_obs(jax.random.PRNGKey(i), 6) for i in range(3)])
     one = jax.tree.map(lambda v: v[0], obs)
-    p_fast, p_plain = fast.init(jax.random.PRNGKey(4), one), plain.init(jax.random.PRNGKey(4), one)
-    assert all(bool(jnp.all(a == b)) for a, b in zip(jax.tree.leaves(p_fast), jax.tree.leaves(p_plain)))
-    params = jax.tree.map(lambda v: v + 0.3 * jax.random.normal(jax.random.PRNGKey(5), v.shape), p_fast)
+
+    @fast_jit                                   # one program, not one compile per eager op
+    def init(one):
+        p_fast, p_plain = fast.init(jax.random.PRNGKey(4), one), plain.init(jax.random.PRNGKey(4), one)
+        moved = jax.tree.map(lambda v: v + 0.3 * jax.random.normal(jax.random.PRNGKey(5), v.shape), p_fast)
+        return p_fast, p_plain, moved
+
+    p_fast, p_plain, params = init(one)
+    assert all(np.array_equal(a, b) for a, b in zip(*map(jax.tree.leaves, jax.device_get((p_fast, p_plain)))))
     out = (lambda pol: pol.apply) if method == "critic" else (lambda pol: (lambda p, o: pol.mean(p, o)[0]))
 
     def value_and_grads(params, obs):
@@ -454,9 +462,9 @@ def test_fast_backward_changes_the_gradient_computation_not_the_function(method)
         return res
 
     def max_rel_error(results):
-        (y_fast, g_fast), (y_plain, g_plain) = results
-        assert bool(jnp.all(y_fast == y_plain))
-        return max(float(jnp.abs(a - b).max()) / max(float(jnp.abs(b).max()), 1e-30)
+        (y_fast, g_fast), (y_plain, g_plain) = jax.device_get(results)      # checked in NumPy
+        assert np.array_equal(y_fast, y_plain)
+        return max(float(np.abs(a - b).max()) / max(float(np.abs(b).max()), 1e-30)
                    for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_plain)))
 
     assert max_rel_error(fast_jit(value_and_grads)(params, obs)) < 1e-5

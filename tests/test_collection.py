@@ -185,8 +185,9 @@ def test_invalid_config_names_the_field():
 
 def test_obstacle_distance_unit_only_rescales_that_scalar():
     key, world_env = jax.random.PRNGKey(3), Collection(num_agents=4, obstacle_distance_unit="world")
-    arena, world = Collection(num_agents=4).reset(key), world_env.reset(key)
+    arena, world = jax.jit(Collection(num_agents=4).reset)(key), jax.jit(world_env.reset)(key)
     check_obs(world, world_env.config)
+    arena, world = jax.device_get((arena, world))                   # compared in NumPy
     np.testing.assert_allclose(world.obs.h[:, -1], arena.obs.h[:, -1] * 50.0, rtol=1e-6)
     np.testing.assert_array_equal(world.obs.h[:, :-1], arena.obs.h[:, :-1])
     np.testing.assert_array_equal(world.obs.x, arena.obs.x)

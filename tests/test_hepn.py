@@ -25,6 +25,8 @@ M, D, TOL = 2, 3, 1e-4
 METHODS = ("hepn", "epn", "hpn")
 
 
+# The input makers are jitted (sizes static): one compile per shape, not one per eager op.
+@functools.partial(jax.jit, static_argnames=("num_agents", "dim", "p_edge", "isolated"))
 def random_obs(key, num_agents: int, dim: int, p_edge: float = 0.35, isolated: int = 1) -> Obs:
     """Random structured obs of one env; the first ``isolated`` agents have no neighbours."""
     kx, kh, ka = jax.random.split(key, 3)
@@ -38,8 +40,9 @@ def random_obs(key, num_agents: int, dim: int, p_edge: float = 0.35, isolated: i
                state_vec=x[:, :, 0], state_scalar=h.reshape(-1))
 
 
-def batch_obs(key, batch: int, num_agents: int, dim: int, **kw) -> Obs:
-    return jax.vmap(lambda k: random_obs(k, num_agents, dim, **kw))(jax.random.split(key, batch))
+@functools.partial(jax.jit, static_argnames=("batch", "num_agents", "dim", "p_edge", "isolated"))
+def batch_obs(key, batch: int, num_agents: int, dim: int, p_edge: float = 0.35, isolated: int = 1) -> Obs:
+    return jax.vmap(lambda k: random_obs(k, num_agents, dim, p_edge, isolated))(jax.random.split(key, batch))
 
 
 def random_orthogonal(key, dim: int, det: float) -> jax.Array:
@@ -49,6 +52,7 @@ def random_orthogonal(key, dim: int, det: float) -> jax.Array:
     return q.at[:, 0].multiply(flip)
 
 
+@functools.partial(jax.jit, static_argnames=("batch", "dim"))
 def orthogonal_batch(key, batch: int, dim: int) -> jax.Array:
     dets = jnp.where(jnp.arange(batch) % 2 == 0, 1.0, -1.0)
     return jax.vmap(lambda k, d: random_orthogonal(k, dim, d))(jax.random.split(key, batch), dets)
@@ -226,11 +230,16 @@ def test_params_trained_at_10_apply_at_30():
     p = random_params(module("hepn").init, random_obs(jax.random.PRNGKey(1), 6, 2), gain=0.3)
     opt = optax.adam(3e-3)          # 1e-2 overshot on step 6 at edge width 16
     state = opt.init(p)
+
+    @jax.jit                                                 # the Adam step as one program
+    def adam_step(g, state, p):
+        updates, state = opt.update(jax.tree.map(lambda v: jnp.mean(v, 0), g), state)
+        return optax.apply_updates(p, updates), state
+
     losses = []
     for _ in range(6):
         values, (g, _) = grad_fn("hepn")(p, train)
-        updates, state = opt.update(jax.tree.map(lambda v: jnp.mean(v, 0), g), state)
-        p = optax.apply_updates(p, updates)
+        p, state = adam_step(g, state, p)
         losses.append(float(jnp.mean(values)))
     assert losses[-1] < losses[0]
     big = batch_obs(jax.random.PRNGKey(42), 8, 30, 2, p_edge=0.5)
@@ -279,10 +288,11 @@ def test_hpn_message_passing_averages_like_hepn():
     f = jax.random.normal(jax.random.PRNGKey(5), (7, 16))
     for aggregation, same in (("mean", True), ("sum", False)):
         layer = MessagePassing(width=16, edge_width=8, aggregation=aggregation)
-        p = layer.init(jax.random.PRNGKey(6), f, obs.adj)
-        one, five = layer.apply(p, f, obs.adj), layer.apply(p, f, 5.0 * obs.adj)
-        assert bool(jnp.allclose(one, five, rtol=1e-5, atol=1e-5)) is same, aggregation
-        np.testing.assert_allclose(one[0], layer.apply(p, f, 0.0 * obs.adj)[0], atol=1e-6)
+        p = jax.jit(layer.init)(jax.random.PRNGKey(6), f, obs.adj)
+        one, five, zero = jax.jit(jax.vmap(layer.apply, (None, None, 0)))(
+            p, f, jnp.stack([1.0, 5.0, 0.0])[:, None, None] * obs.adj)
+        assert bool(np.allclose(one, five, rtol=1e-5, atol=1e-5)) is same, aggregation
+        np.testing.assert_allclose(one[0], zero[0], atol=1e-6)
 
 
 def test_options_sum_pooling_matrix_mixing_equivariant():
@@ -312,7 +322,7 @@ def test_gated_coordinates_are_bounded_and_ungated_grow():
     for gate in ("tanh", "none"):
         layer = EGNLayer(width=16, edge_width=8, message_width=16, coord_gate=gate)
         variables = random_params(layer.init, obs.x, h, adj, gain=10.0)
-        x_new, _ = layer.apply(variables, obs.x, h, adj)
+        x_new, _ = jax.jit(layer.apply)(variables, obs.x, h, adj)
         norms = jnp.linalg.norm(x_new, axis=1)                                # (N, M)
         growth[gate] = float(jnp.max(norms / bound))
     assert growth["tanh"] <= 1.0 + 1e-5, growth

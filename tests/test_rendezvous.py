@@ -7,6 +7,8 @@ import pytest
 from hepn_jax import envs
 from hepn_jax.envs import geometry as geo
 
+from fastjit import optimized_jit
+
 
 def np_step(pos, vel, u, c):
     """The spec's dynamics, one agent at a time, written independently of the library."""
@@ -116,7 +118,7 @@ def test_coincident_agents_no_nan():
         return env.step(state.replace(pipeline_state=world.replace(pos=pos)), action).reward
 
     zeros = jnp.zeros((4, 2))
-    g_pos, g_act = jax.jit(jax.grad(reward_of, argnums=(0, 1)))(zeros, zeros)
+    g_pos, g_act = optimized_jit(jax.grad(reward_of, argnums=(0, 1)))(zeros, zeros)
     assert np.all(np.isfinite(g_pos)) and np.all(np.isfinite(g_act))
 
 
@@ -172,17 +174,22 @@ def test_rank_search_gives_top_k_tables(arena):
         pos = rng.uniform(-50, 50, (64, n, 2)).astype(np.float32)
         pos[:8, 1] = pos[:8, 0]                                       # coincident agents
         pos[8:16] = np.round(pos[8:16] / 20) * 20                     # lattice: exact ties
-        pos = jnp.asarray(pos)
-        diff, dist = jax.vmap(lambda p: geo.pairwise(p, arena, 50.0))(pos)
-        adj = jax.vmap(lambda d: geo.comm_graph(d, 40.0))(dist)
-        tables = [jax.jit(jax.vmap(lambda a, b, c, s=s: geo.nearest_neighbours(a, b, c, k, s)))(
-            diff, dist, adj) for s in ("rank", "top_k", "auto")]
+
+        @jax.jit                                          # one program per size, not per op
+        @jax.vmap
+        def search(p):
+            diff, dist = geo.pairwise(p, arena, 50.0)
+            adj = geo.comm_graph(dist, 40.0)
+            return [geo.nearest_neighbours(diff, dist, adj, k, s) for s in ("rank", "top_k", "auto")]
+
+        tables = search(jnp.asarray(pos))
         for got in tables[::2]:
             for x, y in zip(got, tables[1]):
                 np.testing.assert_array_equal(x, y)
         assert 0 < float(tables[0][2].mean()) < 1                    # some slots padded
+    diff, dist = geo.pairwise(jnp.asarray(pos[0]), arena, 50.0)
     with pytest.raises(ValueError, match="neighbour_search"):
-        geo.nearest_neighbours(diff[0], dist[0], adj[0], 2, "sort")
+        geo.nearest_neighbours(diff, dist, geo.comm_graph(dist, 40.0), 2, "sort")
 
 
 def test_invalid_rendezvous_fields():

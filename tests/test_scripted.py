@@ -16,16 +16,19 @@ def test_scripted_policies_are_equivariant(task, det):
     env = envs.make(task, num_agents=6)
     k = env.config.k_neighbours
     act = scripted.make(task)
-    state = env.reset(jax.random.PRNGKey(3))
+    policy = jax.jit(lambda obs: act(obs, k))             # jitted: one compile, not one per op
+    step = jax.jit(lambda state: env.step(state, policy(state.obs)))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(3))
     for _ in range(5):                                    # non-zero velocities
-        state = env.step(state, act(state.obs, k))
+        state = step(state)
     q = ortho_group.rvs(2, random_state=det + 5)
     if np.linalg.det(q) * det < 0:
         q[:, 0] *= -1
     q = jnp.asarray(q, jnp.float32)
-    a = act(state.obs, k)
-    assert float(jnp.abs(a).max()) > 1e-3                 # not vacuous
-    np.testing.assert_allclose(act(state.obs.transform(q), k), a @ q.T, atol=1e-5)
+    a = np.asarray(policy(state.obs))
+    assert np.abs(a).max() > 1e-3                         # not vacuous
+    np.testing.assert_allclose(policy(jax.jit(type(state.obs).transform)(state.obs, q)), a @ np.asarray(q).T,
+                               atol=1e-5)
 
 
 @pytest.mark.parametrize("task,metric", [("rendezvous", "eval/pairwise_distance_sum@100"),

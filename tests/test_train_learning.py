@@ -17,6 +17,8 @@ from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.runner import stack_hparams
 from hepn_jax.train.trainer import make_train
 
+from fastjit import optimized_jit
+
 
 def learn_config(method, net=None, updates=40, epochs=10):
     # A small Rendezvous (N = 3, disk of radius 20) so that gathering is learnable in seconds.
@@ -36,7 +38,7 @@ EVAL_KEY = jax.random.PRNGKey(123)
 def mlp_run():
     tr = make_train(MLP)
     hp = HParams().as_arrays()
-    train = jax.jit(tr.train)
+    train = optimized_jit(tr.train)          # run three times: its run time outweighs its compile
     state, metrics = train(KEY, hp)
     return tr, train, hp, jax.device_get((state, metrics))
 
@@ -94,7 +96,8 @@ SWEEP_SEEDS = [0, 3]
 def sweep_run():
     tr = make_train(MLP)
     keys = jnp.stack([jax.random.PRNGKey(s) for s in SWEEP_SEEDS])
-    return jax.device_get(tr.members_train(keys, stack_hparams(SWEEP_HP)))
+    # tr.members_train, at XLA's default optimisation (its run time outweighs its compile)
+    return jax.device_get(optimized_jit(jax.vmap(tr.train))(keys, stack_hparams(SWEEP_HP)))
 
 
 def _assert_same_run(a_metrics, b_metrics, updates=3):

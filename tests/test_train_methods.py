@@ -84,26 +84,29 @@ def test_esp_old_log_prob_choices_and_ratio_bound(esp):
     pi(g a | g o) / pi_old(a | o) <= exp(|eps|^2 / 2) even for a far-from-equivariant actor with
     huge means, where 'recomputed' makes a copy's ratio overflow after a small parameter change."""
     params, mb = _minibatch(esp, jax.random.PRNGKey(5))
-    group = esp._group(jax.random.PRNGKey(0))
-    # a badly non-equivariant actor: means of order 100 (as the diverged run's grew)
-    big = jax.tree.map(lambda x: x * 40.0, params)
-    big["log_std"] = params["log_std"]
-    mean0, _ = jax.vmap(esp.policy.mean, (None, 0))(big, mb.obs)
-    action = mean0 + jnp.exp(params["log_std"]) * jax.random.normal(jax.random.PRNGKey(6), mean0.shape)
     from hepn_jax.nets.api import gaussian_log_prob
-    behaviour = gaussian_log_prob(action, mean0, big["log_std"])
+    group = jax.jit(esp._group)(jax.random.PRNGKey(0))
+
+    @jax.jit                                  # the set-up as one program, not one per eager op
+    def setup(params, obs):
+        # a badly non-equivariant actor: means of order 100 (as the diverged run's grew)
+        big = {**jax.tree.map(lambda x: x * 40.0, params), "log_std": params["log_std"]}
+        nudged = {**jax.tree.map(lambda x: x * 1.01, big), "log_std": big["log_std"]}
+        mean0, _ = jax.vmap(esp.policy.mean, (None, 0))(big, obs)
+        action = mean0 + jnp.exp(params["log_std"]) * jax.random.normal(jax.random.PRNGKey(6), mean0.shape)
+        return big, nudged, mean0, action, gaussian_log_prob(action, mean0, big["log_std"])
+
+    big, nudged, mean0, action, behaviour = setup(params, mb.obs)
     mb = mb.replace(action=action)
-    old = np.asarray(esp._old_log_probs(big, mb, behaviour, group))
+    old = np.asarray(jax.jit(esp._old_log_probs)(big, mb, behaviour, group))
     np.testing.assert_array_equal(old, np.broadcast_to(np.asarray(behaviour), old.shape))
     eps2 = np.sum(np.square((np.asarray(action) - np.asarray(mean0))
                             / np.exp(float(params["log_std"]))), axis=-1)
-    nudged = jax.tree.map(lambda x: x * 1.01, big)
-    nudged["log_std"] = big["log_std"]
-    new, _, _, _ = esp._actor_terms(nudged, mb, group)
+    new, _, _, _ = jax.jit(esp._actor_terms)(nudged, mb, group)
     assert np.all(np.asarray(new) - old <= eps2 / 2 + 1e-3)
     assert float(jnp.max(jnp.abs(mean0))) > 20.0
     rec = dataclasses.replace(esp, policy=dataclasses.replace(esp.policy, old_log_prob="recomputed"))
-    old_rec = np.asarray(rec._old_log_probs(big, mb, behaviour, group))
+    old_rec = np.asarray(jax.jit(rec._old_log_probs)(big, mb, behaviour, group))
     np.testing.assert_allclose(old_rec[0], behaviour, rtol=1e-4, atol=1e-3)   # identity copy
     assert np.max(np.abs(np.asarray(new)[1:] - old_rec[1:])) > 20.0        # |log ratio| > 20
     with pytest.raises(ValueError, match="old_log_prob"):

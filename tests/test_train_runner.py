@@ -163,9 +163,9 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     assert load_json(path)[0].net == {}                              # nothing changed for the MLP
     # an actor exported in format 1 with edge-32 parameters loads and acts like the edge-32 net
     env = make_env("rendezvous", num_agents=3)
-    obs = env.reset(jax.random.PRNGKey(0)).obs
+    obs = jax.jit(env.reset)(jax.random.PRNGKey(0)).obs
     old = nets.make("hepn", edge_width=32, **cfg.net)
-    params = old.init(jax.random.PRNGKey(1), obs)
+    params = jax.jit(old.init)(jax.random.PRNGKey(1), obs)
     folder = export.export_actor(str(tmp_path / "actor"), cfg, params)
     with open(os.path.join(folder, "actor.json")) as f:
         spec = json.load(f)
@@ -174,7 +174,7 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     with open(os.path.join(folder, "actor.json"), "w") as f:
         json.dump(spec, f)
     actor = export.load_actor(folder)
-    np.testing.assert_allclose(np.asarray(actor.act(obs)), np.asarray(old.mean(params, obs)[0]),
+    np.testing.assert_allclose(np.asarray(actor.act(obs)), np.asarray(jax.jit(old.mean)(params, obs)[0]),
                                rtol=1e-6, atol=1e-7)
     # checkpoint metadata: without a format it is compared as the config it was trained with
     meta = {"config_shapes": {"method": "hepn", "net": {"x_scale": 0.02}}, "seeds": [0]}
