@@ -1,14 +1,39 @@
-"""Test-session set-up: XLA's cheapest compile settings for every program the tests build.
+"""Test-session set-up: XLA's cheapest compile settings, and one compilation cache per session.
 
 Two thirds of the suite's time was XLA compiling (measured per test: 1,514 of 2,186 s), and
-the tests need correct numbers, not fast code. The flags are set before any backend starts, so
-they also reach the processes that tests spawn (sweep workers, the notebook's kernel, fresh
-checkouts), which inherit the environment. ``HEPN_TEST_FULL_OPT=1`` keeps XLA's defaults.
+the tests need correct numbers, not fast code. Both settings go through the environment before
+any backend starts, so they also reach the processes that tests spawn (the xdist workers, sweep
+workers, the notebook's kernel, fresh checkouts), which inherit it:
+
+- XLA_FLAGS with ``FAST_COMPILE`` (``fastjit.optimized_jit`` restores XLA's defaults for a
+  program whose run time outweighs its compile). ``HEPN_TEST_FULL_OPT=1`` keeps the defaults.
+- JAX's persistent compilation cache in a temporary folder that the session's processes share
+  and that the first process removes at the end: a program compiled once (say, the training
+  step that a fresh checkout resumes) is loaded, not compiled again, by the next process that
+  builds it. ``HEPN_TEST_XLA_CACHE`` names another folder (kept).
 """
 import os
+import shutil
+import tempfile
+
+import jax
 
 from fastjit import FAST_COMPILE
 
 if os.environ.get("HEPN_TEST_FULL_OPT", "0") != "1":
     _flags = " ".join(f"--{k}={str(v).lower()}" for k, v in FAST_COMPILE.items())
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flags}".strip()
+
+_OWN_CACHE = "HEPN_TEST_XLA_CACHE" not in os.environ
+if _OWN_CACHE:
+    os.environ["HEPN_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="hepn-test-xla-cache-")
+_CACHE_SETTINGS = {"JAX_COMPILATION_CACHE_DIR": os.environ["HEPN_TEST_XLA_CACHE"],
+                   "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}   # skip the tiny programs
+os.environ.update(_CACHE_SETTINGS)
+jax.config.update("jax_compilation_cache_dir", _CACHE_SETTINGS["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE:
+        shutil.rmtree(os.environ["HEPN_TEST_XLA_CACHE"], ignore_errors=True)
