@@ -27,11 +27,13 @@ if os.environ.get("HEPN_TEST_FULL_OPT", "0") != "1":
 _OWN_CACHE = "HEPN_TEST_XLA_CACHE" not in os.environ
 if _OWN_CACHE:
     os.environ["HEPN_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="hepn-test-xla-cache-")
-_CACHE_SETTINGS = {"JAX_COMPILATION_CACHE_DIR": os.environ["HEPN_TEST_XLA_CACHE"],
-                   "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}   # skip the tiny programs
-os.environ.update(_CACHE_SETTINGS)
-jax.config.update("jax_compilation_cache_dir", _CACHE_SETTINGS["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+# Through the environment for the processes the session spawns, and through jax.config for this
+# one (jax may already have read its environment). Programs under 1 s to compile are skipped.
+_CACHE = {"jax_compilation_cache_dir": os.environ["HEPN_TEST_XLA_CACHE"],
+          "jax_persistent_cache_min_compile_time_secs": 1.0}
+for _name, _value in _CACHE.items():
+    os.environ[_name.upper()] = str(_value)
+    jax.config.update(_name, _value)
 
 
 def pytest_unconfigure(config):

@@ -446,12 +446,14 @@ def test_fast_backward_changes_the_gradient_computation_not_the_function(method)
 
     @fast_jit                                   # one program, not one compile per eager op
     def init(one):
-        p_fast, p_plain = fast.init(jax.random.PRNGKey(4), one), plain.init(jax.random.PRNGKey(4), one)
-        moved = jax.tree.map(lambda v: v + 0.3 * jax.random.normal(jax.random.PRNGKey(5), v.shape), p_fast)
-        return p_fast, p_plain, moved
+        key = jax.random.PRNGKey(4)
+        p_fast, p_plain = fast.init(key, one), plain.init(key, one)
+        noise = lambda v: 0.3 * jax.random.normal(jax.random.PRNGKey(5), v.shape)
+        return p_fast, p_plain, jax.tree.map(lambda v: v + noise(v), p_fast)
 
     p_fast, p_plain, params = init(one)
-    assert all(np.array_equal(a, b) for a, b in zip(*map(jax.tree.leaves, jax.device_get((p_fast, p_plain)))))
+    p_fast_np, p_plain_np = jax.device_get((p_fast, p_plain))
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p_fast_np), jax.tree.leaves(p_plain_np)))
     out = (lambda pol: pol.apply) if method == "critic" else (lambda pol: (lambda p, o: pol.mean(p, o)[0]))
 
     def value_and_grads(params, obs):

@@ -41,8 +41,10 @@ def random_obs(key, num_agents: int, dim: int, p_edge: float = 0.35, isolated: i
 
 
 @functools.partial(jax.jit, static_argnames=("batch", "num_agents", "dim", "p_edge", "isolated"))
-def batch_obs(key, batch: int, num_agents: int, dim: int, p_edge: float = 0.35, isolated: int = 1) -> Obs:
-    return jax.vmap(lambda k: random_obs(k, num_agents, dim, p_edge, isolated))(jax.random.split(key, batch))
+def batch_obs(key, batch: int, num_agents: int, dim: int, p_edge: float = 0.35,
+              isolated: int = 1) -> Obs:
+    one = lambda k: random_obs(k, num_agents, dim, p_edge, isolated)
+    return jax.vmap(one)(jax.random.split(key, batch))
 
 
 def random_orthogonal(key, dim: int, det: float) -> jax.Array:

@@ -180,7 +180,8 @@ def test_rank_search_gives_top_k_tables(arena):
         def search(p):
             diff, dist = geo.pairwise(p, arena, 50.0)
             adj = geo.comm_graph(dist, 40.0)
-            return [geo.nearest_neighbours(diff, dist, adj, k, s) for s in ("rank", "top_k", "auto")]
+            return [geo.nearest_neighbours(diff, dist, adj, k, s)
+                    for s in ("rank", "top_k", "auto")]
 
         tables = search(jnp.asarray(pos))
         for got in tables[::2]:

@@ -27,8 +27,8 @@ def test_scripted_policies_are_equivariant(task, det):
     q = jnp.asarray(q, jnp.float32)
     a = np.asarray(policy(state.obs))
     assert np.abs(a).max() > 1e-3                         # not vacuous
-    np.testing.assert_allclose(policy(jax.jit(type(state.obs).transform)(state.obs, q)), a @ np.asarray(q).T,
-                               atol=1e-5)
+    rotated = jax.jit(lambda obs: obs.transform(q))(state.obs)
+    np.testing.assert_allclose(policy(rotated), a @ np.asarray(q).T, atol=1e-5)
 
 
 @pytest.mark.parametrize("task,metric", [("rendezvous", "eval/pairwise_distance_sum@100"),

@@ -135,7 +135,8 @@ def test_sweep_element_equals_single_run(mlp_run, sweep_run):
 
 SHARD_SCRIPT = textwrap.dedent("""
     import os, sys, json
-    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    flags = os.environ.get("XLA_FLAGS", "")            # the test session's compile settings, kept
+    os.environ["XLA_FLAGS"] = flags + " --xla_force_host_platform_device_count=2"
     import jax, jax.numpy as jnp, numpy as np
     sys.path[:0] = json.loads(sys.argv[2])
     from test_train_learning import MLP, SWEEP_HP, SWEEP_SEEDS

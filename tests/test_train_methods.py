@@ -93,7 +93,8 @@ def test_esp_old_log_prob_choices_and_ratio_bound(esp):
         big = {**jax.tree.map(lambda x: x * 40.0, params), "log_std": params["log_std"]}
         nudged = {**jax.tree.map(lambda x: x * 1.01, big), "log_std": big["log_std"]}
         mean0, _ = jax.vmap(esp.policy.mean, (None, 0))(big, obs)
-        action = mean0 + jnp.exp(params["log_std"]) * jax.random.normal(jax.random.PRNGKey(6), mean0.shape)
+        noise = jax.random.normal(jax.random.PRNGKey(6), mean0.shape)
+        action = mean0 + jnp.exp(params["log_std"]) * noise
         return big, nudged, mean0, action, gaussian_log_prob(action, mean0, big["log_std"])
 
     big, nudged, mean0, action, behaviour = setup(params, mb.obs)

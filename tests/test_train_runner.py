@@ -174,7 +174,8 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     with open(os.path.join(folder, "actor.json"), "w") as f:
         json.dump(spec, f)
     actor = export.load_actor(folder)
-    np.testing.assert_allclose(np.asarray(actor.act(obs)), np.asarray(jax.jit(old.mean)(params, obs)[0]),
+    old_mean = jax.jit(old.mean)(params, obs)[0]
+    np.testing.assert_allclose(np.asarray(actor.act(obs)), np.asarray(old_mean),
                                rtol=1e-6, atol=1e-7)
     # checkpoint metadata: without a format it is compared as the config it was trained with
     meta = {"config_shapes": {"method": "hepn", "net": {"x_scale": 0.02}}, "seeds": [0]}
