@@ -109,8 +109,16 @@ def _pin(argv) -> None:
         os.sched_setaffinity(0, {cores[index % len(cores)]})
 
 
+def _compile_cache() -> None:
+    """JAX's persistent compilation cache (``HEPN_XLA_CACHE``): a run resumed by the next
+    session loads its programs instead of compiling them again."""
+    from hepn_jax.train import compile_cache
+    compile_cache.enable()
+
+
 def _child(argv) -> int:
     """``reproduce.py _run --root R --spec JSON [--log L] [--max-seconds S]``: one training run."""
+    _compile_cache()
     ap = argparse.ArgumentParser(prog="reproduce.py _run")
     ap.add_argument("--root", required=True)
     ap.add_argument("--spec", required=True)
@@ -125,7 +133,8 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["_run"]:
         return _child(argv[1:])
-    _pin(argv)
+    _pin(argv)                     # before anything imports jax
+    _compile_cache()
     a = parse(argv)
     from studies import execute, pipeline, results_md
     if a.study == "results":

@@ -148,9 +148,11 @@ def main(argv=None) -> int:
     if devices > 1:   # must be set before jax initialises its backend
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    f" --xla_force_host_platform_device_count={devices}")
+    from hepn_jax.train import compile_cache
     from hepn_jax.train.checkpoint import CheckpointError
     from hepn_jax.train.runner import TrainingDiverged
     try:
+        compile_cache.enable()       # HEPN_XLA_CACHE: a later process loads what this compiles
         return _dispatch(a)
     except (ValueError, CheckpointError, TrainingDiverged) as e:
         print(f"hepn-train: error: {e}", file=sys.stderr)

@@ -7,6 +7,7 @@
 * :mod:`.sweep`: vmapped (and sharded / multi-process) sweeps over seeds x coefficients.
 * :mod:`.runner`: host loop with progress, metrics files, evaluation, checkpoints, resume.
 * :mod:`.checkpoint`, :mod:`.plots`, :mod:`.export`: orbax checkpoints, learning curves, actors.
+* :mod:`.compile_cache`: JAX's persistent compilation cache for the CLI and the studies.
 """
 from hepn_jax.train.config import HParams, TrainConfig, load_json, save_json
 from hepn_jax.train.trainer import RunnerState, Trainer, make_train
