@@ -5,8 +5,8 @@ the tests need correct numbers, not fast code. Both settings go through the envi
 any backend starts, so they also reach the processes that tests spawn (the xdist workers, sweep
 workers, the notebook's kernel, fresh checkouts), which inherit it:
 
-- XLA_FLAGS with ``FAST_COMPILE`` (``fastjit.optimized_jit`` restores XLA's defaults for a
-  program whose run time outweighs its compile). ``HEPN_TEST_FULL_OPT=1`` keeps the defaults.
+- XLA_FLAGS with ``FAST_COMPILE`` (``fastjit.optimized_jit`` compiles a program whose run time
+  outweighs its compile with ``fastjit.RUN_OPT``). ``HEPN_TEST_FULL_OPT=1`` keeps the defaults.
 - JAX's persistent compilation cache in a temporary folder that the session's processes share
   and that the first process removes at the end: a program compiled once (say, the training
   step that a fresh checkout resumes) is loaded, not compiled again, by the next process that
@@ -18,11 +18,10 @@ import tempfile
 
 import jax
 
-from fastjit import FAST_COMPILE
+from fastjit import FAST_COMPILE, xla_flags
 
 if os.environ.get("HEPN_TEST_FULL_OPT", "0") != "1":
-    _flags = " ".join(f"--{k}={str(v).lower()}" for k, v in FAST_COMPILE.items())
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flags}".strip()
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {xla_flags(FAST_COMPILE)}".strip()
 
 _OWN_CACHE = "HEPN_TEST_XLA_CACHE" not in os.environ
 if _OWN_CACHE:

@@ -1,13 +1,25 @@
 """Test helpers: XLA's cheapest compile settings (which tests/conftest.py makes the session's
-default), and XLA's defaults back for the few programs whose run time outweighs their compile
+default), and settings that run fast for the few programs whose run time outweighs their compile
 time. Tests need correct numbers, not fast code, and they compile many shapes."""
+import os
+
 import jax
 import numpy as np
 
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-# XLA's own defaults. Level 0 runs some programs orders of magnitude slower (measured: the
-# gradient of a Rendezvous step through coincident agents, 16 s against 0.03 s at level 1).
-FULL_OPT = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expensive_passes": False}
+# For programs that run long. Level 0 runs some programs orders of magnitude slower (the gradient
+# of a Rendezvous step through coincident agents: 16 s against 0.03 s at level 1), and level 1
+# without the expensive LLVM passes compiles about as fast as level 0 and runs about as fast as
+# XLA's default (level 3). Measured in one process, session 17: HEPN's training chunk of the
+# learning test compiled in 21.4 / 21.5 / 29.4 s and ran 2 chunks in 8.0 / 29.5 / 8.8 s at
+# this / level 0 / level 3; the MLP's whole training program 15.9-19.8 / 14.2 / 21.1-22.3 s and
+# 1.3-1.8 / 5.6 / 1.3-1.8 s.
+RUN_OPT = {"xla_backend_optimization_level": 1, "xla_llvm_disable_expensive_passes": True}
+
+
+def xla_flags(options: dict) -> str:
+    """The XLA_FLAGS form of compiler options (later flags override earlier ones)."""
+    return " ".join(f"--{k}={str(v).lower()}" for k, v in options.items())
 
 
 def fast_jit(fun):
@@ -25,5 +37,8 @@ def fast_jit(fun):
 
 
 def optimized_jit(fun, **jit_kwargs):
-    """jax.jit with XLA's default optimisation, whatever the session's XLA_FLAGS say."""
-    return jax.jit(fun, compiler_options=FULL_OPT, **jit_kwargs)
+    """jax.jit compiled with RUN_OPT, whatever the session's XLA_FLAGS say (XLA's defaults with
+    ``HEPN_TEST_FULL_OPT=1``)."""
+    if os.environ.get("HEPN_TEST_FULL_OPT", "0") == "1":
+        return jax.jit(fun, **jit_kwargs)
+    return jax.jit(fun, compiler_options=RUN_OPT, **jit_kwargs)

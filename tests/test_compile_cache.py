@@ -46,7 +46,9 @@ def test_second_process_loads_the_first_ones_program(tmp_path):
 def test_default_folder_off_given_folder_kept_bad_folder_named(tmp_path, monkeypatch):
     import jax
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert compile_cache.default_dir() == str(tmp_path / "xdg" / "hepn-jax" / "xla")
+    assert compile_cache.folder_for("") == str(tmp_path / "xdg" / "hepn-jax" / "xla")
+    assert os.path.isdir(tmp_path / "xdg" / "hepn-jax" / "xla")
+    assert all(compile_cache.folder_for(v) is None for v in ("off", "0", "None", " false"))
     given = jax.config.jax_compilation_cache_dir        # the test session's own (conftest)
     assert given and compile_cache.enable() == given
     assert compile_cache.enable("off") is None and jax.config.jax_compilation_cache_dir == given
@@ -54,3 +56,7 @@ def test_default_folder_off_given_folder_kept_bad_folder_named(tmp_path, monkeyp
     with pytest.raises(ValueError, match=compile_cache.ENV):
         compile_cache.enable(str(tmp_path / "file" / "sub"))
     assert jax.config.jax_compilation_cache_dir == given
+    # the default folder unwritable: a warning, and no cache rather than no training
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "file"))
+    with pytest.warns(UserWarning, match=compile_cache.ENV):
+        assert compile_cache.folder_for("") is None

@@ -17,7 +17,7 @@ from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.runner import stack_hparams
 from hepn_jax.train.trainer import make_train
 
-from fastjit import optimized_jit
+from fastjit import RUN_OPT, optimized_jit, xla_flags
 
 
 def learn_config(method, net=None, updates=40, epochs=10):
@@ -43,9 +43,11 @@ def mlp_run():
     return tr, train, hp, jax.device_get((state, metrics))
 
 
-def _eval_gain(tr, hp, final_state):
+def _eval_gain(tr, hp, final_state, initial_state=None):
     ev = jax.jit(tr.evaluate)
-    before = float(ev(jax.jit(tr.init)(KEY, hp).actor_params, EVAL_KEY)["eval_return"])
+    if initial_state is None:
+        initial_state = jax.jit(tr.init)(KEY, hp)
+    before = float(ev(initial_state.actor_params, EVAL_KEY)["eval_return"])
     after = float(ev(final_state.actor_params, EVAL_KEY)["eval_return"])
     return before, after
 
@@ -65,11 +67,19 @@ def test_hepn_learns_rendezvous():
     # updates and small-gain heads keep every update's approximate KL small (measured < 0.01;
     # ungated it reached 150), and it gathers the agents at least as well as the MLP does
     # (measured -23.5 -> -8.9, MLP -23.2 -> -11.5).
+    # Trained as `make train` trains (init, then update chunks; `train` composes the same two and
+    # the MLP tests cover it): one init compile, not two. The chunk compiles with RUN_OPT, which
+    # compiled as fast as level 0 and ran 3.7x faster (session 17).
     tr = make_train(HEPN)
     assert tr.config.net["x_scale"] == pytest.approx(1 / 20)      # resolved from the arena size
     hp = HParams().as_arrays()
-    state, metrics = jax.jit(tr.train)(KEY, hp)
-    before, after = _eval_gain(tr, hp, state)
+    initial = jax.jit(tr.init)(KEY, hp)
+    chunk = optimized_jit(tr.update_chunk)
+    state, first = chunk(initial, hp)
+    state, second = chunk(state, hp)
+    metrics = jax.tree.map(lambda a, b: np.concatenate([a, b]), first, second)
+    assert len(metrics["episode_return"]) == 40
+    before, after = _eval_gain(tr, hp, state, initial)
     assert after > before + 0.25 * abs(before), (before, after)
     ret = np.asarray(metrics["episode_return"])
     assert np.nanmean(ret[-5:]) > np.nanmean(ret[:3]) + 5.0, ret
@@ -153,8 +163,11 @@ SHARD_SCRIPT = textwrap.dedent("""
 def test_sharded_sweep_matches(sweep_run, tmp_path):
     out = tmp_path / "shard.npz"
     paths = [os.path.dirname(__file__)] + sys.path
+    env = dict(os.environ)        # the sweep runs 40 updates: compiled with RUN_OPT (see fastjit)
+    if env.get("HEPN_TEST_FULL_OPT", "0") != "1":
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {xla_flags(RUN_OPT)}"
     proc = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(out), json.dumps(paths)],
-                          capture_output=True, text=True, timeout=600)
+                          capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = np.load(out)
     for i in range(len(SWEEP_SEEDS)):

@@ -21,6 +21,7 @@ Programs under ``MIN_COMPILE_S`` to compile are not stored; the folder is kept u
 from __future__ import annotations
 
 import os
+import warnings
 
 ENV = "HEPN_XLA_CACHE"
 OFF = ("off", "0", "none", "false", "no")
@@ -33,22 +34,34 @@ def default_dir() -> str:
     return os.path.join(base, "hepn-jax", "xla")
 
 
-def enable(path: str | None = None) -> str | None:
-    """Turn the cache on (``path``, else as the module docstring says); returns its folder, or
-    None when it is off. Call before the first compile."""
-    import jax
-    given = jax.config.jax_compilation_cache_dir
-    if path is None and given:
-        return given
-    value = path if path is not None else os.environ.get(ENV, "")
+def folder_for(value: str) -> str | None:
+    """The folder that a ``HEPN_XLA_CACHE`` value means, created; None for off. A folder that
+    cannot be created is an error when named, a warning (and no cache, not no training) when it
+    is the default one (``value`` empty)."""
     if value.strip().lower() in OFF:
         return None
     folder = os.path.abspath(os.path.expanduser(value or default_dir()))
     try:
         os.makedirs(folder, exist_ok=True)
     except OSError as e:
+        if not value:
+            warnings.warn(f"no compilation cache: cannot create {folder} ({e}); set {ENV}")
+            return None
         raise ValueError(f"invalid {ENV}={value!r}: cannot create the folder ({e}); allowed: a "
                          f"writable folder, or one of {', '.join(OFF)}") from e
+    return folder
+
+
+def enable(path: str | None = None) -> str | None:
+    """Turn the cache on in ``path`` (else as the module docstring says); returns its folder, or
+    None when it is off. Call before the first compile."""
+    import jax
+    given = jax.config.jax_compilation_cache_dir
+    if path is None and given:
+        return given
+    folder = folder_for(path if path is not None else os.environ.get(ENV, ""))
+    if folder is None:
+        return None
     # jax.config for this process (jax may have read its environment already), the environment
     # for the processes it starts (the workers of a pinned-process sweep)
     for name, setting in (("jax_compilation_cache_dir", folder),
