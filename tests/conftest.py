@@ -18,9 +18,9 @@ import tempfile
 
 import jax
 
-from fastjit import FAST_COMPILE, xla_flags
+from fastjit import FAST_COMPILE, XLA_DEFAULTS, xla_flags
 
-if os.environ.get("HEPN_TEST_FULL_OPT", "0") != "1":
+if not XLA_DEFAULTS:
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {xla_flags(FAST_COMPILE)}".strip()
 
 _OWN_CACHE = "HEPN_TEST_XLA_CACHE" not in os.environ

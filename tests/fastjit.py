@@ -6,6 +6,8 @@ import os
 import jax
 import numpy as np
 
+# HEPN_TEST_FULL_OPT=1: every program at XLA's defaults (no session flags, no RUN_OPT)
+XLA_DEFAULTS = os.environ.get("HEPN_TEST_FULL_OPT", "0") == "1"
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 # For programs that run long. Level 0 runs some programs orders of magnitude slower (the gradient
 # of a Rendezvous step through coincident agents: 16 s against 0.03 s at level 1), and level 1
@@ -39,6 +41,6 @@ def fast_jit(fun):
 def optimized_jit(fun, **jit_kwargs):
     """jax.jit compiled with RUN_OPT, whatever the session's XLA_FLAGS say (XLA's defaults with
     ``HEPN_TEST_FULL_OPT=1``)."""
-    if os.environ.get("HEPN_TEST_FULL_OPT", "0") == "1":
+    if XLA_DEFAULTS:
         return jax.jit(fun, **jit_kwargs)
     return jax.jit(fun, compiler_options=RUN_OPT, **jit_kwargs)

@@ -17,7 +17,7 @@ from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.runner import stack_hparams
 from hepn_jax.train.trainer import make_train
 
-from fastjit import RUN_OPT, optimized_jit, xla_flags
+from fastjit import RUN_OPT, XLA_DEFAULTS, optimized_jit, xla_flags
 
 
 def learn_config(method, net=None, updates=40, epochs=10):
@@ -164,7 +164,7 @@ def test_sharded_sweep_matches(sweep_run, tmp_path):
     out = tmp_path / "shard.npz"
     paths = [os.path.dirname(__file__)] + sys.path
     env = dict(os.environ)        # the sweep runs 40 updates: compiled with RUN_OPT (see fastjit)
-    if env.get("HEPN_TEST_FULL_OPT", "0") != "1":
+    if not XLA_DEFAULTS:
         env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {xla_flags(RUN_OPT)}"
     proc = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(out), json.dumps(paths)],
                           capture_output=True, text=True, timeout=600, env=env)
