@@ -6,8 +6,8 @@ cores (Pursuit, N = 10, session 17), and every new process compiled them again: 
 the cache, a process that builds a program an earlier one compiled loads the executable instead
 (same binary, so the same bits).
 
-``enable()`` is called by ``hepn-train`` and ``experiments/reproduce.py``; the library itself
-never changes JAX's configuration on import. Where the cache goes:
+``enable()`` is called by ``hepn-train``, ``experiments/reproduce.py`` and the quickstart
+notebook; the library itself never changes JAX's configuration on import. Where it goes:
 
 * ``HEPN_XLA_CACHE=<folder>``: that folder; ``HEPN_XLA_CACHE=off`` (or 0, none, false): no cache;
 * unset: ``$XDG_CACHE_HOME/hepn-jax/xla`` (``~/.cache/hepn-jax/xla``);
