@@ -16,8 +16,6 @@ import os
 import shutil
 import tempfile
 
-import jax
-
 from fastjit import FAST_COMPILE, XLA_DEFAULTS, xla_flags
 
 if not XLA_DEFAULTS:
@@ -26,13 +24,11 @@ if not XLA_DEFAULTS:
 _OWN_CACHE = "HEPN_TEST_XLA_CACHE" not in os.environ
 if _OWN_CACHE:
     os.environ["HEPN_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="hepn-test-xla-cache-")
-# Through the environment for the processes the session spawns, and through jax.config for this
-# one (jax may already have read its environment). Programs under 1 s to compile are skipped.
-_CACHE = {"jax_compilation_cache_dir": os.environ["HEPN_TEST_XLA_CACHE"],
-          "jax_persistent_cache_min_compile_time_secs": 1.0}
-for _name, _value in _CACHE.items():
-    os.environ[_name.upper()] = str(_value)
-    jax.config.update(_name, _value)
+from hepn_jax.train import compile_cache  # noqa: E402  (after XLA_FLAGS: it imports the library)
+
+# The library's own switch: jax.config for this process, the environment for the processes the
+# session spawns; programs under 1 s to compile are skipped.
+compile_cache.enable(os.environ["HEPN_TEST_XLA_CACHE"])
 
 
 def pytest_unconfigure(config):
