@@ -11,7 +11,8 @@ measured. Compile time is reported apart; run time is the best of 3; agent-steps
 sharing the cores. A plain NumPy implementation of
 the Rendezvous step (dynamics, reward, metrics and the same observation with its
 k-nearest-neighbour table), vectorised over envs and agents, runs on the same sizes in the same
-process; the table prints JAX / NumPy. A second table times the two neighbour searches
+process, each right after its JAX row; the table prints JAX / NumPy, which moves far less
+than either rate with the machine's speed. A second table times the two neighbour searches
 (``neighbour_search="rank"`` and ``"top_k"``, identical tables) in interleaved rounds at N = 10
 (4096 envs) and N = 30 (1024 envs), for every task.
 
@@ -149,18 +150,14 @@ def main():
     if args.quick:
         sizes = sizes[:2]
     rows = []
-    numpy_cache = {}
-    for n_agents, n_envs, m in sizes:
-        np_steps = max(2, min(T, 20000 // n_envs))
-        numpy_cache[(n_agents, n_envs, m)] = bench_numpy(n_agents, n_envs, np_steps,
-                                                         max_neighbours=m)
     for task in envs.TASKS:
         for n_agents, n_envs, m in sizes:
             compile_s, eps, eps_cpu = bench_jax(task, n_agents, n_envs, max_neighbours=m)
             ratio = ""
             np_eps = ""
-            if task == "rendezvous":
-                base = numpy_cache[(n_agents, n_envs, m)]
+            if task == "rendezvous":   # timed right after its JAX row: the ratio sees one window
+                base = bench_numpy(n_agents, n_envs, max(2, min(T, 20000 // n_envs)),
+                                   max_neighbours=m)
                 np_eps, ratio = f"{base:,.0f}", f"{eps / base:.1f}x"
             rows.append(f"| {task} | {n_agents} | {n_envs} | {m} | {compile_s:.1f} | {eps:,.0f} | "
                         f"{eps * n_agents:,.0f} | {eps_cpu * n_agents:,.0f} | {np_eps} | "
