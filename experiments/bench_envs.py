@@ -11,8 +11,9 @@ measured. Compile time is reported apart; run time is the best of 3; agent-steps
 sharing the cores. A plain NumPy implementation of
 the Rendezvous step (dynamics, reward, metrics and the same observation with its
 k-nearest-neighbour table), vectorised over envs and agents, runs on the same sizes in the same
-process, each right after its JAX row; the table prints JAX / NumPy, which moves far less
-than either rate with the machine's speed. A second table times the two neighbour searches
+process, each right after its JAX row; the table prints JAX / NumPy, a rough yardstick of the
+code's speed across the machine's slow and fast windows (NumPy runs on one core, the JAX step on
+both, so a window can slow them unequally). A second table times the two neighbour searches
 (``neighbour_search="rank"`` and ``"top_k"``, identical tables) in interleaved rounds at N = 10
 (4096 envs) and N = 30 (1024 envs), for every task.
 
