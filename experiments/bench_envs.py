@@ -139,6 +139,20 @@ def bench_numpy(n_agents: int, n_envs: int, steps: int, **env_kwargs):
     return steps * n_envs / (time.perf_counter() - t0)
 
 
+def cpu_model() -> str:
+    """The CPU's model name and widest vector ISA (machines differ between sessions)."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    name = next((line.split(":", 1)[1].strip() for line in info.splitlines()
+                 if line.startswith("model name")), platform.machine())
+    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines()
+                      if line.startswith("flags")), []))
+    isa = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "")
+    return f"{name}, {isa}" if isa else name
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="only N=10 at 1 and 64 envs")
@@ -165,7 +179,7 @@ def main():
                         f"{ratio} |")
             print(rows[-1], flush=True)
     header = [
-        f"Environment throughput ({platform.processor() or platform.machine()}, "
+        f"Environment throughput ({cpu_model()}, "
         f"{os.cpu_count()} CPU cores, jax {jax.__version__} on {jax.default_backend()}; "
         f"scan of {T} TrainingWrapper steps incl. observation and auto-reset, best of 3; "
         f"load average {os.getloadavg()[0]:.1f} at the end of the run; agent-steps/CPU-s divides "
