@@ -9,7 +9,8 @@ updates is compiled (timed apart), run once to warm up, then timed over ``--repe
 Sweep modes (MLP and HEPN, ``--sweep-seeds`` seeds): one process with the members vmapped on one
 device, one process with the member axis sharded over 2 forced host devices, and one process per
 member pinned to its own core, started together behind a barrier; each reports aggregate
-env steps/s. Writes the markdown table to experiments/results/bench_train.md.
+env steps/s. Adds its table at the top of experiments/results/bench_train.md (earlier runs kept
+below it).
 """
 from __future__ import annotations
 
@@ -153,12 +154,14 @@ def main():
     if a.worker:
         return worker(a)
     import jax
-    lines = [f"# Training throughput, {a.task}, N = {a.num_agents}",
+    from bench_envs import cpu_model
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    lines = [f"# Training throughput, {a.task}, N = {a.num_agents} ({stamp})",
              "",
              f"Default schedule: 16 envs x 200 steps = 3,200 env steps per update, 10 epochs, "
              f"1 minibatch; {a.updates} updates per timed chunk, median of {a.repeats}; "
-             f"device: {jax.devices()[0].device_kind}, {os.cpu_count()} CPU cores visible; load "
-             f"average at start {os.getloadavg()[0]:.1f}.",
+             f"device: {jax.devices()[0].device_kind} ({cpu_model()}), {os.cpu_count()} CPU cores "
+             f"visible; load average at start {os.getloadavg()[0]:.1f}.",
              "",
              "| method | compile (s) | env-steps/s | agent-steps/s | vs MLP |",
              "|---|---|---|---|---|"]
@@ -185,9 +188,10 @@ def main():
                 print(lines[-1], flush=True)
     lines += ["", f"Load average at the end: {os.getloadavg()[0]:.1f} (other work on the machine "
               "slows every row alike; compare ratios)."]
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
+    os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
+    earlier = open(a.out).read() if os.path.exists(a.out) else ""   # newest run first
     with open(a.out, "w") as f:
-        f.write("\n".join(lines) + "\n")
+        f.write("\n".join(lines) + "\n" + (f"\n{earlier}" if earlier else ""))
     print("\n".join(lines))
 
 
