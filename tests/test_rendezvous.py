@@ -168,9 +168,10 @@ def test_extreme_swarm_sizes(n_agents):
 @pytest.mark.parametrize("arena", ["disk", "torus"])
 def test_rank_search_gives_top_k_tables(arena):
     """Comparison ranks and lax.top_k give identical idx, rel and valid, ties included, with
-    both layouts of the rank reductions (N <= RANK_MIDDLE_AXIS_MAX and above)."""
+    both layouts of the rank reductions (N <= RANK_MIDDLE_AXIS_MAX and above), padded to
+    RANK_LANES or not."""
     rng = np.random.default_rng(0)
-    for n, k in [(2, 1), (10, 9), (17, 10), (25, 10), (33, 10)]:
+    for n, k in [(2, 1), (10, 9), (16, 10), (17, 10), (25, 10), (33, 10)]:   # 16: no padding
         pos = rng.uniform(-50, 50, (64, n, 2)).astype(np.float32)
         pos[:8, 1] = pos[:8, 0]                                       # coincident agents
         pos[8:16] = np.round(pos[8:16] / 20) * 20                     # lattice: exact ties

@@ -219,6 +219,14 @@ RANK_SEARCH_MAX_AGENTS = 32   # "auto" ranks up to this N, then top_k (measured 
 RANK_MIDDLE_AXIS_MAX = 20     # the rank reductions' layout switch (see _rank_search)
 
 
+RANK_LANES = 8                # the rank comparisons' j (or l) axis padded to a multiple of this
+
+
+def _pad_inf(key: jax.Array, width: int) -> jax.Array:
+    """key (N, N) with columns of +inf appended up to ``width``."""
+    return jnp.pad(key, ((0, 0), (0, width - key.shape[-1])), constant_values=jnp.inf)
+
+
 def _rank_search(key: jax.Array, k: int) -> jax.Array:
     """Column indices (N, k) of each row's k smallest keys, ties by index: ``top_k``'s order.
 
@@ -229,18 +237,24 @@ def _rank_search(key: jax.Array, k: int) -> jax.Array:
     Up to N = RANK_MIDDLE_AXIS_MAX both reductions run over the middle axis of their
     (vmapped) arrays, above it over the minor one: the same numbers, laid out for XLA:CPU
     (whole env step 1.11-1.45x faster at N = 10-20 with the middle axis, 0.85x at N = 30).
+    The comparisons' minor axis is padded with +inf keys of index >= N up to a multiple of
+    RANK_LANES: such a key never precedes a real one, so the ranks are unchanged, and the
+    kernel runs on whole vector registers (whole step 1.15-1.24x faster at N = 10, 1.5x at
+    N = 15, 1.16x at N = 30, on a 2-core AVX2 CPU; session 19).
     """
     n = key.shape[-1]
+    width = -(-n // RANK_LANES) * RANK_LANES
     order = jnp.arange(n, dtype=jnp.int32)
+    wide = jnp.arange(width, dtype=jnp.int32)
     slots = jnp.arange(k, dtype=jnp.int32)
     if n <= RANK_MIDDLE_AXIS_MAX:
-        kl, kj = key[:, :, None], key[:, None, :]                            # [i, l, j]
-        before = (kl < kj) | ((kl == kj) & (order[None, :, None] < order[None, None, :]))
-        rank = jnp.sum(before.astype(jnp.int32), axis=1)                    # (N, N) [i, j]
+        kl, kj = key[:, :, None], _pad_inf(key, width)[:, None, :]          # [i, l, j]
+        before = (kl < kj) | ((kl == kj) & (order[None, :, None] < wide[None, None, :]))
+        rank = jnp.sum(before.astype(jnp.int32), axis=1)[:, :n]            # (N, N) [i, j]
         hit = rank[:, :, None] == slots[None, None, :]                      # [i, j, r]
         return jnp.sum(jnp.where(hit, order[None, :, None], 0), axis=1)
-    kj, kl = key[:, :, None], key[:, None, :]                                # [i, j, l]
-    before = (kl < kj) | ((kl == kj) & (order[None, None, :] < order[None, :, None]))
+    kj, kl = key[:, :, None], _pad_inf(key, width)[:, None, :]              # [i, j, l]
+    before = (kl < kj) | ((kl == kj) & (wide[None, None, :] < order[None, :, None]))
     rank = jnp.sum(before.astype(jnp.int32), axis=-1)                       # (N, N) [i, j]
     hit = rank[:, None, :] == slots[None, :, None]                          # [i, r, j]
     return jnp.sum(jnp.where(hit, order, 0), axis=-1)
