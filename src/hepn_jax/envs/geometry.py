@@ -240,7 +240,7 @@ def _rank_search(key: jax.Array, k: int) -> jax.Array:
     The comparisons' minor axis is padded with +inf keys of index >= N up to a multiple of
     RANK_LANES: such a key never precedes a real one, so the ranks are unchanged, and the
     kernel runs on whole vector registers (whole step 1.15-1.24x faster at N = 10, 1.5x at
-    N = 15, 1.16x at N = 30, on a 2-core AVX2 CPU; session 19).
+    N = 15, 1.03x at N = 20, 1.16x at N = 30, on a 2-core AVX2 CPU; session 19).
     """
     n = key.shape[-1]
     width = -(-n // RANK_LANES) * RANK_LANES
