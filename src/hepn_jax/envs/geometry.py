@@ -217,9 +217,7 @@ NEIGHBOUR_SEARCHES = ("auto", "rank", "top_k")
 _IN_BOUNDS = "promise_in_bounds"
 RANK_SEARCH_MAX_AGENTS = 32   # "auto" ranks up to this N, then top_k (measured crossover, README)
 RANK_MIDDLE_AXIS_MAX = 20     # the rank reductions' layout switch (see _rank_search)
-
-
-RANK_LANES = 8                # the rank comparisons' j (or l) axis padded to a multiple of this
+RANK_LANES = 8                # the rank comparisons' minor axis is padded to a multiple of this
 
 
 def _pad_inf(key: jax.Array, width: int) -> jax.Array:
