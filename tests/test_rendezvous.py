@@ -194,6 +194,34 @@ def test_rank_search_gives_top_k_tables(arena):
         geo.nearest_neighbours(diff, dist, geo.comm_graph(dist, 40.0), 2, "sort")
 
 
+@pytest.mark.parametrize("comm_global", [False, True])
+def test_neighbour_key_equals_the_key_from_adjacency(comm_global):
+    """neighbour_table's key straight from the distances gives nearest_neighbours' tables (built
+    from the float adjacency), with coincident agents, exact ties and agents on the radius."""
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(-50, 50, (64, 10, 2)).astype(np.float32)
+    pos[:8, 1] = pos[:8, 0]
+    pos[8:16] = np.round(pos[8:16] / 20) * 20          # lattice: distances 20, 40 = the radius
+    vel = rng.normal(size=pos.shape).astype(np.float32)
+
+    @jax.jit
+    @jax.vmap
+    def tables(p, v):
+        diff, dist = geo.pairwise(p, "disk", 50.0)
+        adj = geo.comm_graph(dist, 40.0, comm_global)
+        key = jnp.where((adj > 0) & ~jnp.eye(10, dtype=bool), dist, jnp.inf)
+        _, rel, valid = geo.nearest_neighbours(diff, dist, adj, 9)
+        table = geo.neighbour_table(p, v, arena="disk", size=50.0, comm_radius=40.0,
+                                    comm_global=comm_global, k=9)
+        return key, geo.neighbour_key(dist, 40.0, comm_global), (adj, rel, valid), table
+
+    key, direct, ref, table = tables(jnp.asarray(pos), jnp.asarray(vel))
+    np.testing.assert_array_equal(key, direct)
+    for want, got in zip(ref, (table[1], table[2], table[4])):
+        np.testing.assert_array_equal(want, got)
+    assert 0 < float(ref[2].mean()) <= 1 and (comm_global or float(ref[2].mean()) < 1)
+
+
 def test_invalid_rendezvous_fields():
     with pytest.raises(ValueError, match="action_penalty"):
         envs.make("rendezvous", action_penalty=-1.0)

@@ -258,6 +258,37 @@ def _rank_search(key: jax.Array, k: int) -> jax.Array:
     return jnp.sum(jnp.where(hit, order, 0), axis=-1)
 
 
+def neighbour_key(dist: jax.Array, radius: float, fully_connected: bool = False) -> jax.Array:
+    """The search key of :func:`nearest_neighbours` straight from the distances: ``dist`` where
+    ``comm_graph(dist, radius, fully_connected)`` has an edge, +inf elsewhere (the diagonal too).
+
+    Equal to the key built from ``adj``, but one compare from ``dist`` instead of the float
+    adjacency's compare, multiply and compare: the whole scanned env step (N = 10, 4096 envs)
+    ran 1.11-1.14x faster on every task, 1.03x at N = 30 (session 20, interleaved A/B).
+    """
+    off_diag = ~jnp.eye(dist.shape[0], dtype=bool)
+    edge = off_diag if fully_connected else (dist < radius) & off_diag
+    return jnp.where(edge, dist, jnp.inf)
+
+
+def _table_from_key(diff: jax.Array, key: jax.Array, k: int, search: str):
+    n = key.shape[0]
+    if search not in NEIGHBOUR_SEARCHES:
+        raise ValueError(f"invalid config: neighbour_search={search!r}; allowed: "
+                         + " | ".join(NEIGHBOUR_SEARCHES))
+    if k == 0:
+        return (jnp.zeros((n, 0), jnp.int32), jnp.zeros((n, 0) + diff.shape[-1:], diff.dtype),
+                jnp.zeros((n, 0), key.dtype))
+    if search == "rank" or (search == "auto" and n <= RANK_SEARCH_MAX_AGENTS):
+        idx = _rank_search(key, k)
+        valid = jnp.isfinite(jnp.take_along_axis(key, idx, axis=1, mode=_IN_BOUNDS))
+    else:
+        neg, idx = jax.lax.top_k(-key, k)
+        valid = jnp.isfinite(neg)
+    rel = jnp.take_along_axis(diff, idx[:, :, None], axis=1, mode=_IN_BOUNDS) * valid[..., None]
+    return idx, rel, valid.astype(key.dtype)
+
+
 def nearest_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int,
                        search: str = "auto"):
     """The k nearest other agents of each agent among its graph neighbours.
@@ -268,22 +299,8 @@ def nearest_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int,
     (``lax.top_k``) or "auto" (rank for N <= RANK_SEARCH_MAX_AGENTS); all give identical tables.
     ``k = 0`` gives empty tables and no search.
     """
-    n = dist.shape[0]
-    if search not in NEIGHBOUR_SEARCHES:
-        raise ValueError(f"invalid config: neighbour_search={search!r}; allowed: "
-                         + " | ".join(NEIGHBOUR_SEARCHES))
-    if k == 0:
-        return (jnp.zeros((n, 0), jnp.int32), jnp.zeros((n, 0) + diff.shape[-1:], diff.dtype),
-                jnp.zeros((n, 0), dist.dtype))
-    key = jnp.where((adj > 0) & ~jnp.eye(n, dtype=bool), dist, jnp.inf)
-    if search == "rank" or (search == "auto" and n <= RANK_SEARCH_MAX_AGENTS):
-        idx = _rank_search(key, k)
-        valid = jnp.isfinite(jnp.take_along_axis(key, idx, axis=1, mode=_IN_BOUNDS))
-    else:
-        neg, idx = jax.lax.top_k(-key, k)
-        valid = jnp.isfinite(neg)
-    rel = jnp.take_along_axis(diff, idx[:, :, None], axis=1, mode=_IN_BOUNDS) * valid[..., None]
-    return idx, rel, valid.astype(dist.dtype)
+    key = jnp.where((adj > 0) & ~jnp.eye(dist.shape[0], dtype=bool), dist, jnp.inf)
+    return _table_from_key(diff, key, k, search)
 
 
 def neighbour_table(pos: jax.Array, vel: jax.Array, *, arena: str, size: float,
@@ -295,6 +312,7 @@ def neighbour_table(pos: jax.Array, vel: jax.Array, *, arena: str, size: float,
     """
     diff, dist = pairwise(pos, arena, size)
     adj = comm_graph(dist, comm_radius, comm_global)
-    idx, rel_pos, valid = nearest_neighbours(diff, dist, adj, k, search)
+    key = neighbour_key(dist, comm_radius, comm_global)   # = nearest_neighbours' key from adj
+    idx, rel_pos, valid = _table_from_key(diff, key, k, search)
     rel_vel = (vel.at[idx].get(mode=_IN_BOUNDS) - vel[:, None, :]) * valid[..., None]
     return dist, adj, rel_pos, rel_vel, valid
