@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import numpy as np
 
 from hepn_jax import envs
 from hepn_jax.envs import geometry as geo
+from studies.machine import cpu_model
 
 T, POOL, EPISODE = 128, 8, 100
 
@@ -137,20 +137,6 @@ def bench_numpy(n_agents: int, n_envs: int, steps: int, **env_kwargs):
     for i in range(steps):
         pos, vel, *_ = numpy_rendezvous_step(pos, vel, actions[i % POOL], c)
     return steps * n_envs / (time.perf_counter() - t0)
-
-
-def cpu_model() -> str:
-    """The CPU's model name and widest vector ISA (machines differ between sessions)."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor() or platform.machine()
-    name = next((line.split(":", 1)[1].strip() for line in info.splitlines()
-                 if line.startswith("model name")), platform.machine())
-    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines()
-                      if line.startswith("flags")), []))
-    isa = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "")
-    return f"{name}, {isa}" if isa else name
 
 
 def main():

@@ -154,7 +154,7 @@ def main():
     if a.worker:
         return worker(a)
     import jax
-    from bench_envs import cpu_model
+    from studies.machine import cpu_model
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     lines = [f"# Training throughput, {a.task}, N = {a.num_agents} ({stamp})",
              "",

@@ -9,7 +9,7 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 
-from studies import analysis, execute, pipeline, plan, results_md, stability  # noqa: E402
+from studies import analysis, execute, machine, pipeline, plan, results_md, stability  # noqa: E402
 
 
 def test_every_method_of_a_study_gets_the_same_budget_seeds_and_hparams():
@@ -206,6 +206,7 @@ def test_a_killed_training_session_keeps_its_timing_and_resumes(tmp_path):
         first = json.load(f)["sessions"]
     assert len(first) == 1 and first[0]["from_update"] == 0 and first[0]["to_update"] == 2
     assert first[0]["wall_s"] > 0 and first[0]["src_sha256"]
+    assert f"({machine.cpu_model()})" in first[0]["device"]     # the VM changes between sessions
     assert execute.status(spec, str(tmp_path))["state"] == "partial"
     assert execute.train(spec, str(tmp_path), block_chunks=1) == "done"
     with open(os.path.join(d, "timing.json")) as f:

@@ -253,11 +253,12 @@ def code_version() -> dict:
 def _device() -> str:
     import platform
     import jax
+    from studies.machine import cpu_model
     d = jax.devices()[0]
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     # the cores this process may use: a run of a ``--workers 2`` queue is pinned to one
     return (f"{d.platform}:{getattr(d, 'device_kind', '')} x{len(jax.devices())} on "
-            f"{platform.node()}, {cores} core{'s' if cores != 1 else ''}")
+            f"{platform.node()} ({cpu_model()}), {cores} core{'s' if cores != 1 else ''}")
 
 
 def train(spec, root: str, log_path: str | None = None, block_chunks: int = 2,
