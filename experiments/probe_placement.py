@@ -15,6 +15,7 @@ one in ``results/probes/README.md`` (Collection at N = 20); it is not part of an
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 import jax
@@ -28,20 +29,31 @@ COLUMNS = ("return", "collisions", "obstacle_hits", "mined", "radius", "at_wall"
            "polarisation", "pool_dist", "log_std")
 
 
+_ROLLOUTS = {}   # one compiled rollout per (actor spec, episodes, steps); params are its input
+
+
+def _rollout(actor, env, episodes: int, steps: int):
+    """``fn(params, key)``: ``episodes`` vmapped noisy rollouts, compiled once per actor kind
+    (the seeds of one run share it)."""
+    name = (json.dumps(actor.spec, sort_keys=True), episodes, steps)
+    if name not in _ROLLOUTS:
+        def one(params, k):
+            def policy(obs, k_act):
+                mean = actor.policy.mean(params, obs)[0]
+                return mean + jnp.exp(params["log_std"]) * jax.random.normal(k_act, mean.shape)
+            return envs.rollout(env, policy, k, steps)
+        _ROLLOUTS[name] = jax.jit(lambda params, key: jax.vmap(one, in_axes=(None, 0))(
+            params, jax.random.split(key, episodes)))
+    return _ROLLOUTS[name]
+
+
 def placement(actor, key, episodes: int, steps: int, fresh: bool = False) -> dict:
     env = actor.make_env()
     params = actor.params
     if fresh:
         k_obs, k_net = jax.random.split(jax.random.fold_in(key, 1))
         params = actor.policy.init(k_net, jax.jit(env.reset)(k_obs).obs)
-    std = jnp.exp(params["log_std"])
-
-    def policy(obs, k):
-        mean = actor.policy.mean(params, obs)[0]
-        return mean + std * jax.random.normal(k, mean.shape)
-
-    run = jax.jit(jax.vmap(lambda k: envs.rollout(env, policy, k, steps)))
-    traj = jax.device_get(run(jax.random.split(key, episodes)))
+    traj = jax.device_get(_rollout(actor, env, episodes, steps)(params, key))
     late = slice(steps // 2, steps)
     pos, vel = traj.worlds.pos[:, 1:][:, late], traj.worlds.vel[:, 1:][:, late]   # (E, T, N, n)
     radius = np.linalg.norm(pos, axis=-1) / env.config.arena_size

@@ -7,8 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hepn_jax import nets
-from hepn_jax.envs import make as make_env
+from hepn_jax import envs, nets
 from hepn_jax.train import export
 from hepn_jax.train.config import TrainConfig
 
@@ -19,7 +18,7 @@ CFG = TrainConfig(task="collection", method="mlp", num_agents=4)
 
 
 def _export(tmp_path, name, transform):
-    env = make_env(CFG.task, num_agents=CFG.num_agents)
+    env = envs.make(CFG.task, num_agents=CFG.num_agents)
     obs = jax.jit(env.reset)(jax.random.PRNGKey(0)).obs
     params = transform(nets.make(CFG.method).init(jax.random.PRNGKey(1), obs))
     return export.export_actor(str(tmp_path / name), CFG, params), env
@@ -34,7 +33,6 @@ def test_a_still_swarm_stays_where_it_was_placed(tmp_path):
     key, episodes = jax.random.PRNGKey(3), 4
     row = probe_placement.placement(export.load_actor(folder), key, episodes, steps=6)
     zero = lambda obs, k: jnp.zeros((CFG.num_agents, 2))
-    from hepn_jax import envs
     traj = jax.vmap(lambda k: envs.rollout(env, zero, k, 6))(jax.random.split(key, episodes))
     pos = np.asarray(traj.worlds.pos[:, 0])                                  # (E, N, 2) at reset
     radius = np.linalg.norm(pos, axis=-1) / env.config.arena_size
