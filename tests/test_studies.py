@@ -296,3 +296,24 @@ def test_device_script_plans_the_paper_budgets_and_rejects_bad_runs():
     assert {(s.task, s.method): s.run_id for s in specs} == full
     with pytest.raises(SystemExit, match="pursuit:bogus"):
         device_runs.parse_runs("pursuit:bogus", plan.TASKS, ("hepn",))
+
+
+def test_plan_prefers_the_rates_measured_on_this_cpu(tmp_path):
+    """The VMs change between sessions: a run that has not trained takes the median rate of its
+    method's runs measured on the CPU it will run on, over the runs of other CPUs; scaled to N."""
+    root = str(tmp_path)
+    hepn = {sp.task: sp for _, sp in plan.runs_for("main") if sp.method == "hepn"}
+    for task, cpu, rate in (("rendezvous", "CPU A", 1000.0), ("pursuit", "CPU B", 400.0),
+                            ("collection", "CPU B", 500.0)):
+        os.makedirs(hepn[task].directory(root))
+        with open(os.path.join(hepn[task].directory(root), "timing.json"), "w") as f:
+            json.dump({"sessions": [{"device": f"cpu:cpu x1 on vm ({cpu}), 2 cores",
+                                     "wall_s": 60.0, "member_env_steps_per_s": rate}]}, f)
+    runs = {r["run"]: r for r in results_md.plan_rows(root, cpu="CPU A")}
+    n20 = next(sp for _, sp in plan.runs_for("agents") if sp.method == "hepn" and sp.num_agents == 20)
+    assert runs[hepn["pursuit"].run_id]["rate"] == 400.0                  # its own rate first
+    assert runs[n20.run_id]["rate_source"] == "method's runs, this CPU"
+    assert runs[n20.run_id]["rate"] == pytest.approx(1000.0 * 0.5 ** 1.75)
+    other = {r["run"]: r for r in results_md.plan_rows(root, cpu="CPU C")}
+    assert other[n20.run_id]["rate_source"] == "method's runs"
+    assert other[n20.run_id]["rate"] == pytest.approx(500.0 * 0.5 ** 1.75)  # median of 3

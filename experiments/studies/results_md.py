@@ -8,10 +8,14 @@ verbatim. So RESULTS.md never claims a number that is not in a result file; reru
 The compute plan simulates the queue: the issue's priority order, ``workers`` workers (default
 one, as ``reproduce.py`` runs) taking the next unfinished run when free, each run's time = its
 remaining member-env-steps / its rate. A rate is the run's own measured rate when it has one,
-else the median measured rate of the same method's trained runs (any task), else the short
-pinned-core throughput of its method (``results/throughput/``); the last two are scaled to the
+else the median measured rate of the same method's trained runs (any task) on this machine's CPU
+(``timing.json`` names it since session 20: the 2-core VMs change, and HEPN trains ~2.4x faster on
+one than on the other), else the median over the same method's runs on any CPU, else the short
+pinned-core throughput of its method (``results/throughput/``); the last three are scaled to the
 run's N by (N0 / N) ** a, with a = 1.75 for the EGN-based methods and 1.2 for the others (the CPU
-calibration's N = 10 -> 30 cost ratios).
+calibration's N = 10 -> 30 cost ratios). Rates are per member and ignore how many members a
+program vmaps: on one CPU an 18-member sweep measured 1.2-1.6x the member-env-steps/s of HEPN's
+3-5-member runs, so a small run estimated from a sweep's rate is optimistic by about that much.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ import os
 import time
 
 from studies import execute, paper, pipeline, plan, stability, throughput
+from studies.machine import cpu_model
 
 EGN = ("hepn", "epn", "hpn")
 STUDY_FILES = {
@@ -36,14 +41,16 @@ STUDY_FILES = {
 }
 
 
-def _own_rate(spec, root) -> float | None:
-    """The run's latest measured training rate (member-env-steps/s), if it has trained."""
+def _own_rate(spec, root) -> tuple[float, str] | None:
+    """The run's latest measured training rate (member-env-steps/s) and the device string it
+    was measured on, if it has trained."""
     path = os.path.join(spec.directory(root), "timing.json")
     if not os.path.exists(path):
         return None
     with open(path) as f:
         sessions = json.load(f)["sessions"]
-    rates = [s["member_env_steps_per_s"] for s in sessions if s.get("member_env_steps_per_s")]
+    rates = [(s["member_env_steps_per_s"], s.get("device", ""))
+             for s in sessions if s.get("member_env_steps_per_s")]
     return rates[-1] if rates else None
 
 
@@ -52,22 +59,35 @@ def _scale(method: str, rate: float, from_n: int, to_n: int) -> float:
     return rate * (from_n / to_n) ** alpha
 
 
-def _rate(spec, root, measured: dict, trained: dict) -> tuple[float | None, str]:
+def _median(xs: list[float]) -> float:
+    xs = sorted(xs)
+    return xs[len(xs) // 2]
+
+
+def _rate(spec, root, measured: dict, trained: dict, cpu: str) -> tuple[float | None, str]:
     """Its own rate; else the median rate of the same method's trained runs (any task, scaled
-    to its N); else the short pinned-core throughput (pessimistic: one core), scaled to its N."""
+    to its N) measured on this CPU, else on any CPU; else the short pinned-core throughput
+    (pessimistic: one core), scaled to its N."""
     own = _own_rate(spec, root)
     if own:
-        return own, "run"
-    same = sorted(_scale(spec.method, r, n, spec.num_agents) for n, r in trained.get(spec.method, []))
-    if same:
-        return same[len(same) // 2], "method's runs"
+        return own[0], "run"
+    runs = trained.get(spec.method, [])
+    here = [_scale(spec.method, r, n, spec.num_agents) for n, r, dev in runs if f"({cpu})" in dev]
+    if here:
+        return _median(here), "method's runs, this CPU"
+    if runs:
+        return _median([_scale(spec.method, r, n, spec.num_agents) for n, r, _ in runs]), \
+            "method's runs"
     m = measured.get(spec.method)
     if m is None:
         return None, ""
     return _scale(spec.method, m["member_env_steps_per_s"], 10, spec.num_agents), "throughput"
 
 
-def plan_rows(root: str, scale: str = "paper", workers: int = 1) -> list[dict]:
+def plan_rows(root: str, scale: str = "paper", workers: int = 1,
+              cpu: str | None = None) -> list[dict]:
+    """``cpu``: the CPU whose measured rates are preferred (default: this machine's)."""
+    cpu = cpu_model() if cpu is None else cpu
     measured = throughput.load(root)
     queue = [it for it in pipeline.items(pipeline.stages_for("all", plan.TASKS), scale)
              if it.kind == "train"]
@@ -75,14 +95,14 @@ def plan_rows(root: str, scale: str = "paper", workers: int = 1) -> list[dict]:
     for it in queue:
         r = _own_rate(it.spec, root)
         if r:
-            trained.setdefault(it.spec.method, []).append((it.spec.num_agents, r))
+            trained.setdefault(it.spec.method, []).append((it.spec.num_agents, *r))
     free = [0.0] * workers
     rows = []
     for it in queue:
         spec = it.spec
         st = execute.status(spec, root)
         members = len(spec.members())
-        rate, source = _rate(spec, root, measured, trained)
+        rate, source = _rate(spec, root, measured, trained, cpu)
         left = max(0, st["target"] - st["env_steps"]) * members
         hours = left / rate / 3600 if rate else None
         start = None
@@ -202,6 +222,9 @@ def write(root: str, path: str, scale: str = "paper") -> str:
          + f" member-env-steps/s (device: {next(iter(measured.values()))['device']}, "
            f"measured {next(iter(measured.values()))['measured']}).\n") if measured else
         "Throughput not measured yet.\n",
+        f"A run's rate is its own last measured one (*run*); for a run not started, the median of "
+        f"its method's runs on this CPU ({cpu_model()}), else on any CPU, scaled to its N; else "
+        "the short throughput above (module docstring of `experiments/studies/results_md.py`).\n",
         _plan_md(rows),
         "## Results per study (ours next to the paper)\n",
     ]
