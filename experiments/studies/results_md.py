@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from statistics import median_high
 
 from studies import execute, paper, pipeline, plan, stability, throughput
 from studies.machine import cpu_model
@@ -59,25 +60,18 @@ def _scale(method: str, rate: float, from_n: int, to_n: int) -> float:
     return rate * (from_n / to_n) ** alpha
 
 
-def _median(xs: list[float]) -> float:
-    xs = sorted(xs)
-    return xs[len(xs) // 2]
-
-
-def _rate(spec, root, measured: dict, trained: dict, cpu: str) -> tuple[float | None, str]:
-    """Its own rate; else the median rate of the same method's trained runs (any task, scaled
-    to its N) measured on this CPU, else on any CPU; else the short pinned-core throughput
-    (pessimistic: one core), scaled to its N."""
-    own = _own_rate(spec, root)
+def _rate(spec, own, measured: dict, trained: dict, cpu: str) -> tuple[float | None, str]:
+    """Its own rate (``own``, from ``_own_rate``); else the median rate of the same method's
+    trained runs (any task, scaled to its N) measured on this CPU, else on any CPU; else the short
+    pinned-core throughput (pessimistic: one core), scaled to its N."""
     if own:
         return own[0], "run"
     runs = trained.get(spec.method, [])
-    here = [_scale(spec.method, r, n, spec.num_agents) for n, r, dev in runs if f"({cpu})" in dev]
-    if here:
-        return _median(here), "method's runs, this CPU"
-    if runs:
-        return _median([_scale(spec.method, r, n, spec.num_agents) for n, r, _ in runs]), \
-            "method's runs"
+    here = [run for run in runs if f"({cpu})" in run[2]]
+    for pool, source in ((here, "method's runs, this CPU"), (runs, "method's runs")):
+        if pool:
+            scaled = [_scale(spec.method, r, n, spec.num_agents) for n, r, _ in pool]
+            return median_high(scaled), source
     m = measured.get(spec.method)
     if m is None:
         return None, ""
@@ -91,18 +85,19 @@ def plan_rows(root: str, scale: str = "paper", workers: int = 1,
     measured = throughput.load(root)
     queue = [it for it in pipeline.items(pipeline.stages_for("all", plan.TASKS), scale)
              if it.kind == "train"]
+    own = {it.spec.run_id: _own_rate(it.spec, root) for it in queue}
     trained = {}
     for it in queue:
-        r = _own_rate(it.spec, root)
-        if r:
-            trained.setdefault(it.spec.method, []).append((it.spec.num_agents, *r))
+        if own[it.spec.run_id]:
+            rate, device = own[it.spec.run_id]
+            trained.setdefault(it.spec.method, []).append((it.spec.num_agents, rate, device))
     free = [0.0] * workers
     rows = []
     for it in queue:
         spec = it.spec
         st = execute.status(spec, root)
         members = len(spec.members())
-        rate, source = _rate(spec, root, measured, trained, cpu)
+        rate, source = _rate(spec, own[spec.run_id], measured, trained, cpu)
         left = max(0, st["target"] - st["env_steps"]) * members
         hours = left / rate / 3600 if rate else None
         start = None
