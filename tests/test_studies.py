@@ -103,6 +103,7 @@ def test_converged_and_checkpoint_measures():
     assert analysis.converged(y, total_updates=20) == pytest.approx(9.5)   # last 10% = 2 updates
     assert analysis.at_steps(x, y, 450) == pytest.approx(np.mean([0, 1, 2, 3]))
     assert np.isnan(analysis.at_steps(x, y, -1))
+    assert np.isnan(analysis.at_steps(x, y, 1200))    # not reached yet: no early value
     s = analysis.smooth(np.array([1.0, 3.0, np.nan, 5.0]), k=2)
     assert s.tolist() == [1.0, 2.0, 3.0, 5.0]
 

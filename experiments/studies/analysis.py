@@ -75,8 +75,10 @@ def converged(y: np.ndarray, total_updates: int) -> float:
 
 
 def at_steps(x: np.ndarray, y: np.ndarray, steps: float) -> float:
+    """Mean of the CHECKPOINT_WINDOW updates up to ``steps`` env steps; NaN when the curve has
+    not reached ``steps`` yet (a partial run), so an early checkpoint is never read too soon."""
     idx = np.nonzero(x <= steps)[0]
-    if not idx.size:
+    if not idx.size or x[-1] < steps:
         return float("nan")
     i = idx[-1]
     window = y[max(0, i - CHECKPOINT_WINDOW + 1): i + 1]

@@ -266,7 +266,10 @@ def report_sensitivity(root, tasks, scale):
         _plot(_curves({"hepn": summ}, label_by_coef=True),
               os.path.join(base, f"curves_{task}.png"), f"{paper.TASK_NAMES[task]}: HEPN sweep")
         for i, c in enumerate(spec.coefs):
-            table.append([paper.TASK_NAMES[task], f"{c:g}", an.fmt(*stats["early"][i], 1),
+            done_steps = summ["status"]["env_steps"]
+            early_cell = (an.fmt(*stats["early"][i], 1) if done_steps >= early
+                          else f"not reached yet ({done_steps / 1000:.0f}k)")
+            table.append([paper.TASK_NAMES[task], f"{c:g}", early_cell,
                           an.fmt(*stats["final"][i], 1) + _flag(summ["status"])])
     an.write_csv(os.path.join(base, "sensitivity.csv"), csv_rows)
     with open(os.path.join(base, "fig5.md"), "w") as f:
