@@ -265,8 +265,8 @@ def report_sensitivity(root, tasks, scale):
                       [f"{c:g}" for c in spec.coefs])
         _plot(_curves({"hepn": summ}, label_by_coef=True),
               os.path.join(base, f"curves_{task}.png"), f"{paper.TASK_NAMES[task]}: HEPN sweep")
+        done_steps = summ["status"]["env_steps"]
         for i, c in enumerate(spec.coefs):
-            done_steps = summ["status"]["env_steps"]
             early_cell = (an.fmt(*stats["early"][i], 1) if done_steps >= early
                           else f"not reached yet ({done_steps / 1000:.0f}k)")
             table.append([paper.TASK_NAMES[task], f"{c:g}", early_cell,
