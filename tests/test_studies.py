@@ -9,7 +9,7 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 
-from studies import analysis, execute, machine, pipeline, plan, results_md, stability  # noqa: E402
+from studies import analysis, execute, machine, pipeline, plan, report, results_md, stability  # noqa: E402
 
 
 def test_every_method_of_a_study_gets_the_same_budget_seeds_and_hparams():
@@ -106,6 +106,20 @@ def test_converged_and_checkpoint_measures():
     assert np.isnan(analysis.at_steps(x, y, 1200))    # not reached yet: no early value
     s = analysis.smooth(np.array([1.0, 3.0, np.nan, 5.0]), k=2)
     assert s.tolist() == [1.0, 2.0, 3.0, 5.0]
+
+
+def test_a_cell_of_one_seed_runs_says_how_many_seeds_are_done():
+    def st(state, steps):
+        return {"state": state, "env_steps": steps, "target": 300}
+    member = {"converged": -1.0}
+    cell = report._cell({"members": {0: member},
+                         "status": report.merge_status([st("done", 300), st("new", 0),
+                                                        st("new", 0)])})[0]
+    assert cell.endswith("(n=1) (partial: 1 of 3 seeds done)")
+    assert report.merge_status([st("done", 300)] * 3)["state"] == "done"
+    assert report.merge_status([st("new", 0)] * 3)["env_steps"] == 0          # not run
+    assert report.merge_status([st("done", 300), st("failed", 10)])["state"] == "failed"
+    assert report.merge_status([st("partial", 100)]) == st("partial", 100)    # one run: as is
 
 
 def test_lock_is_exclusive_and_stale_locks_are_taken_over(tmp_path):

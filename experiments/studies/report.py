@@ -46,9 +46,25 @@ def _flag(st: dict) -> str:
         return ""
     if st["state"] == "failed":
         return f" (FAILED: {st.get('reason', '')[:80]})"
+    if "seeds_done" in st:
+        return f" (partial: {st['seeds_done']} of {st['seeds']} seeds done)"
     if st["env_steps"] == 0:
         return " (not run)"
     return f" (partial: {st['env_steps'] / 1000:.0f}k of {st['target'] / 1000:.0f}k)"
+
+
+def merge_status(states: list[dict]) -> dict:
+    """One status for a table cell that merges one-seed runs (the N = 30 runs)."""
+    failed = next((s for s in states if s["state"] == "failed"), None)
+    if failed is not None:
+        return failed
+    done = sum(s["state"] == "done" for s in states)
+    started = [s for s in states if s["state"] == "done" or s["env_steps"] > 0]
+    if len(states) == 1 or done == len(states) or not started:
+        return states[0]
+    return {"state": "partial", "seeds_done": done, "seeds": len(states),
+            "env_steps": sum(s["env_steps"] for s in states),
+            "target": sum(s["target"] for s in states)}
 
 
 def _cell(summary: dict, key: str = "converged", digits: int = 1) -> tuple[str, float, float, int]:
@@ -297,10 +313,7 @@ def report_agents(root, tasks, scale):
         g["states"].append(summ["status"])
     cells = {}
     for key, g in groups.items():
-        states = g["states"]
-        worst = next((s for s in states if s["state"] == "failed"), None) or \
-            next((s for s in states if s["state"] != "done"), None) or states[0]
-        cells[key] = _cell({"members": g["members"], "status": worst})
+        cells[key] = _cell({"members": g["members"], "status": merge_status(g["states"])})
     an.write_csv(os.path.join(base, "table2.csv"), csv_rows)
     counts = sorted({s.num_agents for _, s in specs})
     rows = []
