@@ -332,3 +332,13 @@ def test_plan_prefers_the_rates_measured_on_this_cpu(tmp_path):
     other = {r["run"]: r for r in results_md.plan_rows(root, cpu="CPU C")}
     assert other[n20.run_id]["rate_source"] == "method's runs"
     assert other[n20.run_id]["rate"] == pytest.approx(500.0 * 0.5 ** 1.75)  # median of 3
+    # runs at the nearest N win: the N-scaling is too rough to carry N = 30 rates back to N = 10
+    n30 = next(sp for _, sp in plan.runs_for("agents") if sp.method == "hepn" and sp.num_agents == 30)
+    os.makedirs(n30.directory(root))
+    with open(os.path.join(n30.directory(root), "timing.json"), "w") as f:
+        json.dump({"sessions": [{"device": "cpu:cpu x1 on vm (CPU A), 2 cores", "wall_s": 60.0,
+                                 "member_env_steps_per_s": 200.0}]}, f)
+    runs = {r["run"]: r for r in results_md.plan_rows(root, cpu="CPU A")}
+    full = next(sp for _, sp in plan.runs_for("fullbudget") if sp.method == "hepn")
+    assert runs[full.run_id]["rate"] == 1000.0                             # N = 10, unscaled
+    assert runs[n20.run_id]["rate"] == pytest.approx(200.0 * 1.5 ** 1.75)  # N = 30 is nearer 20

@@ -8,7 +8,8 @@ verbatim. So RESULTS.md never claims a number that is not in a result file; reru
 The compute plan simulates the queue: the issue's priority order, ``workers`` workers (default
 one, as ``reproduce.py`` runs) taking the next unfinished run when free, each run's time = its
 remaining member-env-steps / its rate. A rate is the run's own measured rate when it has one,
-else the median measured rate of the same method's trained runs (any task) on this machine's CPU
+else the median measured rate of the same method's trained runs (any task) at the nearest N on
+this machine's CPU
 (``timing.json`` names it since session 20: the 2-core VMs change, and HEPN trains ~2.4x faster on
 one than on the other), else the median over the same method's runs on any CPU, else the short
 pinned-core throughput of its method (``results/throughput/``); the last three are scaled to the
@@ -20,6 +21,7 @@ program vmaps: on one CPU an 18-member sweep measured 1.2-1.6x the member-env-st
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from statistics import median_high
@@ -62,14 +64,17 @@ def _scale(method: str, rate: float, from_n: int, to_n: int) -> float:
 
 def _rate(spec, own, measured: dict, trained: dict, cpu: str) -> tuple[float | None, str]:
     """Its own rate (``own``, from ``_own_rate``); else the median rate of the same method's
-    trained runs (any task, scaled to its N) measured on this CPU, else on any CPU; else the short
+    trained runs (any task) at the N nearest its N, scaled to it, measured on this CPU, else on
+    any CPU; else the short
     pinned-core throughput (pessimistic: one core), scaled to its N."""
     if own:
         return own[0], "run"
     runs = trained.get(spec.method, [])
     here = [run for run in runs if f"({cpu})" in run[2]]
     for pool, source in ((here, "method's runs, this CPU"), (runs, "method's runs")):
-        if pool:
+        if pool:       # the runs nearest its N: the N-scaling is only a rough calibration
+            gap = {n: abs(math.log(n / spec.num_agents)) for n, _, _ in pool}
+            pool = [run for run in pool if gap[run[0]] == min(gap.values())]
             scaled = [_scale(spec.method, r, n, spec.num_agents) for n, r, _ in pool]
             return median_high(scaled), source
     m = measured.get(spec.method)
