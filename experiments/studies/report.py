@@ -59,7 +59,7 @@ def merge_status(states: list[dict]) -> dict:
     if failed is not None:
         return failed
     done = sum(s["state"] == "done" for s in states)
-    started = [s for s in states if s["state"] == "done" or s["env_steps"] > 0]
+    started = any(s["state"] == "done" or s["env_steps"] > 0 for s in states)
     if len(states) == 1 or done == len(states) or not started:
         return states[0]
     return {"state": "partial", "seeds_done": done, "seeds": len(states),

@@ -9,9 +9,8 @@ The compute plan simulates the queue: the issue's priority order, ``workers`` wo
 one, as ``reproduce.py`` runs) taking the next unfinished run when free, each run's time = its
 remaining member-env-steps / its rate. A rate is the run's own measured rate when it has one,
 else the median measured rate of the same method's trained runs (any task) at the nearest N on
-this machine's CPU
-(``timing.json`` names it since session 20: the 2-core VMs change, and HEPN trains ~2.4x faster on
-one than on the other), else the median over the same method's runs on any CPU, else the short
+this machine's CPU (``timing.json`` names it since session 20: the 2-core VMs change, and HEPN
+trains ~2.4x faster on one than on the other), else the median over the same method's runs on any CPU, else the short
 pinned-core throughput of its method (``results/throughput/``); the last three are scaled to the
 run's N by (N0 / N) ** a, with a = 1.75 for the EGN-based methods and 1.2 for the others (the CPU
 calibration's N = 10 -> 30 cost ratios). Rates are per member and ignore how many members a
@@ -65,8 +64,7 @@ def _scale(method: str, rate: float, from_n: int, to_n: int) -> float:
 def _rate(spec, own, measured: dict, trained: dict, cpu: str) -> tuple[float | None, str]:
     """Its own rate (``own``, from ``_own_rate``); else the median rate of the same method's
     trained runs (any task) at the N nearest its N, scaled to it, measured on this CPU, else on
-    any CPU; else the short
-    pinned-core throughput (pessimistic: one core), scaled to its N."""
+    any CPU; else the short pinned-core throughput (pessimistic: one core), scaled to its N."""
     if own:
         return own[0], "run"
     runs = trained.get(spec.method, [])
