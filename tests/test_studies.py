@@ -122,6 +122,17 @@ def test_a_cell_of_one_seed_runs_says_how_many_seeds_are_done():
     assert report.merge_status([st("partial", 100)]) == st("partial", 100)    # one run: as is
 
 
+def test_a_cell_of_one_seed_runs_averages_the_done_seeds_only():
+    done, half, new = ({"state": "done"}, {0: {"converged": -10.0}}), \
+        ({"state": "partial"}, {0: {"converged": -50.0}}), ({"state": "new"}, {})
+    cell = report.merged_members([done, half, new])
+    assert [m["converged"] for m in cell.values()] == [-10.0]
+    both = report.merged_members([done, done])
+    assert [m["converged"] for m in both.values()] == [-10.0, -10.0]
+    # before any seed is done, the cell shows the unfinished runs' progress
+    assert [m["converged"] for m in report.merged_members([half, new]).values()] == [-50.0]
+
+
 def test_lock_is_exclusive_and_stale_locks_are_taken_over(tmp_path):
     d = str(tmp_path / "run")
     assert execute.acquire(d)

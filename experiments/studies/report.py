@@ -67,6 +67,18 @@ def merge_status(states: list[dict]) -> dict:
             "target": sum(s["target"] for s in states)}
 
 
+def merged_members(runs: list[tuple[dict, dict]]) -> dict:
+    """Members of a cell that merges one-seed runs, given as (status, members) pairs.
+
+    Once any seed is done, the cell averages the done seeds only: a run stopped half-way has a
+    lower return than a converged one, and mixing the two would move the mean with the queue.
+    Until then it shows the progress of the unfinished runs.
+    """
+    done = [mems for st, mems in runs if st["state"] == "done"]
+    chosen = done if done else [mems for _, mems in runs]
+    return {i: m for i, m in enumerate(m for mems in chosen for m in mems.values())}
+
+
 def _cell(summary: dict, key: str = "converged", digits: int = 1) -> tuple[str, float, float, int]:
     vals = [m[key] for m in summary["members"].values()]
     mean, std, n = an.mean_std(vals)
@@ -302,18 +314,17 @@ def report_agents(root, tasks, scale):
     groups, csv_rows = {}, []
     for m, spec in specs:          # N = 30 runs are one run per seed: merge them per cell
         summ = run_summary(spec, root)
-        g = groups.setdefault((spec.task, spec.num_agents, m), {"members": {}, "states": []})
+        g = groups.setdefault((spec.task, spec.num_agents, m), [])
         for mem in summ["members"].values():
-            g["members"][len(g["members"])] = mem
             csv_rows.append({"task": spec.task, "num_agents": spec.num_agents, "method": m,
                              "run": spec.run_id, "seed": mem["seed"],
                              "converged_return": mem["converged"],
                              "env_steps": int(mem["env_steps"]),
                              "state": summ["status"]["state"]})
-        g["states"].append(summ["status"])
-    cells = {}
-    for key, g in groups.items():
-        cells[key] = _cell({"members": g["members"], "status": merge_status(g["states"])})
+        g.append((summ["status"], summ["members"]))
+    cells = {key: _cell({"members": merged_members(g),
+                         "status": merge_status([st for st, _ in g])})
+             for key, g in groups.items()}
     an.write_csv(os.path.join(base, "table2.csv"), csv_rows)
     counts = sorted({s.num_agents for _, s in specs})
     rows = []
