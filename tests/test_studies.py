@@ -122,6 +122,18 @@ def test_a_cell_of_one_seed_runs_says_how_many_seeds_are_done():
     assert report.merge_status([st("partial", 100)]) == st("partial", 100)    # one run: as is
 
 
+def test_tail_ratio_sums_the_converged_window_against_brute_force():
+    rng = np.random.default_rng(0)
+    num, den = rng.integers(0, 5, 40).astype(float), rng.integers(1, 20, 40).astype(float)
+    k = int(np.ceil(analysis.FINAL_FRACTION * 95))
+    assert analysis.tail_ratio(num, den, 95) == pytest.approx(num[-k:].sum() / den[-k:].sum())
+    den[-k:] = 0.0
+    assert np.isnan(analysis.tail_ratio(num, den, 95))        # no finished episode: no rate
+    num[-1] = np.nan
+    den[-1] = 2.0
+    assert np.isnan(analysis.tail_ratio(num, den, 95))        # NaN rows are skipped
+
+
 def test_a_cell_of_one_seed_runs_averages_the_done_seeds_only():
     done, half, new = ({"state": "done"}, {0: {"converged": -10.0}}), \
         ({"state": "partial"}, {0: {"converged": -50.0}}), ({"state": "new"}, {})
@@ -178,6 +190,17 @@ def test_status_and_results_md_of_an_empty_store(tmp_path):
     assert "0 of" in text and "Not run yet" in text and "not measured" in text
     spec2 = execute.spec_from_json(execute.spec_to_json(spec))
     assert spec2 == spec
+
+
+def test_results_md_shows_a_study_table_and_its_companion(tmp_path):
+    agents = tmp_path / "agents"
+    agents.mkdir()
+    (agents / "table2.md").write_text("# Table 2 title\n\n| a |\n|---|\n| t2-body |\n")
+    text = open(results_md.write(str(tmp_path), str(tmp_path / "RESULTS.md"))).read()
+    assert "t2-body" in text and "Table 2 title" not in text
+    (agents / "captures_pursuit.md").write_text("# Pursuit captures\n\n| b |\n|---|\n| cap-body |\n")
+    text = open(results_md.write(str(tmp_path), str(tmp_path / "RESULTS.md"))).read()
+    assert text.index("t2-body") < text.index("**Pursuit captures**") < text.index("cap-body")
 
 
 def test_stability_counts_spiking_updates_per_member(tmp_path):

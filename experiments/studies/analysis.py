@@ -74,6 +74,16 @@ def converged(y: np.ndarray, total_updates: int) -> float:
     return float(np.mean(tail)) if tail.size else float("nan")
 
 
+def tail_ratio(num: np.ndarray, den: np.ndarray, total_updates: int) -> float:
+    """sum(num) / sum(den) over the last FINAL_FRACTION of the budget's updates, the window of
+    :func:`converged` (e.g. captures per finished episode); NaN when nothing was counted."""
+    k = max(1, int(math.ceil(FINAL_FRACTION * total_updates)))
+    n, d = num[-k:], den[-k:]
+    ok = np.isfinite(n) & np.isfinite(d)
+    total = float(np.sum(d[ok]))
+    return float(np.sum(n[ok])) / total if total > 0 else float("nan")
+
+
 def at_steps(x: np.ndarray, y: np.ndarray, steps: float) -> float:
     """Mean of the CHECKPOINT_WINDOW updates up to ``steps`` env steps; NaN when the curve has
     not reached ``steps`` yet (a partial run), so an early checkpoint is never read too soon."""

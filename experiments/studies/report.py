@@ -26,17 +26,23 @@ def run_summary(spec, root) -> dict:
     """Per-member converged/AUC/final-eval numbers of one run, plus its status."""
     rows, evals = _run_rows(spec, root)
     st = execute.status(spec, root)
-    total_updates = spec.config().num_updates
+    cfg = spec.config()
+    total_updates = cfg.num_updates
     out = {"status": st, "members": {}}
     series = an.member_series(rows)
     ev = an.member_series(evals, "eval_return")
+    caps = an.member_series(rows, "env/captures")        # Pursuit only: captures per env step
+    episodes = an.member_series(rows, "episodes_done")
     for m, (x, y, seed, coef) in series.items():
         e = ev.get(m)
+        rate = (an.tail_ratio(caps[m][1] * cfg.batch_steps, episodes[m][1], total_updates)
+                if m in caps and m in episodes else float("nan"))
         out["members"][m] = {
             "seed": seed, "coef": coef, "env_steps": float(x[-1]) if x.size else 0.0,
             "converged": an.converged(y, total_updates),
             "auc": float(np.nanmean(y)) if np.isfinite(y).any() else float("nan"),
             "final_eval": float(e[1][-1]) if e is not None and e[1].size else float("nan"),
+            "capture_rate": rate,
             "x": x, "y": y}
     return out
 
@@ -204,6 +210,7 @@ def report_main(root, tasks, scale):
                 final_rows.append({"task": task, "method": m, "seed": mem["seed"],
                                    "env_steps": int(mem["env_steps"]),
                                    "converged_return": mem["converged"],
+                                   "capture_rate": mem["capture_rate"],
                                    "mean_return_over_run": mem["auc"],
                                    "final_eval_return": mem["final_eval"],
                                    "state": summ["status"]["state"]})
@@ -319,6 +326,7 @@ def report_agents(root, tasks, scale):
             csv_rows.append({"task": spec.task, "num_agents": spec.num_agents, "method": m,
                              "run": spec.run_id, "seed": mem["seed"],
                              "converged_return": mem["converged"],
+                             "capture_rate": mem["capture_rate"],
                              "env_steps": int(mem["env_steps"]),
                              "state": summ["status"]["state"]})
         g.append((summ["status"], summ["members"]))
@@ -343,6 +351,28 @@ def report_agents(root, tasks, scale):
         f.write("# Number of agents (paper Table 2): converged return, ours / paper\n\n")
         f.write(an.markdown(["task", "N"] + [paper.METHOD_NAMES[m] for m in plan.MAIN_METHODS],
                             rows))
+    if "pursuit" in tasks:
+        _write_captures(base, groups, counts)
+
+
+def _write_captures(base, groups, counts):
+    """Pursuit's captures per finished episode in the converged window, next to Table 2: the
+    return (nearest pursuer's capped distance) rises with N for everyone, captures do not."""
+    rows = []
+    for n in counts:
+        cells = []
+        for m in plan.MAIN_METHODS:
+            g = groups.get(("pursuit", n, m), [])
+            pct = {i: {"pct": 100.0 * mem["capture_rate"]}
+                   for i, mem in merged_members(g).items()}
+            cells.append(_cell({"members": pct, "status": merge_status([st for st, _ in g])},
+                               "pct")[0] if g else "not run")
+        rows.append([n] + cells)
+    with open(os.path.join(base, "captures_pursuit.md"), "w") as f:
+        f.write("# Pursuit: % of finished episodes that end in a capture (last 10% of updates)\n\n"
+                "Training episodes of the agent-count runs; mean ± std over seeds. The paper "
+                "reports no capture rate.\n\n")
+        f.write(an.markdown(["N"] + [paper.METHOD_NAMES[m] for m in plan.MAIN_METHODS], rows))
 
 
 def _last_rate(spec, root):

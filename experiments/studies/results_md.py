@@ -33,7 +33,7 @@ STUDY_FILES = {
     "main": ("table.md", ["fig3_{t}.png", "fig3_{t}_eval.png", "episode_{t}_hepn.gif"]),
     "ablation": ("table1.md", ["table1_{t}.png"]),
     "sensitivity": ("fig5.md", ["fig5_{t}.png", "curves_{t}.png"]),
-    "agents": ("table2.md", ["table2_{t}.png"]),
+    "agents": (("table2.md", "captures_pursuit.md"), ["table2_{t}.png"]),
     "behaviour": ("table3.md", ["table3_{t}.png"]),
     "transfer": ("transfer.md", ["transfer_{t}.png"]),
     "references": ("table.md", []),
@@ -155,13 +155,15 @@ def _study_section(study: str, root: str, rel: str) -> str:
     base = os.path.join(root, study)
     claim = paper.CLAIMS.get(study, BEYOND.get(study, ""))
     out = [f"### {study}\n", f"Paper: {claim}\n"]
-    path = os.path.join(base, table)
-    if os.path.exists(path):
-        with open(path) as f:
-            body = f.read().split("\n", 1)[1].strip()   # drop the file's own title
-        out.append(body + "\n")
-    else:
-        out.append("*Not run yet: no table.*\n")
+    tables = (table,) if isinstance(table, str) else table
+    for i, name in enumerate(tables):     # the study's table, then any companion tables
+        path = os.path.join(base, name)
+        if os.path.exists(path):
+            with open(path) as f:
+                title, body = f.read().split("\n", 1)
+            out.append((f"**{title.lstrip('# ')}**\n\n" if i else "") + body.strip() + "\n")
+        elif not i:
+            out.append("*Not run yet: no table.*\n")
     shown = []
     for t in plan.TASKS:
         for pattern in figs:
