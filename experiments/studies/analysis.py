@@ -66,10 +66,14 @@ def member_series(rows: list[dict], y: str = "episode_return") -> dict:
     return out
 
 
+def _final_window(total_updates: int) -> int:
+    """How many updates the last FINAL_FRACTION of the budget spans (at least one)."""
+    return max(1, int(math.ceil(FINAL_FRACTION * total_updates)))
+
+
 def converged(y: np.ndarray, total_updates: int) -> float:
     """Mean over the last FINAL_FRACTION of the budget's updates (NaN-aware)."""
-    k = max(1, int(math.ceil(FINAL_FRACTION * total_updates)))
-    tail = y[-k:]
+    tail = y[-_final_window(total_updates):]
     tail = tail[np.isfinite(tail)]
     return float(np.mean(tail)) if tail.size else float("nan")
 
@@ -77,7 +81,7 @@ def converged(y: np.ndarray, total_updates: int) -> float:
 def tail_ratio(num: np.ndarray, den: np.ndarray, total_updates: int) -> float:
     """sum(num) / sum(den) over the last FINAL_FRACTION of the budget's updates, the window of
     :func:`converged` (e.g. captures per finished episode); NaN when nothing was counted."""
-    k = max(1, int(math.ceil(FINAL_FRACTION * total_updates)))
+    k = _final_window(total_updates)
     n, d = num[-k:], den[-k:]
     ok = np.isfinite(n) & np.isfinite(d)
     total = float(np.sum(d[ok]))

@@ -85,6 +85,12 @@ def merged_members(runs: list[tuple[dict, dict]]) -> dict:
     return {i: m for i, m in enumerate(m for mems in chosen for m in mems.values())}
 
 
+def _group_cell(runs: list[tuple[dict, dict]], key: str = "converged", scale: float = 1.0):
+    """:func:`_cell` of a cell merged from (status, members) pairs of one-seed runs."""
+    members = {i: {key: scale * m[key]} for i, m in merged_members(runs).items()}
+    return _cell({"members": members, "status": merge_status([st for st, _ in runs])}, key)
+
+
 def _cell(summary: dict, key: str = "converged", digits: int = 1) -> tuple[str, float, float, int]:
     vals = [m[key] for m in summary["members"].values()]
     mean, std, n = an.mean_std(vals)
@@ -330,9 +336,7 @@ def report_agents(root, tasks, scale):
                              "env_steps": int(mem["env_steps"]),
                              "state": summ["status"]["state"]})
         g.append((summ["status"], summ["members"]))
-    cells = {key: _cell({"members": merged_members(g),
-                         "status": merge_status([st for st, _ in g])})
-             for key, g in groups.items()}
+    cells = {key: _group_cell(g) for key, g in groups.items()}
     an.write_csv(os.path.join(base, "table2.csv"), csv_rows)
     counts = sorted({s.num_agents for _, s in specs})
     rows = []
@@ -362,11 +366,8 @@ def _write_captures(base, groups, counts):
     for n in counts:
         cells = []
         for m in plan.MAIN_METHODS:
-            g = groups.get(("pursuit", n, m), [])
-            pct = {i: {"pct": 100.0 * mem["capture_rate"]}
-                   for i, mem in merged_members(g).items()}
-            cells.append(_cell({"members": pct, "status": merge_status([st for st, _ in g])},
-                               "pct")[0] if g else "not run")
+            g = groups.get(("pursuit", n, m))
+            cells.append(_group_cell(g, "capture_rate", scale=100.0)[0] if g else "not run")
         rows.append([n] + cells)
     with open(os.path.join(base, "captures_pursuit.md"), "w") as f:
         f.write("# Pursuit: % of finished episodes that end in a capture (last 10% of updates)\n\n"
