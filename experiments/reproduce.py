@@ -53,7 +53,9 @@ def parse(argv=None):
                          "'park' (unfinished runs' latest checkpoints to git-kept parked/), "
                          "'throughput' (short measured rate of every method) or 'references' "
                          "(scripted reference policies under the evaluation protocol)")
-    ap.add_argument("--tasks", nargs="+", default=list(plan.TASKS), choices=list(plan.TASKS))
+    ap.add_argument("--tasks", nargs="+", default=None, choices=list(plan.TASKS),
+                    help="default: the tasks the study covers (pipeline.PRIORITY; variants: "
+                         "rendezvous, fullbudget: pursuit and collection), else all three")
     ap.add_argument("--scale", default="paper", choices=list(plan.SCALES))
     ap.add_argument("--root", default=DEFAULT_ROOT, help="results folder")
     ap.add_argument("--workers", type=int, default=1, help="worker processes (one per core)")
@@ -65,7 +67,10 @@ def parse(argv=None):
     ap.add_argument("--plan", action="store_true", help="list the queue and its state, no work")
     ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--deadline", type=float, default=None, help=argparse.SUPPRESS)
-    return ap.parse_args(argv)
+    a = ap.parse_args(argv)
+    if a.tasks is None:
+        a.tasks = pipeline.default_tasks(a.study)
+    return a
 
 
 THROUGHPUT_SPLIT = (("hepn", "mlp", "graphsage"), ("epn", "hpn", "esp", "gcs"))

@@ -68,6 +68,19 @@ def test_variants_differ_from_the_main_hepn_run_only_in_their_net_settings():
             assert execute.spec_from_json(execute.spec_to_json(spec)) == spec   # worker hand-off
 
 
+def test_a_study_command_defaults_to_the_tasks_the_study_covers():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "reproduce", os.path.join(os.path.dirname(__file__), "..", "experiments", "reproduce.py"))
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    assert reproduce.parse(["variants", "--report-only"]).tasks == ["rendezvous"]
+    assert reproduce.parse(["fullbudget"]).tasks == ["pursuit", "collection"]
+    for study in ("all", "main", "agents", "results", "park"):
+        assert reproduce.parse([study]).tasks == list(plan.TASKS)
+    assert reproduce.parse(["variants", "--tasks", "pursuit"]).tasks == ["pursuit"]
+
+
 def test_runs_are_shared_between_studies():
     main = {m: s.run_id for m, s in plan.runs_for("main", ["rendezvous"])}
     abl = {m: s.run_id for m, s in plan.runs_for("ablation", ["rendezvous"])}
@@ -238,6 +251,55 @@ def test_cached_evaluation_is_redone_when_the_run_was_retrained(tmp_path):
     (run / "actors" / "seed0" / "actor.msgpack").write_bytes(b"retrained policy")
     rows, _, new = evalreport._cached(cache, compute, evalreport.actors_fingerprint(str(run)))
     assert new and rows[0]["eval_return"] == -2.0
+
+
+def _fake_done_run(spec, root, evals: dict):
+    """A finished run (summary + one exported actor) with its evaluations already cached:
+    ``evals`` = {cache path: rows}."""
+    from studies import evalreport
+    d = spec.directory(root)
+    os.makedirs(os.path.join(d, "actors", "seed0"))
+    with open(os.path.join(d, "actors", "seed0", "actor.msgpack"), "wb") as f:
+        f.write(spec.run_id.encode())
+    target = spec.config().num_updates * spec.config().batch_steps
+    with open(os.path.join(d, "summary.json"), "w") as f:
+        json.dump({"env_steps": target, "actors": ["seed0"]}, f)
+    for path, rows in evals.items():
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as f:
+            json.dump({"rows": rows, "wall_s": 1.0,
+                       "fingerprint": evalreport.actors_fingerprint(d)}, f)
+
+
+def test_pursuit_capture_share_of_the_evaluations_is_tabled(tmp_path):
+    from studies import evalreport
+    root = str(tmp_path)
+    share = {"hepn": (0.25, 0.0625), "graphsage": (0.0, 0.5)}   # per seed, per method
+
+    def rows(m, n=10):
+        return [{"seed": s, "num_agents": n, "eval_return": -1.0, "eval/d_min_mean": 2.0,
+                 "eval/d_max_mean": 3.0, "eval/d_mean_mean": 2.5,
+                 "eval_terminated": share.get(m, (0.0, 0.0))[s] * n / 10} for s in (0, 1)]
+
+    for m, spec in plan.runs_for("behaviour", ["pursuit"], "paper"):
+        if m == "gcs":
+            continue   # not run
+        evals = {os.path.join(root, "behaviour", "evals", f"{spec.run_id}.json"): rows(m)}
+        if m in plan.TRANSFER_METHODS:
+            evals.update({os.path.join(root, "transfer", "evals", f"{spec.run_id}-N{n}.json"):
+                          rows(m, n) for n in plan.transfer_counts("paper")})
+        _fake_done_run(spec, root, evals)
+    assert evalreport.behaviour(root, ["pursuit"], "paper") == 4.0   # cached, nothing evaluated
+    text = open(tmp_path / "behaviour" / "captures_pursuit.md").read()
+    assert "| HEPN | 15.6 ± 9.4 (n=2) | 25.0, 6.2 |" in text
+    assert "| GraphSAGE | 25.0 ± 25.0 (n=2) | 0.0, 50.0 |" in text
+    assert "| MLP | 0.0 ± 0.0 (n=2) | 0.0, 0.0 |" in text and "| GCS | not run |" in text
+    with open(tmp_path / "behaviour" / "table3.csv") as f:
+        head, first = f.readline().strip().split(","), f.readline().strip().split(",")
+    assert float(first[head.index("captured")]) == 0.25
+    evalreport.transfer(root, ["pursuit"], "paper")
+    text = open(tmp_path / "transfer" / "transfer.md").read().split("capture within")[1]
+    assert "| HEPN | 7.8 ± 4.7 (n=2) | 15.6 ± 9.4 (n=2) | 31.2 ± 18.8 (n=2) |" in text
 
 
 def test_a_killed_training_session_keeps_its_timing_and_resumes(tmp_path):

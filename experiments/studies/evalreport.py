@@ -58,7 +58,7 @@ def behaviour(root, tasks, scale, log_path=None) -> float:
     base = os.path.join(root, "behaviour")
     length, steps, episodes = _length(scale)
     spent, csv_rows, table = 0.0, [], []
-    values, missing = {}, {}
+    values, missing, captures = {}, {}, {}
     for task in tasks:
         for m, spec in plan.runs_for("behaviour", [task], scale):
             state = execute.status(spec, root)["state"]
@@ -77,9 +77,12 @@ def behaviour(root, tasks, scale, log_path=None) -> float:
             for r in rows:
                 csv_rows.append({"task": task, "method": m, "seed": r["seed"],
                                  "eval_return": r["eval_return"],
-                                 **{name: r.get(key, float("nan")) for name, key in cols}})
+                                 **{name: r.get(key, float("nan")) for name, key in cols},
+                                 **_captured(task, r)})
             values[(task, m)] = [an.mean_std([r.get(key, float("nan")) for r in rows])
                                  for _, key in cols]
+            if task == "pursuit":
+                captures[m] = rows
     an.write_csv(os.path.join(base, "table3.csv"), csv_rows)
     for m in plan.MAIN_METHODS:
         row = [paper.METHOD_NAMES[m]]
@@ -100,6 +103,15 @@ def behaviour(root, tasks, scale, log_path=None) -> float:
                 "step; Pursuit: time averages of the nearest / farthest / mean pursuer-to-evader "
                 "distance; Collection: mean agent-to-nearest-pool distance at the step.\n\n")
         f.write(an.markdown(header, table))
+    if "pursuit" in tasks:
+        with open(os.path.join(base, "captures_pursuit.md"), "w") as f:
+            f.write(f"# Pursuit: % of the {length}-step evaluation episodes that end in a capture"
+                    f"\n\nThe episodes of Table 3 ({episodes} per seed, mean action); mean ± std "
+                    "over seeds, then each seed. The paper reports no capture rate.\n\n")
+            f.write(an.markdown(["model", "captured", "per seed"], [
+                [paper.METHOD_NAMES[m]] + (_capture_cell(captures[m]) if m in captures else
+                                           [missing.get(("pursuit", m), "not run"), ""])
+                for m in plan.MAIN_METHODS]))
     for task in tasks:
         cols = _columns(task, scale)
         series = {paper.METHOD_NAMES[m]: values[(task, m)] for m in plan.MAIN_METHODS
@@ -109,6 +121,18 @@ def behaviour(root, tasks, scale, log_path=None) -> float:
                          {k: [x[:2] for x in v] for k, v in series.items()},
                          f"{paper.TASK_NAMES[task]}: behaviour (Table 3)", "distance")
     return spent
+
+
+def _captured(task, row) -> dict:
+    """The CSV field of Pursuit's capture share (evaluate.CAPTURE_KEY); nothing for the others."""
+    return {"captured": row.get(ev.CAPTURE_KEY, float("nan"))} if task == "pursuit" else {}
+
+
+def _capture_cell(rows) -> list[str]:
+    """[mean ± std over the members, per member] of the capture share, in %."""
+    pct = [100.0 * r.get(ev.CAPTURE_KEY, float("nan")) for r in rows]
+    mean, std, n = an.mean_std(pct)
+    return [f"{an.fmt(mean, std, 1)} (n={n})", ", ".join(an.fmt(p, digits=1) for p in pct)]
 
 
 def _columns(task, scale):
@@ -125,19 +149,21 @@ def transfer(root, tasks, scale, log_path=None) -> float:
     base = os.path.join(root, "transfer")
     length, steps, episodes = _length(scale)
     counts = plan.transfer_counts(scale)
-    spent, csv_rows, table = 0.0, [], []
+    spent, csv_rows, table, captures = 0.0, [], [], []
     for task in tasks:
         series = {}
         for m, spec in plan.runs_for("transfer", [task], scale):
             state = execute.status(spec, root)["state"]
             if state != "done":
                 series[paper.METHOD_NAMES[m]] = [(float("nan"), float("nan"))] * len(counts)
-                table.append([paper.TASK_NAMES[task], paper.METHOD_NAMES[m]]
-                             + ["FAILED" if state == "failed" else "not run"] * len(counts))
+                cells = ["FAILED" if state == "failed" else "not run"] * len(counts)
+                table.append([paper.TASK_NAMES[task], paper.METHOD_NAMES[m]] + cells)
+                if task == "pursuit":
+                    captures.append([paper.METHOD_NAMES[m]] + cells)
                 continue
             d = spec.directory(root)
             fingerprint = actors_fingerprint(d)
-            cells, points = [], []
+            cells, points, captured = [], [], []
             for n in counts:
                 rows, dt, new = _cached(
                     os.path.join(base, "evals", f"{spec.run_id}-N{n}.json"),
@@ -151,12 +177,16 @@ def transfer(root, tasks, scale, log_path=None) -> float:
                     csv_rows.append({"task": task, "method": m, "trained_n": spec.num_agents,
                                      "eval_n": n, "seed": r["seed"], "eval_return": r["eval_return"],
                                      **{f"{name}": r.get(key, float("nan"))
-                                        for name, key in _columns(task, scale)}})
+                                        for name, key in _columns(task, scale)},
+                                     **_captured(task, r)})
+                captured.append(_capture_cell(rows)[0])
                 mean, std, _ = an.mean_std([r["eval_return"] for r in rows])
                 points.append((mean, std))
                 cells.append(an.fmt(mean, std, 1))
             series[paper.METHOD_NAMES[m]] = points
             table.append([paper.TASK_NAMES[task], paper.METHOD_NAMES[m]] + cells)
+            if task == "pursuit":
+                captures.append([paper.METHOD_NAMES[m]] + captured)
         an.line_chart(os.path.join(base, f"transfer_{task}.png"), counts, series,
                       f"{paper.TASK_NAMES[task]}: trained at N={counts[1]}, zero-shot",
                       "agents at evaluation", "eval return (200 steps, mean action)")
@@ -167,6 +197,10 @@ def transfer(root, tasks, scale, log_path=None) -> float:
                 f"retraining: return of the first 200 steps of {episodes} episodes per seed, "
                 "mean ± std over seeds.\n\n")
         f.write(an.markdown(["task", "method"] + [f"N={n}" for n in counts], table))
+        if captures:
+            f.write(f"\nPursuit: % of the same episodes that end in a capture within {length} "
+                    "steps, mean ± std over seeds.\n\n")
+            f.write(an.markdown(["method"] + [f"N={n}" for n in counts], captures))
     return spent
 
 

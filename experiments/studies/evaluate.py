@@ -11,6 +11,8 @@ Metric definitions (spec envs.md, paper Sec. 5.5): Rendezvous ``pairwise_distanc
 50/100/200; Pursuit the time averages over the episode of the nearest (``d_min``), farthest
 (``d_max``) and mean (``d_mean``) pursuer-to-evader distance (steps after a capture are not
 counted); Collection ``pool_dist`` (mean agent-to-nearest-pool distance) at steps 50/100/200.
+Pursuit also reports ``CAPTURE_KEY``: the share of the evaluation episodes that end in a capture
+within the evaluation length (a capture is Pursuit's only termination); the paper gives none.
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ BEHAVIOUR_COLUMNS = {
     "collection": [("50-step", "eval/pool_dist@50"), ("100-step", "eval/pool_dist@100"),
                    ("200-step", "eval/pool_dist@200")],
 }
+CAPTURE_KEY = "eval_terminated"
 
 
 def actor_folders(run_dir: str) -> list[str]:

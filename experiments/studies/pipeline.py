@@ -51,6 +51,13 @@ class Item:
         return self.spec.run_id if self.kind == "train" else f"{self.study}:{self.task}"
 
 
+def default_tasks(study: str) -> list[str]:
+    """The tasks ``study`` covers in :data:`PRIORITY` (all three for 'all' and the commands that
+    are not studies), in plan order."""
+    listed = {t for s, t in PRIORITY if s == study}
+    return [t for t in plan.TASKS if t in listed or not listed]
+
+
 def stages_for(study: str, tasks) -> list[tuple[str, str]]:
     if study == "all":
         return [s for s in PRIORITY if s[1] in tasks]

@@ -140,7 +140,9 @@ def write_protocol(study: str, root: str, tasks, scale: str) -> str:
     """protocol.md: budget, seeds, schedule and hyper-parameters shared by every method."""
     lines = [f"# Protocol of study `{study}` (scale `{scale}`)\n",
              "Every method of this study gets the identical TrainConfig schedule and HParams "
-             "below (only `method` and `num_agents` differ); no method was tuned.\n"]
+             "below (only `method`, `num_agents` and `net` differ: `net` is shown for the "
+             "first method listed, and the others keep their defaults except where "
+             "`plan.STUDY_NET` pins a setting); no method was tuned.\n"]
     seen = set()
     for label, spec in plan.runs_for(study, tasks, scale):
         key = (spec.task, spec.num_agents, spec.total_steps, spec.seeds, spec.coefs, spec.net)

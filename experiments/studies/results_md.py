@@ -34,7 +34,7 @@ STUDY_FILES = {
     "ablation": ("table1.md", ["table1_{t}.png"]),
     "sensitivity": ("fig5.md", ["fig5_{t}.png", "curves_{t}.png"]),
     "agents": (("table2.md", "captures_pursuit.md"), ["table2_{t}.png"]),
-    "behaviour": ("table3.md", ["table3_{t}.png"]),
+    "behaviour": (("table3.md", "captures_pursuit.md"), ["table3_{t}.png"]),
     "transfer": ("transfer.md", ["transfer_{t}.png"]),
     "references": ("table.md", []),
     "variants": ("table.md", ["curves_{t}.png"]),
