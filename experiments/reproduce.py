@@ -14,7 +14,9 @@
     python experiments/reproduce.py park          # copy unfinished runs' checkpoints to git
     make reproduce STUDY=main ARGS="--tasks rendezvous"
 
-Every study is resumable: finished runs are skipped, interrupted ones continue from their last
+Without ``--tasks`` a study covers the tasks it is planned for (``pipeline.PRIORITY``: variants
+Rendezvous only, fullbudget Pursuit and Collection, every other study all three). Every study is
+resumable: finished runs are skipped, interrupted ones continue from their last
 checkpoint, evaluations are cached. Results go to ``experiments/results/<study>/`` (CSV, markdown
 tables, PNG figures, ``log.txt``, ``timing.md``, ``protocol.md``); the trained runs themselves
 (metrics, config, exported actors, git-ignored checkpoints) to ``experiments/results/runs/``.
