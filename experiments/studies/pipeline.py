@@ -55,7 +55,7 @@ def default_tasks(study: str) -> list[str]:
     """The tasks ``study`` covers in :data:`PRIORITY` (all three for 'all' and the commands that
     are not studies), in plan order."""
     listed = {t for s, t in PRIORITY if s == study}
-    return [t for t in plan.TASKS if t in listed or not listed]
+    return [t for t in plan.TASKS if t in listed] or list(plan.TASKS)
 
 
 def stages_for(study: str, tasks) -> list[tuple[str, str]]:
