@@ -12,6 +12,8 @@ from test_pursuit import random_orthogonal, square_group
 
 CONFIGS = {
     "disk": dict(num_agents=6),
+    "disk-original": dict(num_agents=6, shaping="distance", shaping_coef=0.01),
+    "no-obstacles": dict(num_agents=5, num_obstacles=0),
     # tiny pools empty within the rollout; N > 16 takes the top_k neighbour path
     "square": dict(num_agents=18, arena="square", pool_capacity=6.0, comm_radius=30.0),
 }
@@ -40,10 +42,32 @@ def np_reward(old, new, c):
     hits = sum(any(np.linalg.norm(p - o) < c.agent_radius + c.obstacle_radius for o in obstacles)
                for p in pos)
     full = [k for k in range(c.num_pools) if rem_new[k] > 0] or list(range(c.num_pools))
-    near = np.mean([min(np.linalg.norm(p - pools[k]) for k in full) for p in pos])
-    reward = mined - pairs - hits - c.shaping_coef * near
-    return dict(reward=reward, mined=mined, remaining=rem_new, agent_collisions=pairs,
-                obstacle_collisions=hits, pool_dist=near)
+    nearest = lambda ps: np.array([min(np.linalg.norm(p - pools[k]) for k in full) for p in ps])
+    near = np.mean(nearest(pos))
+    if c.shaping == "progress":       # distance closed towards the nearest pool's edge
+        edge = lambda d: np.maximum(d - c.pool_radius, 0.0)
+        own_shaping = edge(nearest(np.asarray(old.pos, np.float64))) - edge(nearest(pos))
+    else:
+        own_shaping = -nearest(pos) / c.num_agents
+    reward = mined - pairs - hits + c.shaping_coef * own_shaping.sum()
+    # each agent's share: what it mined, half of each of its collisions, its own obstacle hit
+    # and its own shaping term
+    agent = c.shaping_coef * own_shaping
+    for k in range(c.num_pools):
+        inside = [i for i in range(c.num_agents)
+                  if np.linalg.norm(pos[i] - pools[k]) < c.pool_radius]
+        for i in inside:
+            agent[i] += min(len(inside) * c.mine_rate, rem[k]) / len(inside)
+    for i, j in itertools.combinations(range(c.num_agents), 2):
+        if np.linalg.norm(pos[i] - pos[j]) < 2 * c.agent_radius:
+            agent[i] -= 0.5
+            agent[j] -= 0.5
+    for i, p in enumerate(pos):
+        agent[i] -= any(np.linalg.norm(p - o) < c.agent_radius + c.obstacle_radius
+                        for o in obstacles)
+    np.testing.assert_allclose(agent.sum(), reward, rtol=1e-9, atol=1e-9)
+    return dict(reward=reward, agent_reward=agent, mined=mined, remaining=rem_new,
+                agent_collisions=pairs, obstacle_collisions=hits, pool_dist=near)
 
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))
@@ -62,6 +86,8 @@ def test_rollout_matches_numpy_and_conserves_units(name):
         state = step(state, jnp.asarray(action, jnp.float32))
         want = np_reward(old, state.pipeline_state, c)
         np.testing.assert_allclose(float(state.reward), want["reward"], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(state.info["agent_reward"]), want["agent_reward"],
+                                   rtol=1e-4, atol=1e-4)
         for key in ("mined", "agent_collisions", "obstacle_collisions", "pool_dist"):
             np.testing.assert_allclose(float(state.metrics[key]), want[key], rtol=1e-4, atol=1e-5)
             seen[key] = seen.get(key, 0.0) + float(state.metrics[key])
@@ -74,7 +100,8 @@ def test_rollout_matches_numpy_and_conserves_units(name):
         assert float(state.done) == float(np.all(rem <= 0))
         if state.done:
             break
-    assert seen["mined"] > 0 and seen["agent_collisions"] + seen["obstacle_collisions"] > 0
+    assert seen["mined"] > 0
+    assert seen["agent_collisions"] + seen["obstacle_collisions"] > 0 or name == "no-obstacles"
     assert bool(state.done) == (name == "square")        # the tiny pools were all mined out
     check_obs(state, c)
 
@@ -83,17 +110,26 @@ def check_obs(state, c):
     w, o = state.pipeline_state, state.obs
     pos, pools = np.asarray(w.pos), np.asarray(w.pools)
     obst, rem = np.asarray(w.obstacles), np.asarray(w.remaining)
-    to_obs = obst[None] - pos[:, None]
-    d_obs = np.linalg.norm(to_obs, axis=-1)
-    nearest = to_obs[np.arange(c.num_agents), d_obs.argmin(1)]
+    if c.num_obstacles:
+        to_obs = obst[None] - pos[:, None]
+        d_obs = np.linalg.norm(to_obs, axis=-1)
+        nearest, d_near = to_obs[np.arange(c.num_agents), d_obs.argmin(1)], d_obs.min(1)
+    else:                       # no obstacle: zero vector, the arena's diameter
+        nearest, d_near = np.zeros_like(pos), np.full(c.num_agents, 2.0 * c.arena_size)
+    to_pool = pools[None] - pos[:, None]                                   # (N, K, 2)
+    frac = np.tile(rem / c.pool_capacity, (c.num_agents, 1))
+    if c.pool_order == "nearest":       # per agent: nearest first, empty pools last
+        key = np.linalg.norm(to_pool, axis=-1) + np.where(rem > 0, 0.0, 1e6)[None]
+        order = np.argsort(key, axis=1, kind="stable")
+        to_pool = np.take_along_axis(to_pool, order[:, :, None], 1)
+        frac = np.take_along_axis(frac, order, 1)
     want_x = np.concatenate([pos[..., None], np.asarray(w.vel)[..., None],
-                             np.swapaxes(pools[None] - pos[:, None], 1, 2), nearest[..., None]], -1)
+                             np.swapaxes(to_pool, 1, 2), nearest[..., None]], -1)
     np.testing.assert_allclose(o.x, want_x, atol=1e-4)
     inside = np.linalg.norm(pools[None] - pos[:, None], axis=-1) < c.pool_radius
     in_pool = np.any(inside & (rem > 0)[None], axis=1)
     unit = c.arena_size if c.obstacle_distance_unit == "arena" else 1.0
-    want_h = np.concatenate([np.tile(rem / c.pool_capacity, (c.num_agents, 1)),
-                             in_pool[:, None], d_obs.min(1)[:, None] / unit], 1)
+    want_h = np.concatenate([frac, in_pool[:, None], d_near[:, None] / unit], 1)
     np.testing.assert_allclose(o.h, want_h, atol=1e-4)
     np.testing.assert_allclose(o.state_scalar[c.num_pools + c.num_agents:], want_h[:, -1],
                                atol=1e-4)
@@ -176,7 +212,7 @@ def test_invalid_config_names_the_field():
     with pytest.raises(ValueError, match="arena"):
         Collection(arena="torus")
     for field, value in [("num_obstacles", -1), ("pool_capacity", 0.0), ("agent_radius", 0.0),
-                         ("shaping_coef", -0.1), ("placement_candidates", 0),
+                         ("shaping_coef", -0.1), ("shaping", "potential"), ("placement_candidates", 0),
                          ("placement_max_fill", 1.0), ("obstacle_distance_unit", "km")]:
         with pytest.raises(ValueError, match=field):
             Collection(**{field: value})

@@ -11,11 +11,24 @@ import pytest
 from hepn_jax.envs.pursuit import Pursuit, PursuitConfig, PursuitWorld, evader_direction
 from test_evader import oracle
 
-CONFIGS = {  # name: overrides; small N, the rank path (N > 10) and the top_k path (N > 16)
+ORIGINAL = dict(reward="nearest", evader_visibility="local", distance_unit="world")
+CONFIGS = {  # name: overrides; small N, the rank path (N > 10) and the top_k path (N > 16);
+    # the defaults (distance reward, global sighting) and the original rules
     "disk": dict(num_agents=6),
-    "torus": dict(num_agents=12, arena="torus", reward_norm="global"),
-    "square": dict(num_agents=20, arena="square", comm_radius=30.0),
+    "disk-original": dict(num_agents=6, **ORIGINAL),
+    "torus": dict(num_agents=12, arena="torus", reward_norm="global", **ORIGINAL),
+    "square": dict(num_agents=20, arena="square", comm_radius=30.0, evader_visibility="local"),
 }
+
+
+def np_reward(dist, c):
+    """The team reward of docs/tasks.md from the pursuer-to-evader distances."""
+    if c.reward == "distance":
+        return -dist.mean() / c.arena_size + c.capture_reward * float(dist.min() < c.capture_radius)
+    big_r = c.evader_sense_radius if c.reward_norm == "sense" else {
+        "disk": 2 * c.arena_size, "square": 2 * math.sqrt(2) * c.arena_size,
+        "torus": math.sqrt(2) * c.arena_size}[c.arena]
+    return -min(dist.min(), big_r) / big_r
 
 
 @functools.lru_cache(maxsize=None)
@@ -88,11 +101,12 @@ def test_rollout_matches_numpy(name):
         np.testing.assert_allclose(new["pos"], want_x, atol=1e-3)
         np.testing.assert_allclose(new["vel"], want_v, atol=1e-3)
         dist = np.linalg.norm(np_wrap(new["evader"] - new["pos"], c), axis=-1)
-        big_r = c.evader_sense_radius if c.reward_norm == "sense" else {
-            "disk": 2 * c.arena_size, "square": 2 * math.sqrt(2) * c.arena_size,
-            "torus": math.sqrt(2) * c.arena_size}[c.arena]
-        np.testing.assert_allclose(float(state.reward), -min(dist.min(), big_r) / big_r,
-                                   rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(float(state.reward), np_reward(dist, c), rtol=1e-4, atol=1e-6)
+        share = (-dist / (c.num_agents * c.arena_size)
+                 + c.capture_reward * float(dist.min() < c.capture_radius) / c.num_agents
+                 if c.reward == "distance" else np.full(c.num_agents, np_reward(dist, c) / c.num_agents))
+        np.testing.assert_allclose(np.asarray(state.info["agent_reward"]), share, rtol=1e-4,
+                                   atol=1e-6)
         m = state.metrics
         np.testing.assert_allclose([m["d_min"], m["d_max"], m["d_mean"]],
                                    [dist.min(), dist.max(), dist.mean()], rtol=1e-4)
@@ -106,12 +120,16 @@ def check_obs(state, c):
     pos, vel = w["pos"], w["vel"]
     to_e = np_wrap(w["evader"] - pos, c)
     d_e = np.linalg.norm(to_e, axis=-1)
-    seen = d_e < c.pursuer_sense_radius
+    if c.evader_visibility == "global":
+        seen, d_obs = np.ones_like(d_e, bool), d_e
+    else:
+        seen, d_obs = d_e < c.pursuer_sense_radius, np.minimum(d_e, c.pursuer_sense_radius)
+    if c.distance_unit == "arena":
+        d_obs = d_obs / c.arena_size
     np.testing.assert_allclose(o.x[..., 0], pos, atol=1e-5)
     np.testing.assert_allclose(o.x[..., 1], vel, atol=1e-5)
     np.testing.assert_allclose(o.x[..., 2], to_e * seen[:, None], atol=1e-4)
-    np.testing.assert_allclose(o.h, np.stack([seen, np.minimum(d_e, c.pursuer_sense_radius)], 1),
-                               atol=1e-4)
+    np.testing.assert_allclose(o.h, np.stack([seen, d_obs], 1), atol=1e-4)
     diff = np_wrap(pos[None, :, :] - pos[:, None, :], c)
     dist = np.linalg.norm(diff, axis=-1)
     adj = (dist < c.comm_radius) & ~np.eye(c.num_agents, dtype=bool)
@@ -144,6 +162,10 @@ def test_capture_terminates_and_is_counted():
     np.testing.assert_allclose(np.asarray(state.pipeline_state.evader), [-2.0, 0.0], atol=1e-5)
     assert float(state.done) == 1.0 and float(state.metrics["captures"]) == 1.0
     np.testing.assert_allclose(float(state.metrics["d_min"]), 0.2, atol=1e-5)
+    dist = np.linalg.norm(np.asarray(pos) - [-2.0, 0.0], axis=-1)
+    np.testing.assert_allclose(float(state.reward), 10.0 - dist.mean() / 50.0, atol=1e-5)
+    env_o, reset_o, step_o = env_fns("disk-original")
+    state = step_o(_custom_state(env_o, reset_o, pos, [0.0, 0.0]), jnp.zeros((6, 2)))
     np.testing.assert_allclose(float(state.reward), -0.2 / 20.0, atol=1e-6)
     far = step(_custom_state(env, reset, pos[2:] + [[40.0, 0.0], [-40.0, 0.0]], [0.0, 0.0]),
                jnp.zeros((6, 2)))
@@ -165,7 +187,8 @@ def test_coincident_pursuers_give_no_nan():
 @pytest.mark.parametrize("field,value", [
     ("dim", 3), ("arena", "hex"), ("reward_norm", "diameter"), ("evader_speed", 0.0),
     ("evader_sense_radius", -1.0), ("pursuer_sense_radius", 0.0), ("capture_radius", 0.0),
-    ("max_candidates", 0), ("num_agents", 1)])
+    ("max_candidates", 0), ("num_agents", 1), ("reward", "capped"), ("capture_reward", -1.0),
+    ("evader_visibility", "radius"), ("distance_unit", "metre")])
 def test_invalid_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         Pursuit(**{field: value})

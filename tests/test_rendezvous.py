@@ -76,6 +76,13 @@ def test_step_reward_metrics_obs_match_numpy(n_agents, dim, arena, size):
     assert int(nxt.pipeline_state.t) == 1
     reward, metrics, adj, h, rows = np_reward_metrics_obs(pos, vel, u, c)
     np.testing.assert_allclose(nxt.reward, reward, rtol=1e-5, atol=1e-6)
+    # each agent's share: half of the capped terms of its pairs, its own action penalty
+    capped = np.minimum(np.linalg.norm(pos[:, None] - pos[None], axis=-1), c.comm_radius)
+    sq = np.array([min(1.0, 1.0 / max(np.linalg.norm(x), 1e-12)) ** 2 * (x @ x) for x in u])
+    pairs = n_agents * (n_agents - 1) / 2
+    share = -0.5 * capped.sum(1) / c.comm_radius / pairs - c.action_penalty * sq / u.size
+    np.testing.assert_allclose(nxt.info["agent_reward"], share, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(share.sum(), reward, rtol=1e-9)
     assert float(nxt.done) == 0.0
     for name, value in metrics.items():
         np.testing.assert_allclose(nxt.metrics[name], value, rtol=1e-4, err_msg=name)

@@ -2,6 +2,7 @@
 
     hepn-train [train] --task pursuit --method hepn --num-agents 10      # one run (or --seeds S)
     hepn-train sweep --task rendezvous --coefs 0 0.01 0.1 --seeds 3      # vmapped grid
+    hepn-train sweep --sweep lr=3e-4,1e-3 ent_coef=0,0.01 --seeds 2      # any traced field
     hepn-train resume RUN_DIR [--total-steps 200000]                    # continue exactly
     hepn-train eval RUN_DIR          hepn-train export RUN_DIR          hepn-train plot RUN_DIR...
 
@@ -67,10 +68,16 @@ def build_parser() -> argparse.ArgumentParser:
                                  epilog="Without a subcommand, 'train' is assumed.")
     sub = ap.add_subparsers(dest="command")
     _common(sub.add_parser("train", help="train one run (all seeds vmapped)", formatter_class=fmt))
-    sw = sub.add_parser("sweep", help="seeds x partition coefficients", formatter_class=fmt)
+    sw = sub.add_parser("sweep", help="seeds x traced hyper-parameters, one program",
+                        formatter_class=fmt)
     _common(sw)
+    sw.add_argument("--sweep", nargs="+", default=None, metavar="NAME=V1,V2",
+                    help="traced hyper-parameters to sweep, e.g. lr=3e-4,1e-3 ent_coef=0,0.01 "
+                         "(any HParams field); replaces --coefs")
+    sw.add_argument("--sweep-mode", default="grid", choices=["grid", "list"],
+                    help="grid: every combination; list: the i-th value of every field together")
     sw.add_argument("--coefs", type=float, nargs="+", default=[0, 0.01, 0.05, 0.1, 0.5, 1],
-                    help="partition-loss coefficients")
+                    help="partition-loss coefficients (the same as --sweep partition_coef=...)")
     sw.add_argument("--mode", default="auto", choices=["auto", "single", "shard", "processes"],
                     help="auto = the mode measured fastest for the method: one process for "
                          "hepn/epn/hpn, one pinned process per core for the others (>= 2 members "
@@ -162,7 +169,7 @@ def main(argv=None) -> int:
 def _dispatch(a) -> int:
     from hepn_jax.train import plots
     from hepn_jax.train.runner import Runner, open_run
-    from hepn_jax.train.sweep import run_sweep, sweep_members
+    from hepn_jax.train.sweep import members_of, parse_sweep, run_sweep
     if a.command in ("train", "sweep"):
         config, hparams = _configs(a)
         seeds = list(range(a.seed, a.seed + a.seeds))
@@ -173,7 +180,9 @@ def _dispatch(a) -> int:
             summary = runner.run()
             _report(run_dir, summary, finish(runner, not a.no_gif, a.gif_steps))
         else:
-            members = sweep_members(seeds, a.coefs, hparams)
+            axes = (parse_sweep(a.sweep) if a.sweep else
+                    {"partition_coef": [float(c) for c in a.coefs]})
+            members = members_of(seeds, axes, hparams, a.sweep_mode)
             mode = "shard" if a.mode == "auto" and a.devices > 1 else a.mode
             summary = run_sweep(config, members, run_dir, mode=mode, processes=a.processes,
                                 progress=not a.no_progress)

@@ -23,6 +23,16 @@ ENV_CLASSES: dict[str, type[SwarmEnv]] = {
     "rendezvous": Rendezvous, "pursuit": Pursuit, "collection": Collection}
 
 
+# The settings that reproduce the original task rules (before the learnable rewards and the
+# global evader sighting became the defaults; docs/tasks.md, "Original rules"). Run folders saved
+# before that change get them on loading.
+ORIGINAL_RULES = {
+    "rendezvous": {},
+    "pursuit": {"reward": "nearest", "evader_visibility": "local", "distance_unit": "world"},
+    "collection": {"shaping": "distance", "shaping_coef": 0.01, "pool_order": "fixed"},
+}
+
+
 def config_fields(name: str) -> tuple[str, ...]:
     """The config field names accepted by ``make(name, ...)``."""
     return tuple(f.name for f in dataclasses.fields(_env_class(name).config_cls))
@@ -48,6 +58,6 @@ def make(name: str, num_agents: int = 10, **config) -> SwarmEnv:
 for _name, _cls in ENV_CLASSES.items():
     _brax_envs.register_environment(_name, _cls)
 
-__all__ = ["TASKS", "ENV_CLASSES", "make", "config_fields", "Obs", "SwarmEnv", "WorldConfig",
+__all__ = ["TASKS", "ORIGINAL_RULES", "ENV_CLASSES", "make", "config_fields", "Obs", "SwarmEnv", "WorldConfig",
            "Rendezvous", "RendezvousConfig", "Pursuit", "PursuitConfig", "Collection",
            "CollectionConfig", "TrainingWrapper", "rollout", "Rollout"]

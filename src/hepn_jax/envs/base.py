@@ -25,7 +25,7 @@ def _fail(field: str, value: Any, allowed: str) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class WorldConfig:
-    """Shared world model (spec: envs.md, "Shared world model"). Every number is a default."""
+    """Shared world model (docs/tasks.md, "Shared world model"). Every number is a default."""
 
     num_agents: int = 10
     dim: int = 2                      # n: the tasks use 2; geometry and Rendezvous also run in 3
@@ -130,7 +130,10 @@ class SwarmEnv(Env):
 
     * ``_init_world(key) -> world`` draws a fresh initial world pytree (must include ``t``, the
       step counter, as an int32 scalar).
-    * ``_step_world(world, action) -> (world, reward, terminated, metrics)``.
+    * ``_step_world(world, action) -> (world, reward, agent_reward, terminated, metrics)``:
+      ``reward`` is the team reward and ``agent_reward`` (N,) its split over the agents (each
+      agent's own terms; they sum to ``reward``), which ``state.info['agent_reward']`` carries
+      for per-agent credit assignment.
     * ``_observe(world) -> Obs``.
     """
 
@@ -154,15 +157,19 @@ class SwarmEnv(Env):
         obs = self._observe(world)
         zero = jnp.zeros((), jnp.float32)
         metrics = {k: zero for k in self.metric_names}
-        return State(pipeline_state=world, obs=obs, reward=zero, done=zero, metrics=metrics, info={})
+        info = {"agent_reward": jnp.zeros((self.config.num_agents,), jnp.float32)}
+        return State(pipeline_state=world, obs=obs, reward=zero, done=zero, metrics=metrics,
+                     info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
         self.check_action(action)
         action = materialize(jnp.asarray(action).astype(jnp.float32))   # float32, computed once
-        world, reward, terminated, metrics = self._step_world(state.pipeline_state, action)
+        world, reward, agent_reward, terminated, metrics = self._step_world(
+            state.pipeline_state, action)
         obs = self._observe(world)
+        info = {**state.info, "agent_reward": agent_reward.astype(jnp.float32)}
         return state.replace(pipeline_state=world, obs=obs, reward=reward.astype(jnp.float32),
-                             done=terminated.astype(jnp.float32), metrics=metrics)
+                             done=terminated.astype(jnp.float32), metrics=metrics, info=info)
 
     def check_action(self, action) -> None:
         want = (self.config.num_agents, self.config.dim)
@@ -190,7 +197,7 @@ class SwarmEnv(Env):
 
     @abc.abstractmethod
     def _step_world(self, world: Any, action: jax.Array):
-        """(world, reward, terminated, metrics) after one env step."""
+        """(world, reward, agent_reward (N,), terminated, metrics) after one env step."""
 
     @abc.abstractmethod
     def _observe(self, world: Any) -> Obs:

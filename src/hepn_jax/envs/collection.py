@@ -1,7 +1,7 @@
 """Resource Collection: N agents mine K resource pools while avoiding each other and obstacles.
 
-The paper names this task but gives no rules and its source (HEPN ref [1]) was not found, so the
-rules below are THIS PROJECT'S DESIGN (spec: envs.md, "Resource Collection"):
+The paper names this task but gives no rules, so the rules below are THIS PROJECT'S DESIGN
+(docs/tasks.md, "Resource Collection", with the reasons for the defaults):
 
 * N agents are discs of radius ``agent_radius`` (1) with the shared holonomic dynamics; K =
   ``num_pools`` (3) pools are discs of radius ``pool_radius`` (5) holding ``pool_capacity`` (800)
@@ -26,11 +26,14 @@ rules below are THIS PROJECT'S DESIGN (spec: envs.md, "Resource Collection"):
   centre distance < 2 * agent_radius (counted once per pair; coincident agents count, without
   NaN) and -``obstacle_penalty`` (1) per agent overlapping at least one obstacle (centre distance
   < agent_radius + obstacle_radius).
-* Shaping: -``shaping_coef`` (0.01) times the mean over agents of the centre distance to the
-  nearest pool that is non-empty after this step's mining (the nearest pool of all once every pool
-  is empty). The episode terminates when every pool is empty.
-* Observations: x = [pos, vel, vector to each pool centre (pool order fixed at reset), vector to
-  the nearest obstacle centre] (M = K + 3); h = [each pool's remaining fraction, in-pool flag
+* Shaping (``shaping="progress"``): +``shaping_coef`` (1) times the distance each agent closed
+  this step to the edge of its nearest non-empty pool, summed over agents (both distances against
+  the pools non-empty after this step's mining); ``shaping="distance"`` (the original):
+  -``shaping_coef`` times the mean distance to the nearest non-empty pool's centre (the nearest
+  pool of all once every pool is empty). The episode terminates when every pool is empty.
+* Observations: x = [pos, vel, vector to each pool centre (per agent nearest first, empty pools
+  last; ``pool_order="fixed"``: the reset order), vector to the nearest obstacle centre]
+  (M = K + 3); h = [each pool's remaining fraction (same order), in-pool flag
   (inside a non-empty pool, i.e. mining), centre distance to the nearest obstacle divided by
   ``arena_size``] (D = K + 2; ``obstacle_distance_unit='world'`` keeps world units). With no
   obstacles the obstacle vector is zero and its distance the arena diameter. The flat
@@ -56,6 +59,8 @@ from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
 
 
 DISTANCE_UNITS = ("arena", "world")
+SHAPINGS = ("progress", "distance")
+POOL_ORDERS = ("nearest", "fixed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,7 +77,15 @@ class CollectionConfig(WorldConfig):
     mine_reward: float = 1.0             # team reward per unit mined
     collision_penalty: float = 1.0       # per overlapping agent pair per step
     obstacle_penalty: float = 1.0        # per agent overlapping an obstacle per step
-    shaping_coef: float = 0.01           # times the mean distance to the nearest non-empty pool
+    # "progress": +shaping_coef per unit each agent moved towards the edge of its nearest
+    # non-empty pool this step, summed over agents (at most ~1 per agent and step, the scale of
+    # the penalties); "distance": the original -shaping_coef * mean distance to the nearest
+    # non-empty pool's centre (use shaping_coef=0.01 for the original weight).
+    shaping: str = "progress"
+    # Order of the pool vectors and remaining fractions in each agent's observation: "nearest"
+    # (by distance, empty pools last: the first vector is where to go) or "fixed" (reset order).
+    pool_order: str = "nearest"
+    shaping_coef: float = 1.0
     placement_gap: float = 2.0           # clearance between any two placed discs
     placement_candidates: int = 64       # rejection-sampling candidates per disc
     placement_max_fill: float = 0.5      # max excluded fraction of the arena for any disc
@@ -92,6 +105,10 @@ class CollectionConfig(WorldConfig):
             _fail("num_pools", self.num_pools, "an integer >= 1")
         if not isinstance(self.num_obstacles, int) or self.num_obstacles < 0:
             _fail("num_obstacles", self.num_obstacles, "an integer >= 0")
+        if self.pool_order not in POOL_ORDERS:
+            _fail("pool_order", self.pool_order, " | ".join(POOL_ORDERS))
+        if self.shaping not in SHAPINGS:
+            _fail("shaping", self.shaping, " | ".join(SHAPINGS))
         for name in ("pool_radius", "pool_capacity", "obstacle_radius", "agent_radius",
                      "mine_rate"):
             if not getattr(self, name) > 0:
@@ -230,36 +247,54 @@ class Collection(SwarmEnv):
         _, d_pool, inside = self._pool_geometry(moved)
         count = geo.total(inside.astype(jnp.float32), axis=0)                 # (K,)
         mined = jnp.minimum(count * c.mine_rate, world.remaining)
+        own_mined = inside.astype(jnp.float32) @ (mined / jnp.maximum(count, 1.0))   # (N,)
         remaining = jnp.maximum(world.remaining - mined, 0.0)
         moved = moved.replace(remaining=remaining)
         _, dist = geo.pairwise(pos, c.arena, c.arena_size)
         close = (dist < 2.0 * c.agent_radius) & ~jnp.eye(c.num_agents, dtype=bool)
         pairs = 0.5 * geo.total(close.astype(jnp.float32))
+        own_pairs = 0.5 * jnp.sum(close.astype(jnp.float32), axis=1)    # half of each pair
         _, _, hit = self._obstacle_geometry(moved)
         hits = jnp.sum(hit.astype(jnp.float32))
-        pool_dist = jnp.mean(self._nearest_pool_dist(d_pool, remaining))
+        d_near = self._nearest_pool_dist(d_pool, remaining)
+        pool_dist = jnp.mean(d_near)
+        if c.shaping == "progress":      # both potentials against this step's non-empty pools
+            _, d_before, _ = self._pool_geometry(world)
+            d_before = self._nearest_pool_dist(d_before, remaining)
+            gap = lambda d: jnp.maximum(d - c.pool_radius, 0.0)
+            own_shaping = gap(d_before) - gap(d_near)
+        else:
+            own_shaping = -d_near / c.num_agents
+        shaping = jnp.sum(own_shaping)
         total = jnp.sum(mined)
         reward = (c.mine_reward * total - c.collision_penalty * pairs
-                  - c.obstacle_penalty * hits - c.shaping_coef * pool_dist)
+                  - c.obstacle_penalty * hits + c.shaping_coef * shaping)
+        agent_reward = (c.mine_reward * own_mined - c.collision_penalty * own_pairs
+                        - c.obstacle_penalty * hit.astype(jnp.float32)
+                        + c.shaping_coef * own_shaping)
         metrics = {"mined": total, "agent_collisions": pairs, "obstacle_collisions": hits,
                    "pool_dist": pool_dist,
                    "remaining": jnp.sum(remaining) / (c.num_pools * c.pool_capacity)}
-        return moved, reward, jnp.all(remaining <= 0), metrics
+        return moved, reward, agent_reward, jnp.all(remaining <= 0), metrics
 
     def _observe(self, world: CollectionWorld) -> Obs:
         c = self.config
         n_agents = c.num_agents
         pos, vel = world.pos, world.vel
         dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(pos, vel, **c.graph_kwargs)
-        to_pool, _, inside = self._pool_geometry(world)
+        to_pool, d_pool, inside = self._pool_geometry(world)
         to_obs, d_obs, _ = self._obstacle_geometry(world)
         if c.obstacle_distance_unit == "arena":
             d_obs = d_obs / c.arena_size
         full = world.remaining > 0
         in_pool = jnp.any(inside & full[None, :], axis=1).astype(pos.dtype)
         frac = world.remaining / c.pool_capacity
-        h = jnp.concatenate([jnp.broadcast_to(frac, (n_agents, c.num_pools)), in_pool[:, None],
-                             d_obs[:, None]], axis=-1)
+        own_frac = jnp.broadcast_to(frac, (n_agents, c.num_pools))
+        if c.pool_order == "nearest":    # each agent's pools by distance, empty ones last
+            order = jnp.argsort(d_pool + jnp.where(full, 0.0, 1e6)[None, :], axis=1)
+            to_pool = jnp.take_along_axis(to_pool, order[:, :, None], axis=1)
+            own_frac = jnp.take_along_axis(own_frac, order, axis=1)
+        h = jnp.concatenate([own_frac, in_pool[:, None], d_obs[:, None]], axis=-1)
         x = jnp.concatenate([pos[..., None], vel[..., None], jnp.swapaxes(to_pool, 1, 2),
                              to_obs[..., None]], axis=-1)
         flat_vec = jnp.concatenate([pos[:, None], vel[:, None], rel_pos, rel_vel, to_pool,

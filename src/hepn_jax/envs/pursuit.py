@@ -1,20 +1,28 @@
 """Pursuit (Hüttenrauch et al., JMLR 2019): N pursuers chase one faster Voronoi-escape evader.
 
-Rules (spec: envs.md, "Pursuit"): each step the evader moves first, ``evader_speed`` (2) units
-along :func:`evader_direction` computed from the pursuers' positions *before* their move, and is
-projected back into the arena (wrapped on the torus); then the pursuers integrate their actions.
-The shared reward is -min(d_min, R) / R with d_min the evader's distance to its closest pursuer
-after both moves and R the evader sensing radius (``reward_norm="sense"``) or the arena diameter
-(``reward_norm="global"``). d_min < ``capture_radius`` (1) terminates the episode.
+Rules, constants and the reasons for the defaults: docs/tasks.md, "Pursuit".
 
-Choices made where the spec and paper are silent:
+* Description: the evader moves first each step, ``evader_speed`` (2) units along
+  :func:`evader_direction` computed from the pursuers' positions before their move, and is
+  projected back into the arena (wrapped on the torus); then the pursuers integrate their actions.
+* Observation: x = [pos, vel, vector to the evader]; h = [evader-visible flag, distance to the
+  evader / arena_size]. ``evader_visibility="local"`` zeroes the vector and caps the distance
+  beyond ``pursuer_sense_radius``; ``distance_unit="world"`` keeps world units.
+* Action: the shared world model's (norm-squashed acceleration).
+* Reward (:func:`pursuit_reward`): ``reward="distance"``:
+  -mean_i |e - x_i| / arena_size + capture_reward * [captured]; ``reward="nearest"`` (the
+  original): -min(d_min, R) / R with R the evader sensing radius or the arena diameter.
+* Start: pursuers and evader uniform in the arena, velocities zero.
+* Termination: capture, d_min < ``capture_radius`` (1).
+
+Choices made where the original environment and the paper are silent:
 
 * Voronoi escape as fixed-shape algebra (no Voronoi library): the evader's edge with its closest
   pursuer p lies on the perpendicular bisector of e and p, parametrised m + t eta_v (m the
   midpoint). Every other candidate g gives the half-plane "closer to e than to g", i.e. one linear
   bound on t; the arena gives two more (disk: a line-circle intersection; square: the four walls,
   which is exactly what mirroring e across the walls does in the original). The end points are
-  a = m + t_lo eta_v and b = m + t_hi eta_v; l, L, alpha_h and alpha_v follow the spec literally.
+  a = m + t_lo eta_v and b = m + t_hi eta_v; l, L, alpha_h and alpha_v follow docs/tasks.md.
   Mirror images of the pursuers (used by the original) never trim the edge inside the arena, so
   they are left out.
 * Torus: all vectors are minimum-image; the arena "boundary" of the evader's cell is the square of
@@ -22,8 +30,8 @@ Choices made where the spec and paper are silent:
 * A candidate that coincides with p (within 1e-4) adds no half-plane (it has the same bisector);
   a pursuer exactly on the evader (|xi| < 1e-6) gives the zero direction instead of NaN (such a
   pursuer has captured the evader anyway). Ties in the candidate ranking go to the lower index.
-* ``h`` = [evader-visible flag, min(distance to evader, pursuer sensing radius)]: the distance is
-  capped like the original's normalised (1, 0, 0) "unseen" reading, so it leaks nothing.
+* With local visibility the distance is capped like the original's normalised (1, 0, 0)
+  "unseen" reading, so it leaks nothing.
 * Initial state: pursuers and evader uniform in the arena, velocities zero (as the original, the
   evader may start close to a pursuer).
 * The global state holds every pursuer position and velocity, the evader position (vectors) and
@@ -46,18 +54,29 @@ from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
 _COINCIDENT = 1e-4    # candidates this close to p share its bisector: no extra half-plane
 _ON_EVADER = 1e-6     # |xi| below this: no direction (p sits on the evader)
 REWARD_NORMS = ("sense", "global")
+REWARDS = ("distance", "nearest")
+VISIBILITIES = ("global", "local")
+DISTANCE_UNITS = ("arena", "world")
 
 
 @dataclasses.dataclass(frozen=True)
 class PursuitConfig(WorldConfig):
-    """Pursuit constants; every number is a default (spec: envs.md, "Pursuit")."""
+    """Pursuit constants; every number is a default (docs/tasks.md, "Pursuit")."""
 
     evader_speed: float = 2.0            # units per env step (pursuers' top speed is 1)
     evader_sense_radius: float = 20.0    # the evader reacts to pursuers strictly closer than this
     pursuer_sense_radius: float = 20.0   # pursuers see the evader strictly closer than this
     capture_radius: float = 1.0
     max_candidates: int = 10             # the evader uses at most this many nearest pursuers
-    reward_norm: str = "sense"           # "sense": R = evader_sense_radius; "global": diameter
+    # "distance": -(mean pursuer-to-evader distance) / arena_size + capture_reward on capture
+    # (docs/tasks.md); "nearest": the original -min(d_min, R) / R, flat at -1 out of range.
+    reward: str = "distance"
+    capture_reward: float = 10.0         # "distance" reward: bonus on the capturing step
+    reward_norm: str = "sense"           # "nearest" reward: R = evader_sense_radius | diameter
+    # "global": every pursuer observes the vector to the evader; "local": only within
+    # pursuer_sense_radius (the original; zero vector and a capped distance beyond it).
+    evader_visibility: str = "global"
+    distance_unit: str = "arena"         # h's evader distance: / arena_size, or world units
 
     allowed_arenas = ("disk", "square", "torus")
 
@@ -80,6 +99,14 @@ class PursuitConfig(WorldConfig):
             _fail("max_candidates", self.max_candidates, "an integer >= 1")
         if self.reward_norm not in REWARD_NORMS:
             _fail("reward_norm", self.reward_norm, " | ".join(REWARD_NORMS))
+        if self.reward not in REWARDS:
+            _fail("reward", self.reward, " | ".join(REWARDS))
+        if not self.capture_reward >= 0:
+            _fail("capture_reward", self.capture_reward, "a number >= 0")
+        if self.evader_visibility not in VISIBILITIES:
+            _fail("evader_visibility", self.evader_visibility, " | ".join(VISIBILITIES))
+        if self.distance_unit not in DISTANCE_UNITS:
+            _fail("distance_unit", self.distance_unit, " | ".join(DISTANCE_UNITS))
         return self
 
 
@@ -184,6 +211,27 @@ def evader_direction(evader: jax.Array, pursuers: jax.Array, sense_radius: float
     return jnp.where(ok, d / jnp.where(ok, norm, 1.0), 0.0)
 
 
+def pursuit_reward(dist: jax.Array, captured: jax.Array, c: PursuitConfig) -> jax.Array:
+    """The team reward from the pursuer-to-evader distances ``dist`` (N,) after the move.
+
+    ``distance``: r = -mean_i |e - x_i| / arena_size + capture_reward * [captured]
+    ``nearest``:  r = -min(min_i |e - x_i|, R) / R
+    """
+    if c.reward == "distance":
+        return -jnp.mean(dist) / c.arena_size + c.capture_reward * captured
+    big_r = c.reward_radius
+    return -jnp.minimum(jnp.min(dist), big_r) / big_r
+
+
+def pursuit_agent_reward(dist: jax.Array, captured: jax.Array, c: PursuitConfig) -> jax.Array:
+    """The team reward split over the pursuers (N,): each its own distance term and an equal
+    share of the capture bonus (``distance``), or an equal share (``nearest``)."""
+    n = dist.shape[0]
+    if c.reward == "distance":
+        return -dist / (n * c.arena_size) + c.capture_reward * captured / n
+    return jnp.full((n,), pursuit_reward(dist, captured, c) / n)
+
+
 class Pursuit(SwarmEnv):
     """Pursuit task; ``pipeline_state`` is a :class:`PursuitWorld`."""
 
@@ -216,21 +264,27 @@ class Pursuit(SwarmEnv):
         world = PursuitWorld(pos=pos, vel=vel, evader=evader, evader_vel=moved, t=world.t + 1)
         _, dist = self._evader_dist(evader, pos)
         d_min = jnp.min(dist)
-        big_r = c.reward_radius
-        reward = -jnp.minimum(d_min, big_r) / big_r
         captured = d_min < c.capture_radius
+        reward = pursuit_reward(dist, captured, c)
+        agent_reward = pursuit_agent_reward(dist, captured, c)
         metrics = {"captures": captured.astype(jnp.float32), "d_min": d_min,
                    "d_max": jnp.max(dist), "d_mean": jnp.mean(dist)}
-        return world, reward, captured, metrics
+        return world, reward, agent_reward, captured, metrics
 
     def _observe(self, world: PursuitWorld) -> Obs:
         c = self.config
         pos, vel = world.pos, world.vel
         dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(pos, vel, **c.graph_kwargs)
         to_e, d_e = self._evader_dist(world.evader, pos)
-        seen = (d_e < c.pursuer_sense_radius).astype(pos.dtype)
-        to_e = to_e * seen[:, None]
-        h = jnp.stack([seen, jnp.minimum(d_e, c.pursuer_sense_radius)], axis=-1)
+        if c.evader_visibility == "global":
+            seen = jnp.ones_like(d_e)
+        else:
+            seen = (d_e < c.pursuer_sense_radius).astype(pos.dtype)
+            to_e = to_e * seen[:, None]
+            d_e = jnp.minimum(d_e, c.pursuer_sense_radius)
+        if c.distance_unit == "arena":
+            d_e = d_e / c.arena_size
+        h = jnp.stack([seen, d_e], axis=-1)
         x = jnp.stack([pos, vel, to_e], axis=-1)
         flat_vec = jnp.concatenate([pos[:, None], vel[:, None], rel_pos, rel_vel, to_e[:, None]],
                                    axis=1)

@@ -1,6 +1,6 @@
 """Rendezvous (Hüttenrauch et al., JMLR 2019): N agents gather without a given meeting point.
 
-Rules (spec: envs.md, "Rendezvous"): the shared reward is minus the mean over unordered pairs of
+Rules (docs/tasks.md, "Rendezvous"): the shared reward is minus the mean over unordered pairs of
 min(d_ij, R) / R, R = comm radius, minus ``action_penalty`` (0.001) times the mean squared action
 component; no early termination. Works in n = 2 and n = 3 on the disk and square arenas.
 
@@ -34,7 +34,7 @@ from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
 
 @dataclasses.dataclass(frozen=True)
 class RendezvousConfig(WorldConfig):
-    """Rendezvous constants; every number is a default (spec: envs.md)."""
+    """Rendezvous constants; every number is a default (docs/tasks.md)."""
 
     action_penalty: float = 0.001
 
@@ -83,6 +83,9 @@ class Rendezvous(SwarmEnv):
         u = geo.squash_action(action)
         reward = (-0.5 * geo.total(capped) / pairs
                   - c.action_penalty * geo.total(u * u) / u.size)
+        # agent i's share: half of its pairs' terms and its own action penalty
+        agent_reward = (-0.5 * jnp.sum(capped, axis=1) / pairs
+                        - c.action_penalty * jnp.sum(u * u, axis=1) / u.size)
         adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
         total = 0.5 * geo.total(dist)
         metrics = {
@@ -92,7 +95,7 @@ class Rendezvous(SwarmEnv):
             "mean_neighbour_fraction": geo.total(adj) / (n_agents * (n_agents - 1)),
             "mean_speed": geo.total(geo.safe_norm(vel)) / n_agents,
         }
-        return world, reward, jnp.zeros((), bool), metrics
+        return world, reward, agent_reward, jnp.zeros((), bool), metrics
 
     def _observe(self, world: RendezvousWorld) -> Obs:
         c = self.config

@@ -10,6 +10,8 @@ deterministic evaluation: its Gaussian head starts with means of ~0.
 * ``rendezvous``: PD consensus, u = kp * mean of the visible neighbours' relative positions -
   kd * v (agents with no neighbour only brake).
 * ``pursuit``: chase the evader when it is visible, otherwise head for the arena centre.
+  ``pursuit_encircle`` (name 'encircle') is PRIVILEGED: it reads every pursuer's position from
+  the global state to close a ring around the evader.
 * ``collection``: PD control towards the nearest non-empty pool, pushed away from neighbours
   closer than 3 (obstacles ignored).
 
@@ -68,14 +70,47 @@ def collection(obs, num_neighbours: int, kp: float = 0.1, kd: float = 0.2,
     return kp * target - kd * obs.x[:, :, 1] + push
 
 
+def pursuit_encircle(obs, num_neighbours: int = 0, shrink: float = 0.5, min_radius: float = 0.0,
+                     kp: float = 0.3, kd: float = 0.3):
+    """PRIVILEGED encirclement: reads every pursuer's position from the global state.
+
+    The pursuers, ranked by their bearing around the evader, take N equally spaced slots on a
+    ring centred on the evader (the ring's phase is the circular mean of the bearings' offsets
+    from the slots, so nobody crosses the ring) of radius ``shrink`` times their mean distance
+    (at least ``min_radius``), and steer there by PD control. It shows the task can be solved by
+    coordinated closing-in; a learnt policy sees only its own observation (plus messages).
+    """
+    num = obs.x.shape[0]
+    pos, vel = obs.x[:, :, 0], obs.x[:, :, 1]
+    evader = obs.state_vec[-1]
+    rel = obs.x[:, :, 2]                                                 # evader - x_i
+    away = -rel                                                          # x_i - evader
+    bearing = jnp.arctan2(away[:, 1], away[:, 0])
+    rank = jnp.argsort(jnp.argsort(bearing))
+    slot = 2.0 * jnp.pi * rank / num
+    offset = jnp.angle(jnp.mean(jnp.exp(1j * (bearing - slot))))
+    angle = slot + offset
+    radius = jnp.maximum(shrink * jnp.mean(geo.safe_norm(rel)), min_radius)
+    target = evader[None, :] + radius * jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
+    return kp * (target - pos) - kd * vel
+
+
 POLICIES = {"rendezvous": rendezvous, "pursuit": pursuit, "collection": collection}
+PRIVILEGED = {"pursuit": {"encircle": pursuit_encircle}}
+
+
+def names(task: str) -> tuple[str, ...]:
+    """The reference policies of ``task``: 'scripted', 'zero' and its privileged ones."""
+    return ("scripted", "zero") + tuple(PRIVILEGED.get(task, {}))
 
 
 def make(task: str, name: str = "scripted"):
-    """``act(obs) -> actions`` for one env: ``name`` is 'scripted' (the task's controller above)
-    or 'zero'."""
-    if name not in ("scripted", "zero"):
-        raise ValueError(f"invalid config: policy={name!r}; allowed: scripted | zero")
+    """``act(obs) -> actions`` for one env: ``name`` is 'scripted' (the task's controller above),
+    'zero', or a privileged controller of the task (``PRIVILEGED``, e.g. Pursuit's 'encircle')."""
     if task not in POLICIES:
         raise ValueError(f"invalid config: task={task!r}; allowed: {' | '.join(POLICIES)}")
+    if name not in names(task):
+        raise ValueError(f"invalid config: policy={name!r}; allowed: {' | '.join(names(task))}")
+    if name in PRIVILEGED.get(task, {}):
+        return PRIVILEGED[task][name]
     return zero if name == "zero" else POLICIES[task]

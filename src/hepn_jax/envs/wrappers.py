@@ -1,6 +1,6 @@
 """Batched training wrapper with fresh-state auto-reset, and a fixed-length evaluation rollout.
 
-:class:`TrainingWrapper` is the batched env the trainer uses (contract: notes/common.md):
+:class:`TrainingWrapper` is the batched env the trainer uses:
 
 * ``reset(keys)`` takes legacy ``jax.random.PRNGKey`` keys of shape (B, 2);
   ``step(state, actions)`` takes actions (B, N, n).
@@ -13,7 +13,8 @@
   ``info['truncation']`` (B,) is 1.0 when the time limit ended the episode without the task
   terminating; ``info['steps']`` (B,) int32 counts steps in the current episode;
   ``info['rng']`` (B, 2) is each env's key chain: every reset of env b splits ``rng[b]``.
-* ``reward`` and ``metrics`` are those of the step just taken (the ended episode's last step).
+* ``reward``, ``info['agent_reward']`` (B, N) and ``metrics`` are those of the step just taken
+  (the ended episode's last step).
 
 Choice made where the contract is silent: the reset draw sits inside a ``lax.cond`` on "any env
 finished", a scalar predicate, so the (RNG-heavy) reset costs nothing on steps where no env
@@ -76,7 +77,8 @@ class TrainingWrapper(Wrapper):
         first, rng = self._fresh(keys)
         b = keys.shape[0]
         info = {"rng": rng, "steps": jnp.zeros((b,), jnp.int32),
-                "truncation": jnp.zeros((b,), jnp.float32), "final_obs": first.obs}
+                "truncation": jnp.zeros((b,), jnp.float32), "final_obs": first.obs,
+                "agent_reward": first.info["agent_reward"]}
         return first.replace(info=info)
 
     def step(self, state: State, actions: jax.Array) -> State:
@@ -85,7 +87,7 @@ class TrainingWrapper(Wrapper):
             raise ValueError(f"actions of shape {tuple(actions.shape)} are invalid; expected "
                              f"{want} (num_envs, num_agents, dim)")
         info = state.info
-        inner = state.replace(info={})
+        inner = state.replace(info={"agent_reward": info["agent_reward"]})
         nxt = jax.vmap(self.env.step)(inner, actions)
         steps = info["steps"] + 1
         terminated = nxt.done > 0
@@ -102,7 +104,7 @@ class TrainingWrapper(Wrapper):
         pipeline_state, obs, rng = jax.lax.cond(jnp.any(done), with_reset, lambda a: a, current)
         new_info = {"rng": rng, "steps": jnp.where(done, 0, steps).astype(jnp.int32),
                     "truncation": (timeout & ~terminated).astype(jnp.float32),
-                    "final_obs": nxt.obs}
+                    "final_obs": nxt.obs, "agent_reward": nxt.info["agent_reward"]}
         return nxt.replace(pipeline_state=pipeline_state, obs=obs,
                            done=done.astype(jnp.float32), info=new_info)
 

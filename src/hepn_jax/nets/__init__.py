@@ -13,8 +13,9 @@ esp        the MLP actor as ``ESPPolicy`` (group, coef)        trainer adds augm
 gcs        DAG generator + sequential actor (``GCSPolicy``)    generator loss in extra_loss
 =========  ==================================================  ===========================
 
-Every method takes ``init_log_std`` (default -0.5, the shared Gaussian log-std's initial value)
-besides its own fields (:func:`defaults` lists them). Unknown methods, unknown fields and invalid
+Every method takes ``init_log_std`` (default -1.0, the shared Gaussian log-std's initial value),
+its bounds ``log_std_min`` (-3.0) and ``log_std_max`` (-0.5) and ``obs_scale`` (1.0; the trainer
+sets 1 / arena_size) besides its own fields (:func:`defaults` lists them). Unknown methods, unknown fields and invalid
 values raise ``ValueError`` naming the field and the allowed values, before anything is traced.
 ``make_critic(**config)`` builds the centralised MAPPO critic shared by every method.
 HEPN/EPN/HPN are imported lazily so this module imports even while they are being edited.
@@ -58,7 +59,8 @@ def _number(lo: float = -math.inf) -> Callable:
 
 
 # field -> (default, validator), per method family (defaults must match the classes').
-_COMMON = {"init_log_std": (-0.5, _number())}
+_COMMON = {"init_log_std": (-1.0, _number()), "log_std_min": (-3.0, _number()),
+           "log_std_max": (-0.5, _number()), "obs_scale": (1.0, _number(1e-12))}
 # fast_backward: the same function with a faster gradient (hand-written LayerNorm VJP, saved
 # forward values; nets.mlp); False gives flax's LayerNorm under plain autodiff.
 _MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS)),
@@ -100,9 +102,12 @@ def defaults(method: str) -> dict:
 # Saved run configs (``config.json``) and exported actors (``actor.json``) record only the network
 # fields that were set, so a default that changes would silently change an old file's network. The
 # files carry a ``format``; loading one of an older format first fills the defaults it was saved
-# under. Format 1 -> 2 (session 7): HEPN's and EPN's ``edge_width`` default went from 32 to 16.
-NET_FORMAT = 2
-LEGACY_DEFAULTS = {1: {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}}}
+# under. Format 1 -> 2: HEPN's and EPN's ``edge_width`` default went from 32 to 16. Format 2 -> 3:
+# every method's log-std got bounds and a smaller initial value ("*": every method).
+NET_FORMAT = 3
+LEGACY_DEFAULTS = {1: {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}},
+                   2: {"*": {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0,
+                         "obs_scale": 1.0}}}
 
 
 def legacy_defaults(method: str, file_format: int) -> dict:
@@ -111,7 +116,8 @@ def legacy_defaults(method: str, file_format: int) -> dict:
     _check_method(method)
     out = {}
     for fmt in range(int(file_format), NET_FORMAT):
-        out.update(LEGACY_DEFAULTS.get(fmt, {}).get(method, {}))
+        changed = LEGACY_DEFAULTS.get(fmt, {})
+        out.update({**changed.get("*", {}), **changed.get(method, {})})
     return out
 
 
@@ -140,40 +146,47 @@ def make(method: str, **config) -> Policy:
     """The Policy of ``method`` (see the module table) with ``config`` overriding defaults."""
     _check_method(method)
     cfg = _validated(method, config)
+    if cfg["log_std_min"] > cfg["log_std_max"]:
+        _fail("log_std_min", cfg["log_std_min"], f"a number <= log_std_max={cfg['log_std_max']}")
+    dist = {k: float(cfg.pop(k)) for k in ("log_std_min", "log_std_max", "obs_scale")}
     log_std = float(cfg.pop("init_log_std"))
     if method in ("hepn", "epn", "hpn"):
         from hepn_jax.nets import hepn
-        return Policy(method, hepn.build(method, **cfg), log_std)
+        return Policy(method, hepn.build(method, **cfg), log_std, **dist)
     if method in ("mlp", "esp"):
         from hepn_jax.nets.mlp import MLPActor
         module = MLPActor(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"),
                           cfg.pop("fast_backward"))
         if method == "mlp":
-            return Policy(method, module, log_std)
+            return Policy(method, module, log_std, **dist)
         from hepn_jax.nets.esp import ESPPolicy
-        return ESPPolicy(method, module, log_std, **cfg)
+        return ESPPolicy(method, module, log_std, **dist, **cfg)
     if method in ("graphsage", "gpn"):
         from hepn_jax.nets.graphsage import GraphSAGE
-        return Policy(method, GraphSAGE(**cfg), log_std)
+        return Policy(method, GraphSAGE(**cfg), log_std, **dist)
     from hepn_jax.nets.gcs import GCSNet, GCSPolicy
     module = GCSNet(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"), cfg.pop("gen_hidden"),
                     cfg.pop("fast_backward"))
-    return GCSPolicy(method, module, log_std, **cfg)
+    return GCSPolicy(method, module, log_std, **dist, **cfg)
 
 
 _CRITIC = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
-           "activation": ("relu", _choice(*_ACTIVATIONS)), "fast_backward": (True, _choice(True, False))}
+           "activation": ("relu", _choice(*_ACTIVATIONS)), "fast_backward": (True, _choice(True, False)),
+           "obs_scale": (1.0, _number(1e-12)), "per_agent": (False, _choice(True, False))}
 
 
 def make_critic(**config):
     """The centralised MAPPO critic (nets.critic.Critic): fields hidden=64, layers=2, activation,
-    fast_backward=True."""
+    fast_backward=True, obs_scale=1.0 (multiplies the state's vectors), per_agent=False (one
+    value per agent from the state and its own observation)."""
     from hepn_jax.nets.critic import Critic, CriticNet
     for key, value in config.items():
         if key not in _CRITIC:
             _fail(key, value, "a critic config field: " + ", ".join(sorted(_CRITIC)))
         _CRITIC[key][1](key, value)
-    return Critic(CriticNet(**config))
+    config = dict(config)
+    scale = float(config.pop("obs_scale", 1.0))
+    return Critic(CriticNet(**config), obs_scale=scale)
 
 
 __all__ = ["METHODS", "NET_FORMAT", "Policy", "defaults", "legacy_defaults", "make", "with_legacy_defaults", "make_critic"]

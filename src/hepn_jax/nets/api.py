@@ -6,7 +6,14 @@ action mean and a dict of scalars the losses need (for HEPN: ``partition_loss``)
 
 The policy distribution is a Gaussian with that mean and ONE shared, state-independent log-std
 (isotropic, so log pi(Q a | Q s) = log pi(a | s)). Log-probs are of the unsquashed sample; the
-environment squashes by norm.
+environment squashes by norm. The log-std is kept in ``[log_std_min, log_std_max]`` (the trainer
+projects it back after every step, :meth:`Policy.project`): with a small sigma the squash is
+rarely active, so the mean action, which evaluation applies, is the action PPO trained
+(docs/hepn.md, "Policy distribution").
+
+``obs_scale`` multiplies every observation vector (``x``, ``flat_vec``, ``state_vec``) before
+the network: one scalar for all vectors, so equivariance is untouched. The trainer sets it to
+1 / arena_size, so world-unit features enter every network at O(1).
 """
 from __future__ import annotations
 
@@ -34,6 +41,14 @@ def gaussian_entropy(log_std: jax.Array, n: int) -> jax.Array:
     return n * (log_std + 0.5 * math.log(2.0 * math.pi * math.e))
 
 
+def scale_obs(obs: Obs, scale: float) -> Obs:
+    """Every vector of ``obs`` times the scalar ``scale`` (scalars unchanged)."""
+    if scale == 1.0:
+        return obs
+    return obs.replace(x=obs.x * scale, flat_vec=obs.flat_vec * scale,
+                       state_vec=obs.state_vec * scale)
+
+
 @dataclasses.dataclass(frozen=True)
 class Policy:
     """A network plus the shared-log-std Gaussian. Methods with special sampling subclass this.
@@ -45,13 +60,25 @@ class Policy:
     name: str
     module: nn.Module
     init_log_std: float = -0.5
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    obs_scale: float = 1.0
 
     def init(self, key: jax.Array, obs: Obs) -> Params:
-        return {"net": self.module.init(key, obs), "log_std": jnp.asarray(self.init_log_std, jnp.float32)}
+        return {"net": self.module.init(key, self.scaled(obs)),
+                "log_std": jnp.asarray(self.init_log_std, jnp.float32)}
+
+    def scaled(self, obs: Obs) -> Obs:
+        """``obs`` with every vector multiplied by ``obs_scale``."""
+        return scale_obs(obs, self.obs_scale)
+
+    def project(self, params: Params) -> Params:
+        """``params`` with the log-std clipped into its bounds (after an optimiser step)."""
+        return {**params, "log_std": jnp.clip(params["log_std"], self.log_std_min, self.log_std_max)}
 
     def mean(self, params: Params, obs: Obs):
         """(mean (N, n), aux dict) for one env."""
-        return self.module.apply(params["net"], obs)
+        return self.module.apply(params["net"], self.scaled(obs))
 
     def sample(self, params: Params, obs: Obs, key: jax.Array):
         """(action (N, n), log_prob (N,), extras) for one env."""

@@ -1,7 +1,10 @@
 """The centralised MAPPO critic shared by every method: an MLP over the global state.
 
-``V(s)`` is evaluated once per env (the team reward makes one value per env sufficient), on
-``obs.state`` = concatenated world-frame state vectors and state scalars. Architecture as the
+With ``per_agent=False``, ``V(s)`` is evaluated once per env (a team reward needs one value per
+env), on ``obs.state`` = concatenated world-frame state vectors and state scalars. With
+``per_agent=True`` (per-agent credit, ``TrainConfig.credit="agent"``) the same MLP gives every
+agent its own value ``V_i(s, o_i)`` from the global state concatenated with the agent's flat
+observation (MAPPO's agent-specific global state), shape (N,). Architecture as the
 on-policy reference critic: LayerNorm on the input, ``layers`` x [Dense(hidden), ReLU,
 LayerNorm], a scalar Dense read-out with orthogonal gain 1. The spec makes this critic the
 default for all methods so comparisons are about the actor; it is not rotation-invariant (ESP's
@@ -17,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
+from hepn_jax.nets.api import scale_obs
 from hepn_jax.nets.mlp import core
 
 
@@ -25,22 +29,30 @@ class CriticNet(nn.Module):
     layers: int = 2
     activation: str = "relu"
     fast_backward: bool = True            # same function, faster gradient (nets.mlp)
+    per_agent: bool = False               # one value per agent from (state, own observation)
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
+        inputs = obs.state
+        if self.per_agent:
+            flat = obs.flat
+            state = jnp.broadcast_to(inputs, flat.shape[:-1] + inputs.shape[-1:])
+            inputs = jnp.concatenate([state, flat], axis=-1)
         v = core(out=1, hidden=self.hidden, layers=self.layers, activation=self.activation,
-                 out_gain=1.0, fast_backward=self.fast_backward, name="mlp")(obs.state)
+                 out_gain=1.0, fast_backward=self.fast_backward, name="mlp")(inputs)
         return v[..., 0]
 
 
 @dataclasses.dataclass(frozen=True)
 class Critic:
-    """``init(key, obs) -> params``; ``apply(params, obs) -> scalar`` for ONE env (vmap for more)."""
+    """``init(key, obs) -> params``; ``apply(params, obs) -> value`` for ONE env (vmap for more):
+    a scalar, or (N,) with ``per_agent``."""
 
     module: CriticNet
+    obs_scale: float = 1.0          # multiplies the state's vectors (see nets.api.scale_obs)
 
     def init(self, key: jax.Array, obs: Obs) -> Any:
-        return self.module.init(key, obs)
+        return self.module.init(key, scale_obs(obs, self.obs_scale))
 
     def apply(self, params: Any, obs: Obs) -> jax.Array:
-        return jnp.asarray(self.module.apply(params, obs), jnp.float32)
+        return jnp.asarray(self.module.apply(params, scale_obs(obs, self.obs_scale)), jnp.float32)

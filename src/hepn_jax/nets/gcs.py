@@ -193,12 +193,14 @@ class GCSPolicy(Policy):
         return order, draw & (order_mask(order) > 0)
 
     def mean(self, params, obs: Obs):
+        obs = self.scaled(obs)
         order, edges = self.generate(params, obs)
         shape = obs.flat_vec.shape[:1] + obs.flat_vec.shape[-1:]
         _, means = self._sequential(params, obs, order, edges, jnp.zeros(shape, obs.flat.dtype))
         return means, {}
 
     def sample(self, params, obs: Obs, key: jax.Array):
+        obs = self.scaled(obs)
         k_graph, k_act = jax.random.split(key)
         order, edges = self.generate(params, obs, k_graph)
         shape = obs.flat_vec.shape[:1] + obs.flat_vec.shape[-1:]
@@ -224,6 +226,7 @@ class GCSPolicy(Policy):
         return plackett_luce_log_prob(scores, order) + edge_lp, logits
 
     def evaluate(self, params, obs: Obs, action: jax.Array, extras):
+        obs = self.scaled(obs)
         mean = self.conditional_mean(params, obs, action, extras["edges"])
         log_prob = gaussian_log_prob(action, mean, params["log_std"])
         entropy = jnp.broadcast_to(gaussian_entropy(params["log_std"], action.shape[-1]),

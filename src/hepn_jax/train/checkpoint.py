@@ -47,12 +47,23 @@ def _host_tree(tree):
     return jax.tree.map(np.asarray, jax.device_get(tree))
 
 
+def _stored(x):
+    """The array orbax writes for a leaf: itself, or one zero for an empty leaf (orbax cannot
+    save zero-size arrays, e.g. the obstacle centres of a Collection without obstacles)."""
+    return x if x.size else np.zeros((1,), x.dtype)
+
+
+def _stored_shape(x):
+    return jax.ShapeDtypeStruct(x.shape if np.prod(x.shape) else (1,), x.dtype)
+
+
 def save(directory: str, step: int, state, meta: dict, keep: int = 2) -> str:
     """Save ``state`` as step ``step`` with ``meta`` (JSON-able); returns the step folder."""
     host = _host_tree(state)
     meta = {**meta, "signature": tree_signature(host), "sha256": tree_digest(host), "step": step}
     with _manager(directory, keep) as mngr:
-        mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(host),
+        stored = jax.tree.map(_stored, host)
+        mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(stored),
                                                 meta=ocp.args.JsonSave(meta)))
         mngr.wait_until_finished()
     return os.path.join(os.path.abspath(directory), str(step))
@@ -97,14 +108,15 @@ def restore(directory: str, like, expect: dict | None = None, step: int | None =
                         f"{len(saved)} leaves vs {len(sig)}")
             raise CheckpointError(f"checkpoint {directory} step {step} has a different state "
                                   f"structure: {diff}")
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), like)
+        abstract = jax.tree.map(_stored_shape, like)
         try:
             state = mngr.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(abstract)))["state"]
+            state = [x if np.prod(ref.shape) else np.zeros(ref.shape, ref.dtype)
+                     for x, ref in zip(jax.tree.leaves(state), jax.tree.leaves(like))]
         except Exception as e:  # noqa: BLE001
             raise CheckpointError(f"checkpoint {directory} step {step}: state unreadable "
                                   f"({type(e).__name__}: {e})") from e
     if tree_digest(state) != meta.get("sha256"):
         raise CheckpointError(f"checkpoint {directory} step {step} is corrupt: checksum mismatch")
-    treedef = jax.tree.structure(like)
-    return jax.tree.unflatten(treedef, jax.tree.leaves(state)), meta
+    return jax.tree.unflatten(jax.tree.structure(like), state), meta

@@ -22,6 +22,8 @@ from typing import Any
 
 TASKS = ("rendezvous", "pursuit", "collection")
 METHODS = ("hepn", "epn", "hpn", "gpn", "mlp", "esp", "graphsage", "gcs")
+LR_SCHEDULES = ("constant", "linear")
+CREDITS = ("agent", "team")
 HIERARCHICAL = ("hepn", "hpn")          # methods with K clusters (K < N)
 CLUSTER_KEYS = ("num_clusters",)        # the net-config name(s) of K
 
@@ -50,6 +52,10 @@ class TrainConfig:
     num_epochs: int = 10
     num_minibatches: int = 1
     total_steps: int = 64_000         # env steps (one env step = N agent steps); quick default
+    lr_schedule: str = "constant"     # "constant" | "linear" (decay to 0 at num_updates)
+    # "agent": every agent's advantage comes from its own share of the team reward and its own
+    # critic value (docs/hepn.md, "Credit assignment"); "team": the team reward for all agents
+    credit: str = "agent"
     chunk_updates: int = 5            # updates per jitted call of the host loop
     value_norm: bool = True
     adv_norm: bool = True
@@ -57,7 +63,8 @@ class TrainConfig:
     adam_eps: float = 1e-5
     eval_every: int = 10              # updates between evaluations (rounded to whole chunks)
     eval_envs: int = 8
-    eval_length: int = 300            # behaviour evaluation runs 300 steps (spec envs.md)
+    eval_length: int = 300            # behaviour evaluation runs 300 steps
+    eval_noise: bool = True           # also evaluate with the training noise ("noisy/..." keys)
     eval_metric_steps: tuple = (50, 100, 200)
     checkpoint_every: int = 10        # updates between checkpoints (rounded to whole chunks)
     keep_checkpoints: int = 2
@@ -117,6 +124,12 @@ class TrainConfig:
         k = self.num_clusters
         if self.method in HIERARCHICAL and k is not None and (not _is_int(k) or not 1 <= k < self.num_agents):
             _fail("net.num_clusters", k, f"an integer with 1 <= K < num_agents = {self.num_agents}")
+        if self.credit not in CREDITS:
+            _fail("credit", self.credit, " | ".join(CREDITS))
+        if self.lr_schedule not in LR_SCHEDULES:
+            _fail("lr_schedule", self.lr_schedule, " | ".join(LR_SCHEDULES))
+        if not isinstance(self.eval_noise, bool):
+            _fail("eval_noise", self.eval_noise, "true | false")
         if not self.huber_delta > 0:
             _fail("huber_delta", self.huber_delta, "a number > 0")
         if not self.adam_eps > 0:
@@ -153,7 +166,7 @@ class HParams:
 
     lr: float = 7e-4
     critic_lr: float = 7e-4
-    ent_coef: float = 0.01
+    ent_coef: float = 0.0
     vf_coef: float = 1.0
     clip_eps: float = 0.2
     value_clip_eps: float = 0.2
@@ -211,9 +224,18 @@ def load_json(path):
     (:func:`hepn_jax.nets.legacy_defaults`)."""
     with open(path) as f:
         payload = json.load(f)
-    config = TrainConfig.from_dict(payload["config"])
+    saved = dict(payload["config"])
+    fmt = payload.get("format", 1)
+    if fmt < 3:      # options added with format 3, at the values older runs were trained with
+        saved.setdefault("eval_noise", False)
+        saved.setdefault("credit", "team")
+        saved["critic"] = {"obs_scale": 1.0, **saved.get("critic", {})}
+        from hepn_jax.envs import ORIGINAL_RULES
+        saved["env"] = {**ORIGINAL_RULES.get(saved.get("task", "rendezvous"), {}),
+                        **saved.get("env", {})}
+    config = TrainConfig.from_dict(saved)
     from hepn_jax import nets
-    net = nets.with_legacy_defaults(config.method, config.net, payload.get("format", 1))
+    net = nets.with_legacy_defaults(config.method, config.net, fmt)
     if net != config.net:            # an older file: the network defaults it was trained with
         config = dataclasses.replace(config, net=net)
     hp = payload["hparams"]

@@ -132,6 +132,15 @@ def upgrade_meta(meta: dict) -> dict:
     return meta if net == cfg.get("net", {}) else {**meta, "config_shapes": {**cfg, "net": net}}
 
 
+def member_labels(members) -> list[dict]:
+    """One label per member: its index, seed, partition coefficient and every other
+    hyper-parameter that differs between the members (the fields a sweep varies)."""
+    dicts = [h.to_dict() for _, h in members]
+    varied = [k for k in dicts[0] if k != "partition_coef" and len({d[k] for d in dicts}) > 1]
+    return [{"member": j, "seed": s, "partition_coef": h.partition_coef,
+             **{k: dicts[j][k] for k in varied}} for j, (s, h) in enumerate(members)]
+
+
 class Runner:
     """Train ``members`` = list of (seed, HParams) for ``config`` into ``run_dir``."""
 
@@ -156,8 +165,7 @@ class Runner:
         self._chunk = self.trainer.members_chunk
         self._eval = self.trainer.members_evaluate
         self.hparams = self._place(stack_hparams([h for _, h in self.members]))
-        self.labels = [{"member": j, "seed": s, "partition_coef": h.partition_coef}
-                       for j, (s, h) in enumerate(self.members)]
+        self.labels = member_labels(self.members)
         self.ckpt_dir = os.path.join(run_dir, "checkpoints")
         self.metrics = MetricsWriter(run_dir, "metrics")
         self.evals = MetricsWriter(run_dir, "eval")

@@ -1,4 +1,9 @@
-"""Sweeps over seeds x partition-loss coefficients: one vmapped program, sharded or split.
+"""Sweeps over seeds x any traced hyper-parameters: one vmapped program, sharded or split.
+
+* :func:`parse_sweep` / :func:`members_of` turn ``lr=3e-4,1e-3 ent_coef=0,0.01`` into members, a
+  grid (Cartesian product) or a list (zipped); the partition-coefficient sweep of the paper is
+  ``partition_coef=0,0.01,...`` (:func:`sweep_members`). Every member of one sweep shares the
+  static :class:`TrainConfig`, so the whole sweep is one compiled program.
 
 * :func:`make_sweep` is ``jit(vmap(train))`` over a member axis (one compiled program trains every
   seed and coefficient); ``shard=True`` places the member axis over all devices with
@@ -15,12 +20,13 @@ found one process fastest for HEPN (two processes 0.62x, sharded 0.61x), at edge
 before ``nets/kernels.py``, when its edge stage was memory-bound. With one member or one core:
 single.
 
-Member order: coefficient-major, ``member = coef_index * len(seeds) + seed_index``.
+Member order: setting-major, ``member = setting_index * len(seeds) + seed_index``.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 import subprocess
@@ -37,12 +43,68 @@ def auto_mode(method: str, members: int, cores: int) -> str:
     return "processes"
 
 
-def sweep_members(seeds, coefs, base=None):
-    """[(seed, HParams with partition_coef=c)] in coefficient-major order."""
+SWEEP_MODES = ("grid", "list")
+
+
+def parse_sweep(specs) -> dict:
+    """``["lr=3e-4,1e-3", "ent_coef=0,0.01"]`` -> ``{"lr": [3e-4, 1e-3], "ent_coef": [0, 0.01]}``.
+
+    Every name must be an :class:`HParams` field (the traced scalars one program can sweep);
+    raises ``ValueError`` naming the bad item and the allowed fields.
+    """
+    from hepn_jax.train.config import HParams
+    fields = [f.name for f in dataclasses.fields(HParams)]
+    axes = {}
+    for spec in specs:
+        name, sep, values = str(spec).partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or not values.strip():
+            raise ValueError(f"invalid config: sweep={spec!r}; allowed: NAME=V1,V2,... with NAME "
+                             f"one of {', '.join(fields)}")
+        if name not in fields:
+            raise ValueError(f"invalid config: sweep field {name!r}; allowed (traced "
+                             f"hyper-parameters): {', '.join(fields)}")
+        if name in axes:
+            raise ValueError(f"invalid config: sweep field {name!r} given twice; allowed: once")
+        try:
+            axes[name] = [float(v) for v in values.split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"invalid config: sweep={spec!r}; allowed: numbers separated by "
+                             "commas") from None
+    return axes
+
+
+def settings(axes: dict, mode: str = "grid") -> list[dict]:
+    """The hyper-parameter settings of a sweep: the Cartesian product of ``axes`` (``grid``,
+    first axis slowest) or the i-th value of every axis together (``list``: equal lengths)."""
+    if mode not in SWEEP_MODES:
+        raise ValueError(f"invalid config: sweep_mode={mode!r}; allowed: {' | '.join(SWEEP_MODES)}")
+    names = list(axes)
+    if not names:
+        return [{}]
+    if mode == "list":
+        sizes = {len(v) for v in axes.values()}
+        if len(sizes) != 1:
+            raise ValueError(f"invalid config: sweep lists of lengths "
+                             f"{[len(v) for v in axes.values()]}; allowed: equal lengths in "
+                             "sweep_mode=list")
+        return [dict(zip(names, vals)) for vals in zip(*axes.values())]
+    return [dict(zip(names, vals)) for vals in itertools.product(*axes.values())]
+
+
+def members_of(seeds, axes: dict, base=None, mode: str = "grid"):
+    """[(seed, HParams)] for every setting of :func:`settings` x seed, setting-major
+    (``member = setting_index * len(seeds) + seed_index``); each HParams is validated."""
     from hepn_jax.train.config import HParams
     base = base or HParams()
-    return [(int(s), dataclasses.replace(base, partition_coef=float(c)).validate())
-            for c in coefs for s in seeds]
+    return [(int(s), dataclasses.replace(base, **point).validate())
+            for point in settings(axes, mode) for s in seeds]
+
+
+def sweep_members(seeds, coefs, base=None):
+    """[(seed, HParams with partition_coef=c)] in coefficient-major order (the partition-loss
+    sweep of paper Fig. 5: ``members_of(seeds, {"partition_coef": coefs})``)."""
+    return members_of(seeds, {"partition_coef": [float(c) for c in coefs]}, base)
 
 
 def make_sweep(config, shard: bool = False):

@@ -75,7 +75,7 @@ def build_policy(config: TrainConfig):
 
 def build_critic(config: TrainConfig):
     from hepn_jax import nets
-    return nets.make_critic(**config.critic)
+    return nets.make_critic(**{"per_agent": config.credit == "agent", **config.critic})
 
 
 def _vmap_b(f, in_axes):
@@ -137,9 +137,9 @@ class Trainer:
             last_ret = jnp.where(done > 0, ep_ret, last_ret)
             has_ret = jnp.maximum(has_ret, done)
             ep_ret = jnp.where(done > 0, 0.0, ep_ret)
+            reward = env_state.info["agent_reward"] if c.credit == "agent" else env_state.reward
             tr = Transition(obs=obs, action=action, log_prob=log_prob, extras=extras, value=value,
-                            next_value=next_value, reward=env_state.reward, done=done,
-                            truncation=trunc)
+                            next_value=next_value, reward=reward, done=done, truncation=trunc)
             env_means = {k: jnp.mean(v) for k, v in env_state.metrics.items()}
             return (env_state, key, ep_ret, last_ret, has_ret), (tr, env_means)
 
@@ -193,13 +193,14 @@ class Trainer:
     def _loss(self, params, mb, group, hp):
         actor_params, critic_params = params
         lp, ent, aux, cons = self._actor_terms(actor_params, mb, group)
-        adv = mb.adv[None, :, None]                                   # (1, b, 1) -> agents
+        n_agents = mb.action.shape[-2]
+        adv_agents = jnp.broadcast_to(mb.adv.reshape(mb.adv.shape[:1] + (-1,)),
+                                      mb.adv.shape[:1] + (n_agents,))   # (b, N) either credit
+        adv = adv_agents[None]                                         # (1, b, N)
         pg, clip_frac, kl = ppo.policy_loss(lp, mb.old_log_prob, adv, hp["clip_eps"])
         actor_loss = pg - hp["ent_coef"] * ent
         metrics = {"policy_loss": pg, "entropy": ent, "clip_frac": clip_frac, "approx_kl": kl}
         if not self.esp:
-            n_agents = mb.action.shape[-2]
-            adv_agents = jnp.broadcast_to(mb.adv[:, None], mb.adv.shape + (n_agents,))
             extra, extra_m = _vmap_b(self.policy.extra_loss, (0, 0, None))(aux, adv_agents, hp)
             actor_loss = actor_loss + jnp.mean(extra)
             metrics.update({k: jnp.mean(v) for k, v in extra_m.items()})
@@ -217,6 +218,12 @@ class Trainer:
         return actor_loss + critic_loss, metrics
 
     # --- one update ----------------------------------------------------------------------------
+    def _lr_fraction(self, update):
+        """The learning-rate multiplier of ``lr_schedule`` at ``update`` (updates done)."""
+        if self.config.lr_schedule == "constant":
+            return jnp.float32(1.0)
+        return 1.0 - update.astype(jnp.float32) / self.config.num_updates
+
     def _sgd_step(self, state: RunnerState, mb, group, hp):
         c = self.config
         grads, metrics = jax.grad(self._loss, has_aux=True)(
@@ -226,10 +233,12 @@ class Trainer:
         adam = optax.scale_by_adam(eps=c.adam_eps)
         u_actor, actor_opt = adam.update(g_actor, state.actor_opt)
         u_critic, critic_opt = adam.update(g_critic, state.critic_opt)
+        frac = self._lr_fraction(state.update)
         actor_params = optax.apply_updates(state.actor_params,
-                                           jax.tree.map(lambda u: -hp["lr"] * u, u_actor))
-        critic_params = optax.apply_updates(state.critic_params,
-                                            jax.tree.map(lambda u: -hp["critic_lr"] * u, u_critic))
+                                           jax.tree.map(lambda u: -frac * hp["lr"] * u, u_actor))
+        actor_params = self.policy.project(actor_params)     # log-std back into its bounds
+        critic_params = optax.apply_updates(
+            state.critic_params, jax.tree.map(lambda u: -frac * hp["critic_lr"] * u, u_critic))
         metrics = {**metrics, "grad_norm_actor": n_actor, "grad_norm_critic": n_critic}
         return state.replace(actor_params=actor_params, critic_params=critic_params,
                              actor_opt=actor_opt, critic_opt=critic_opt), metrics
@@ -240,8 +249,10 @@ class Trainer:
         state, traj, env_means = self._rollout(state)
         vn = state.value_norm
         denorm = (lambda v: ppo.value_norm_denormalize(vn, v)) if c.value_norm else (lambda v: v)
-        adv, ret = ppo.gae(traj.reward, denorm(traj.value), denorm(traj.next_value), traj.done,
-                           traj.truncation, hp["gamma"], hp["gae_lambda"])
+        per_agent = (lambda x: x[..., None]) if c.credit == "agent" else (lambda x: x)
+        adv, ret = ppo.gae(traj.reward, denorm(traj.value), denorm(traj.next_value),
+                           per_agent(traj.done), per_agent(traj.truncation), hp["gamma"],
+                           hp["gae_lambda"])
         if c.value_norm:
             vn = ppo.value_norm_update(vn, ret)
             target = ppo.value_norm_normalize(vn, ret)
@@ -290,7 +301,8 @@ class Trainer:
             "env_steps": state.update.astype(jnp.float32) * c.batch_steps,
             "episode_return": jnp.where(finished > 0, jnp.sum(state.last_return * state.has_return)
                                         / jnp.maximum(finished, 1.0), jnp.nan),
-            "reward_mean": jnp.mean(traj.reward),
+            "reward_mean": jnp.mean(jnp.sum(traj.reward, axis=-1) if c.credit == "agent"
+                                    else traj.reward),
             "episodes_done": jnp.sum(traj.done),
             "adv_mean_raw": jnp.mean(adv),
             "return_mean": jnp.mean(ret),
@@ -346,8 +358,18 @@ class Trainer:
         def act(obs):
             return _vmap_b(self.policy.mean, (None, 0))(actor_params, obs)[0]
 
-        return evaluate_policy(self.env, act, key, num_envs=c.eval_envs, length=c.eval_length,
-                               horizon=c.episode_length, metric_steps=c.eval_metric_steps)
+        def sample(obs, k):
+            return _vmap_b(self.policy.sample, (None, 0, 0))(
+                actor_params, obs, jax.random.split(k, c.eval_envs))[0]
+
+        kw = dict(num_envs=c.eval_envs, length=c.eval_length, horizon=c.episode_length,
+                  metric_steps=c.eval_metric_steps)
+        k_mean, k_noise = jax.random.split(key)
+        out = evaluate_policy(self.env, act, k_mean, **kw)
+        if c.eval_noise:      # the same episodes' starts, with the training noise
+            noisy = evaluate_policy(self.env, sample, k_mean, sample_key=k_noise, **kw)
+            out.update({f"noisy/{k}": v for k, v in noisy.items()})
+        return out
 
 
 @struct.dataclass
@@ -361,17 +383,16 @@ class _MB:
     old_value: Any = None
 
 
-SCALED_METHODS = ("hepn", "epn", "hpn")
-
-
 def resolve(config: TrainConfig) -> TrainConfig:
-    """Fill defaults that depend on the task: HEPN/EPN/HPN get ``x_scale = 1 / arena_size``
-    unless the net config sets it (their raw vector inputs are world units; the nets' own
-    default 1.0 makes the action means, products of several EGN gains, far too large)."""
+    """Fill defaults that depend on the task: every actor and the critic get
+    ``obs_scale = 1 / arena_size`` unless their config sets it, so world-unit vectors enter
+    every network at O(1) (the same scalar for every vector keeps the symmetry)."""
     config = config.validate()
-    if config.method in SCALED_METHODS and "x_scale" not in config.net:
-        size = build_env(config).config.arena_size
-        config = dataclasses.replace(config, net={**config.net, "x_scale": 1.0 / float(size)})
+    size = float(build_env(config).config.arena_size)
+    if "obs_scale" not in config.net:
+        config = dataclasses.replace(config, net={**config.net, "obs_scale": 1.0 / size})
+    if "obs_scale" not in config.critic:
+        config = dataclasses.replace(config, critic={**config.critic, "obs_scale": 1.0 / size})
     return config
 
 
