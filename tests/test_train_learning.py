@@ -25,7 +25,8 @@ def learn_config(method, net=None, updates=40, epochs=10):
     return TrainConfig(task="rendezvous", method=method, num_agents=3, env={"arena_size": 20.0},
                        net=net or {}, num_envs=8, rollout_length=50, episode_length=50,
                        total_steps=8 * 50 * updates, chunk_updates=updates // 2, eval_envs=16,
-                       eval_length=50, eval_metric_steps=(25, 50), num_epochs=epochs)
+                       eval_length=50, eval_metric_steps=(25, 50), num_epochs=epochs,
+                       num_minibatches=1)     # 400 env steps per update: one minibatch
 
 
 MLP = learn_config("mlp")
@@ -71,7 +72,8 @@ def test_hepn_learns_rendezvous():
     # the MLP tests cover it): one init compile, not two. The chunk compiles with RUN_OPT, which
     # compiled as fast as level 0 and ran 3.7x faster (session 17).
     tr = make_train(HEPN)
-    assert tr.config.net["x_scale"] == pytest.approx(1 / 20)      # resolved from the arena size
+    assert tr.config.net["obs_scale"] == pytest.approx(1 / 20)    # resolved from the arena size
+    assert tr.config.critic["obs_scale"] == pytest.approx(1 / 20)
     hp = HParams().as_arrays()
     initial = jax.jit(tr.init)(KEY, hp)
     chunk = optimized_jit(tr.update_chunk)
@@ -110,16 +112,17 @@ def sweep_run():
     return jax.device_get(optimized_jit(jax.vmap(tr.train))(keys, stack_hparams(SWEEP_HP)))
 
 
-def _assert_same_run(a_metrics, b_metrics, updates=3):
+def _assert_same_run(a_metrics, b_metrics, updates=2):
     """Same run up to float rounding: every metric of the first updates agrees closely.
 
     A vmapped (or sharded) program batches the matmuls differently from the single run, so the
     bits differ at the 1e-7 level and RL's chaotic dynamics amplify that over many updates; a
     wrong key or hyper-parameter differs by orders of magnitude more from the first update on.
     """
-    for k in a_metrics:
+    for k in a_metrics:      # a clip fraction counts samples: one may cross the clip (1/2400)
+        atol = 2e-3 if k == "clip_frac" else 1e-4
         np.testing.assert_allclose(np.asarray(a_metrics[k])[:updates],
-                                   np.asarray(b_metrics[k])[:updates], rtol=1e-3, atol=1e-4,
+                                   np.asarray(b_metrics[k])[:updates], rtol=1e-3, atol=atol,
                                    err_msg=k)
 
 

@@ -38,9 +38,10 @@ def _make_minibatch(tr, key, batch):
     params = tr.policy.init(k2, jax.tree.map(lambda x: x[0], obs))
     action, log_prob, extras = jax.vmap(tr.policy.sample, (None, 0, 0))(
         params, obs, jax.random.split(k3, batch))
-    adv = jax.random.normal(k4, (batch,))
-    mb = _MB(obs=obs, action=action, extras=extras, adv=adv, target=jnp.zeros(batch),
-             old_log_prob=log_prob[None], old_value=jnp.zeros((1, batch)))
+    per = (batch, tr.config.num_agents) if tr.config.credit == "agent" else (batch,)
+    adv = jax.random.normal(k4, per)
+    mb = _MB(obs=obs, action=action, extras=extras, adv=adv, target=jnp.zeros(per),
+             old_log_prob=log_prob[None], old_value=jnp.zeros((1,) + per))
     return params, mb
 
 

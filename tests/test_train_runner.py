@@ -16,7 +16,7 @@ TINY = TrainConfig(task="rendezvous", method="mlp", num_agents=3, num_envs=4, ro
                    episode_length=15, num_epochs=2, total_steps=4 * 10 * 4, chunk_updates=2,
                    eval_envs=2, eval_length=15, eval_metric_steps=(5, 15), eval_every=2,
                    checkpoint_every=2)
-MEMBERS = [(0, HParams()), (7, HParams(ent_coef=0.0))]
+MEMBERS = [(0, HParams()), (7, HParams(ent_coef=0.01))]
 
 
 def _leaves(state):
@@ -147,7 +147,8 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     from hepn_jax.train import export
     from hepn_jax.train.config import load_json, save_json
     from hepn_jax.train.runner import upgrade_meta
-    assert nets.defaults("hepn")["edge_width"] == 16 and nets.NET_FORMAT == 2
+    assert nets.defaults("hepn")["edge_width"] == 16 and nets.NET_FORMAT == 3
+    fmt2 = {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0, "obs_scale": 1.0}
     cfg = dataclasses.replace(TINY, method="hepn", net={"x_scale": 0.02, "num_clusters": 2})
     path = str(tmp_path / "config.json")
     save_json(path, cfg, [HParams()], {"seeds": [0]})
@@ -157,10 +158,35 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     payload.pop("format")
     with open(path, "w") as f:
         json.dump(payload, f)
-    assert load_json(path)[0].net == {**cfg.net, "edge_width": 32}   # format 1: its defaults
+    assert load_json(path)[0].net == {**cfg.net, "edge_width": 32, **fmt2}   # format 1
+    payload["format"] = 2                  # what a format-2 file holds: none of the new fields
+    for key in ("credit", "eval_noise", "lr_schedule"):
+        payload["config"].pop(key)
+    payload["config"]["critic"] = {}
+    with open(path, "w") as f:
+        json.dump(payload, f)
+    old_cfg = load_json(path)[0]                                     # format 2: its defaults
+    assert old_cfg.net == {**cfg.net, **fmt2} and old_cfg.critic == {"obs_scale": 1.0}
+    assert old_cfg.credit == "team" and old_cfg.env == {} and not old_cfg.eval_noise
+    pursuit = dataclasses.replace(cfg, task="pursuit", num_agents=4)
+    save_json(path, pursuit, [HParams()], {"seeds": [0]})
+    with open(path) as f:
+        payload = json.load(f)
+    payload["format"] = 2
+    payload["config"]["env"] = {}
+    with open(path, "w") as f:
+        json.dump(payload, f)
+    assert load_json(path)[0].env == {"reward": "nearest", "evader_visibility": "local",
+                                      "distance_unit": "world"}     # the original rules
     mlp = dataclasses.replace(TINY, net={})
     save_json(path, mlp, [HParams()], {"seeds": [0]})
     assert load_json(path)[0].net == {}                              # nothing changed for the MLP
+    with open(path) as f:
+        payload = json.load(f)
+    payload["format"] = 2
+    with open(path, "w") as f:
+        json.dump(payload, f)
+    assert load_json(path)[0].net == fmt2                            # format 2: the old log-std
     # an actor exported in format 1 with edge-32 parameters loads and acts like the edge-32 net
     env = make_env("rendezvous", num_agents=3)
     obs = jax.jit(env.reset)(jax.random.PRNGKey(0)).obs
@@ -169,7 +195,7 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     folder = export.export_actor(str(tmp_path / "actor"), cfg, params)
     with open(os.path.join(folder, "actor.json")) as f:
         spec = json.load(f)
-    assert spec["format"] == 2
+    assert spec["format"] == 3
     spec["format"] = 1
     with open(os.path.join(folder, "actor.json"), "w") as f:
         json.dump(spec, f)
@@ -179,9 +205,10 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
                                rtol=1e-6, atol=1e-7)
     # checkpoint metadata: without a format it is compared as the config it was trained with
     meta = {"config_shapes": {"method": "hepn", "net": {"x_scale": 0.02}}, "seeds": [0]}
-    assert upgrade_meta(meta)["config_shapes"]["net"] == {"x_scale": 0.02, "edge_width": 32}
-    assert upgrade_meta({**meta, "format": 2}) == {**meta, "format": 2}
-    mlp_meta = {"config_shapes": {"method": "mlp", "net": {}}}
+    assert upgrade_meta(meta)["config_shapes"]["net"] == {"x_scale": 0.02, "edge_width": 32,
+                                                           **fmt2}
+    assert upgrade_meta({**meta, "format": 3}) == {**meta, "format": 3}
+    mlp_meta = {"config_shapes": {"method": "mlp", "net": {}}, "format": 3}
     assert upgrade_meta(mlp_meta) == mlp_meta
 
 

@@ -122,7 +122,34 @@ def test_cli_help_lists_every_option_and_default(capsys):
     out = capsys.readouterr().out
     for f in dataclasses.fields(TrainConfig) + dataclasses.fields(HParams):
         assert "--" + f.name.replace("_", "-") in out, f.name
-    assert "default: 0.0007" in out and "--coefs" in out and "run_dir" in out
+    assert "default: 0.001)" in out and "--coefs" in out and "--sweep" in out and "run_dir" in out
+    assert "TASK_STEPS" in out                       # the task's budget when not given
+
+
+def test_sweep_spec_grid_list_and_errors():
+    from hepn_jax.train.runner import member_labels
+    from hepn_jax.train.sweep import members_of, parse_sweep, settings
+    axes = parse_sweep(["lr=3e-4,1e-3", "ent-coef=0,0.01"])
+    assert axes == {"lr": [3e-4, 1e-3], "ent_coef": [0.0, 0.01]}
+    grid = settings(axes)
+    assert grid == [{"lr": 3e-4, "ent_coef": 0.0}, {"lr": 3e-4, "ent_coef": 0.01},
+                    {"lr": 1e-3, "ent_coef": 0.0}, {"lr": 1e-3, "ent_coef": 0.01}]
+    assert settings(axes, "list") == [{"lr": 3e-4, "ent_coef": 0.0}, {"lr": 1e-3, "ent_coef": 0.01}]
+    members = members_of([0, 5], axes)
+    assert [s for s, _ in members] == [0, 5] * 4                       # setting-major
+    assert members[3][1].lr == 3e-4 and members[3][1].ent_coef == 0.01
+    labels = member_labels(members)
+    assert set(labels[0]) == {"member", "seed", "partition_coef", "lr", "ent_coef"}
+    assert labels[7] == {"member": 7, "seed": 5, "partition_coef": 0.0, "lr": 1e-3,
+                         "ent_coef": 0.01}
+    for bad, field in ((["momentum=0.9"], "momentum"), (["lr"], "NAME=V1"),
+                       (["lr=fast"], "numbers"), (["lr=1,2", "lr=3"], "twice")):
+        with pytest.raises(ValueError, match=field):
+            parse_sweep(bad)
+    with pytest.raises(ValueError, match="equal lengths"):
+        settings({"lr": [1.0, 2.0], "gamma": [0.9]}, "list")
+    with pytest.raises(ValueError, match="lr"):                          # validated: lr > 0
+        members_of([0], {"lr": [0.0]})
 
 
 def test_cli_rejects_bad_input(capsys):

@@ -40,6 +40,9 @@ def _add_dataclass(parser, cls, skip=()):
         elif isinstance(default, bool):
             group.add_argument(_flag(f.name), type=lambda s: s.lower() in ("1", "true", "yes"),
                                default=default, metavar="BOOL", help=doc)
+        elif f.name == "total_steps":
+            group.add_argument(_flag(f.name), type=int, default=None,
+                               help=f"{doc} (default: the task's budget, config.TASK_STEPS)")
         elif isinstance(default, tuple):
             group.add_argument(_flag(f.name), type=int, nargs="+", default=list(default), help=doc)
         else:
@@ -108,8 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _configs(a):
     from hepn_jax.train.config import HParams, TrainConfig
+    from hepn_jax.train.config import TASK_STEPS
     cfg = {f.name: getattr(a, f.name) for f in dataclasses.fields(TrainConfig)}
     cfg["eval_metric_steps"] = tuple(cfg["eval_metric_steps"])
+    if cfg["total_steps"] is None:
+        cfg["total_steps"] = TASK_STEPS.get(cfg["task"], TrainConfig.total_steps)
     hp = {f.name: getattr(a, f.name) for f in dataclasses.fields(HParams)}
     return TrainConfig(**cfg).validate(), HParams(**hp).validate()
 
@@ -122,10 +128,13 @@ def _run_dir(a, config) -> str:
 
 
 def finish(runner, gif: bool = True, gif_steps: int = 200, member: int = 0) -> dict:
-    """Plots, exported actor and episode GIF of a finished run; returns their paths."""
+    """Plots, exported actor, outcome against the references and episode GIF of a finished run;
+    returns their paths."""
     import jax
     from hepn_jax.train import export, plots
+    from hepn_jax.train.outcome import write_outcome
     out = {"plots": plots.plot_run(runner.run_dir)}
+    out["outcome"] = write_outcome(runner)
     params = jax.tree.map(lambda x: x[member], runner.state.actor_params)
     out["actor"] = export.export_actor(os.path.join(runner.run_dir, "actor"), runner.config, params)
     if gif:

@@ -72,6 +72,9 @@ class PursuitConfig(WorldConfig):
     # (docs/tasks.md); "nearest": the original -min(d_min, R) / R, flat at -1 out of range.
     reward: str = "distance"
     capture_reward: float = 10.0         # "distance" reward: bonus on the capturing step
+    # "distance" reward: minus this times |mean_i unit(x_i - e)|, how one-sided the pursuers are
+    # around the evader (0 when they surround it evenly, 1 when all on one side)
+    surround_coef: float = 0.0
     reward_norm: str = "sense"           # "nearest" reward: R = evader_sense_radius | diameter
     # "global": every pursuer observes the vector to the evader; "local": only within
     # pursuer_sense_radius (the original; zero vector and a capped distance beyond it).
@@ -101,8 +104,9 @@ class PursuitConfig(WorldConfig):
             _fail("reward_norm", self.reward_norm, " | ".join(REWARD_NORMS))
         if self.reward not in REWARDS:
             _fail("reward", self.reward, " | ".join(REWARDS))
-        if not self.capture_reward >= 0:
-            _fail("capture_reward", self.capture_reward, "a number >= 0")
+        for name in ("capture_reward", "surround_coef"):
+            if not getattr(self, name) >= 0:
+                _fail(name, getattr(self, name), "a number >= 0")
         if self.evader_visibility not in VISIBILITIES:
             _fail("evader_visibility", self.evader_visibility, " | ".join(VISIBILITIES))
         if self.distance_unit not in DISTANCE_UNITS:
@@ -211,25 +215,39 @@ def evader_direction(evader: jax.Array, pursuers: jax.Array, sense_radius: float
     return jnp.where(ok, d / jnp.where(ok, norm, 1.0), 0.0)
 
 
-def pursuit_reward(dist: jax.Array, captured: jax.Array, c: PursuitConfig) -> jax.Array:
-    """The team reward from the pursuer-to-evader distances ``dist`` (N,) after the move.
+def one_sidedness(rel: jax.Array) -> jax.Array:
+    """|mean_i unit(x_i - e)| from the vectors ``rel`` (N, 2) = e - x_i: 0 when the pursuers
+    surround the evader evenly, 1 when they all sit in one direction."""
+    return geo.safe_norm(jnp.mean(-rel / jnp.maximum(geo.safe_norm(rel, keepdims=True), 1e-6),
+                                  axis=0))
+
+
+def pursuit_reward(rel: jax.Array, dist: jax.Array, captured: jax.Array,
+                   c: PursuitConfig) -> jax.Array:
+    """The team reward from the vectors ``rel`` = e - x_i (N, 2) and distances ``dist`` (N,)
+    after the move.
 
     ``distance``: r = -mean_i |e - x_i| / arena_size + capture_reward * [captured]
+                      - surround_coef * |mean_i unit(x_i - e)|
     ``nearest``:  r = -min(min_i |e - x_i|, R) / R
     """
     if c.reward == "distance":
-        return -jnp.mean(dist) / c.arena_size + c.capture_reward * captured
+        return (-jnp.mean(dist) / c.arena_size + c.capture_reward * captured
+                - c.surround_coef * one_sidedness(rel))
     big_r = c.reward_radius
     return -jnp.minimum(jnp.min(dist), big_r) / big_r
 
 
-def pursuit_agent_reward(dist: jax.Array, captured: jax.Array, c: PursuitConfig) -> jax.Array:
+def pursuit_agent_reward(rel: jax.Array, dist: jax.Array, captured: jax.Array,
+                         c: PursuitConfig) -> jax.Array:
     """The team reward split over the pursuers (N,): each its own distance term and an equal
-    share of the capture bonus (``distance``), or an equal share (``nearest``)."""
+    share of the capture bonus and the surround term (``distance``), or an equal share
+    (``nearest``)."""
     n = dist.shape[0]
     if c.reward == "distance":
-        return -dist / (n * c.arena_size) + c.capture_reward * captured / n
-    return jnp.full((n,), pursuit_reward(dist, captured, c) / n)
+        shared = c.capture_reward * captured - c.surround_coef * one_sidedness(rel)
+        return -dist / (n * c.arena_size) + shared / n
+    return jnp.full((n,), pursuit_reward(rel, dist, captured, c) / n)
 
 
 class Pursuit(SwarmEnv):
@@ -262,11 +280,11 @@ class Pursuit(SwarmEnv):
                                  damping=c.damping, accel=c.accel, max_speed=c.max_speed)
         moved = geo.displacement(world.evader, evader, c.arena, c.arena_size)
         world = PursuitWorld(pos=pos, vel=vel, evader=evader, evader_vel=moved, t=world.t + 1)
-        _, dist = self._evader_dist(evader, pos)
+        rel, dist = self._evader_dist(evader, pos)
         d_min = jnp.min(dist)
         captured = d_min < c.capture_radius
-        reward = pursuit_reward(dist, captured, c)
-        agent_reward = pursuit_agent_reward(dist, captured, c)
+        reward = pursuit_reward(rel, dist, captured, c)
+        agent_reward = pursuit_agent_reward(rel, dist, captured, c)
         metrics = {"captures": captured.astype(jnp.float32), "d_min": d_min,
                    "d_max": jnp.max(dist), "d_mean": jnp.mean(dist)}
         return world, reward, agent_reward, captured, metrics

@@ -5,13 +5,14 @@ agents, batch sizes, schedule); changing it recompiles. ``HParams`` holds the sc
 program takes as inputs (learning rate, loss coefficients, ...), so one program serves a vmapped
 sweep over them. Both validate before anything is traced and round-trip through JSON.
 
-Defaults follow the on-policy MAPPO reference (Yu et al. 2022): Adam eps 1e-5, lr 7e-4, 10 epochs,
-1 minibatch, clip 0.2, entropy 0.01, Huber value loss (delta 10) with value clipping, value and
-advantage normalisation, grad-norm clip 10, gamma 0.99, lambda 0.95, 200-step episodes. Choices
-the paper and the reference leave open here: 16 envs x 200-step rollouts per update (one episode
-per env and update), 64,000 env steps (20 updates: a run of minutes on a laptop CPU; the
-experiments set their own budgets), one optimiser per network (actor and critic are clipped separately, as in
-the reference), no learning-rate decay.
+The defaults are continuous-control PPO for these tasks, one set for every method (chosen as
+docs/hepn.md, "Training defaults", describes): per-agent credit, 64 envs x 50-step rollouts per
+update (3,200 env steps), 5 epochs x 4 minibatches, Adam (eps 1e-5) at lr 1e-3 for actor and
+critic, no entropy bonus (the log-std is bounded instead, see ``nets.api``), clip 0.2, Huber value
+loss (delta 10) with value clipping, value and advantage normalisation, grad-norm clip 10,
+gamma 0.99, lambda 0.95, 200-step episodes, every observation vector divided by the arena size.
+The original MAPPO-reference schedule (Yu et al. 2022: 16 envs x 200 steps, 10 epochs,
+1 minibatch, lr 7e-4, entropy 0.01, team credit) is :data:`REFERENCE_SCHEDULE`.
 """
 from __future__ import annotations
 
@@ -46,11 +47,11 @@ class TrainConfig:
     env: dict = dataclasses.field(default_factory=dict)      # extra kwargs of envs.make
     net: dict = dataclasses.field(default_factory=dict)      # extra kwargs of nets.make
     critic: dict = dataclasses.field(default_factory=dict)   # extra kwargs of nets.make_critic
-    num_envs: int = 16
-    rollout_length: int = 200
+    num_envs: int = 64
+    rollout_length: int = 50
     episode_length: int = 200
-    num_epochs: int = 10
-    num_minibatches: int = 1
+    num_epochs: int = 5
+    num_minibatches: int = 4
     total_steps: int = 64_000         # env steps (one env step = N agent steps); quick default
     lr_schedule: str = "constant"     # "constant" | "linear" (decay to 0 at num_updates)
     # "agent": every agent's advantage comes from its own share of the team reward and its own
@@ -164,8 +165,8 @@ class TrainConfig:
 class HParams:
     """Traced training scalars: inputs of the compiled program (vmappable in a sweep)."""
 
-    lr: float = 7e-4
-    critic_lr: float = 7e-4
+    lr: float = 1e-3
+    critic_lr: float = 1e-3
     ent_coef: float = 0.0
     vf_coef: float = 1.0
     clip_eps: float = 0.2
@@ -210,6 +211,20 @@ class HParams:
         return {k: jnp.asarray(v, jnp.float32) for k, v in self.to_dict().items()}
 
 
+# The env-step budget ``hepn-train`` uses when ``--total-steps`` is not given: a run of a few
+# minutes on a 2-core laptop CPU with HEPN, long enough to beat doing nothing clearly.
+TASK_STEPS = {"rendezvous": 96_000, "pursuit": 160_000, "collection": 160_000}
+
+# The schedule of the on-policy MAPPO reference and of this library's earlier defaults (with the
+# original task rules, envs.ORIGINAL_RULES, and nets' format-2 log-std): TrainConfig fields and
+# HParams fields.
+REFERENCE_SCHEDULE = {
+    "config": {"num_envs": 16, "rollout_length": 200, "num_epochs": 10, "num_minibatches": 1,
+               "credit": "team"},
+    "hparams": {"lr": 7e-4, "critic_lr": 7e-4, "ent_coef": 0.01},
+}
+
+
 def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | None = None) -> None:
     hp = [h.to_dict() for h in hparams] if isinstance(hparams, (list, tuple)) else hparams.to_dict()
     from hepn_jax import nets
@@ -218,26 +233,34 @@ def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | 
         json.dump(payload, f, indent=2, sort_keys=True)
 
 
+def upgrade_config(saved: dict, file_format: int) -> dict:
+    """A saved config dict of an older ``format`` with the settings it was trained under filled
+    in: the network defaults of that format (:func:`hepn_jax.nets.legacy_defaults`) and, before
+    format 3, team credit, no noisy evaluation, unscaled critic inputs, a constant learning rate
+    and the original task rules (``envs.ORIGINAL_RULES``)."""
+    saved = dict(saved)
+    if file_format < 3:
+        from hepn_jax.envs import ORIGINAL_RULES
+        for key, value in (("eval_noise", False), ("credit", "team"), ("lr_schedule", "constant")):
+            saved.setdefault(key, value)
+        saved["critic"] = {"obs_scale": 1.0, **saved.get("critic", {})}
+        saved["env"] = {**ORIGINAL_RULES.get(saved.get("task", "rendezvous"), {}),
+                        **saved.get("env", {})}
+    if "method" in saved:
+        from hepn_jax import nets
+        saved["net"] = nets.with_legacy_defaults(saved["method"], saved.get("net", {}),
+                                                 file_format)
+    return saved
+
+
 def load_json(path):
     """(TrainConfig, HParams or list of HParams, the whole dict) from a saved ``config.json``;
     a file of an older ``format`` gets the network defaults it was saved under
     (:func:`hepn_jax.nets.legacy_defaults`)."""
     with open(path) as f:
         payload = json.load(f)
-    saved = dict(payload["config"])
     fmt = payload.get("format", 1)
-    if fmt < 3:      # options added with format 3, at the values older runs were trained with
-        saved.setdefault("eval_noise", False)
-        saved.setdefault("credit", "team")
-        saved["critic"] = {"obs_scale": 1.0, **saved.get("critic", {})}
-        from hepn_jax.envs import ORIGINAL_RULES
-        saved["env"] = {**ORIGINAL_RULES.get(saved.get("task", "rendezvous"), {}),
-                        **saved.get("env", {})}
-    config = TrainConfig.from_dict(saved)
-    from hepn_jax import nets
-    net = nets.with_legacy_defaults(config.method, config.net, fmt)
-    if net != config.net:            # an older file: the network defaults it was trained with
-        config = dataclasses.replace(config, net=net)
+    config = TrainConfig.from_dict(upgrade_config(payload["config"], fmt))
     hp = payload["hparams"]
     hparams = [HParams.from_dict(h) for h in hp] if isinstance(hp, list) else HParams.from_dict(hp)
     return config, hparams, payload

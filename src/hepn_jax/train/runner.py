@@ -25,7 +25,7 @@ import numpy as np
 
 from hepn_jax import nets
 from hepn_jax.train import checkpoint as ckpt
-from hepn_jax.train.config import HParams, TrainConfig, load_json, save_json
+from hepn_jax.train.config import HParams, TrainConfig, load_json, save_json, upgrade_config
 from hepn_jax.train.trainer import make_train
 
 SKIP_NAN_CHECK = ("episode_return",)   # NaN until the first episode ends, by design
@@ -123,13 +123,13 @@ def read_rows(path: str) -> list[dict]:
 
 
 def upgrade_meta(meta: dict) -> dict:
-    """Checkpoint metadata of an older format (no ``format``: saved before the network defaults
-    changed) -> the config it was trained with (:func:`hepn_jax.nets.legacy_defaults`)."""
+    """Checkpoint metadata of an older format -> the config it was trained with
+    (:func:`hepn_jax.train.config.upgrade_config`)."""
     cfg = meta.get("config_shapes")
     if not isinstance(cfg, dict) or "method" not in cfg:
         return meta
-    net = nets.with_legacy_defaults(cfg["method"], cfg.get("net", {}), meta.get("format", 1))
-    return meta if net == cfg.get("net", {}) else {**meta, "config_shapes": {**cfg, "net": net}}
+    new = upgrade_config(cfg, meta.get("format", 1))
+    return meta if new == cfg else {**meta, "config_shapes": new}
 
 
 def member_labels(members) -> list[dict]:
