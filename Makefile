@@ -10,6 +10,7 @@ N      ?= 10
 STEPS  ?=
 SEEDS  ?= 1
 COEFS  ?= 0 0.01 0.05 0.1 0.5 1
+SWEEP  ?=
 STUDY  ?= main
 ARGS   ?=
 # pytest-xdist worker processes for `make test` (0: one process); whole files go to one worker,
@@ -33,7 +34,7 @@ train: $(STAMP)
 	$(VENV)/bin/hepn-train --task $(TASK) --method $(METHOD) --num-agents $(N) --seeds $(SEEDS) $(if $(STEPS),--total-steps $(STEPS)) $(ARGS)
 
 sweep: $(STAMP)
-	$(VENV)/bin/hepn-train sweep --task $(TASK) --method $(METHOD) --num-agents $(N) --seeds $(SEEDS) --coefs $(COEFS) $(if $(STEPS),--total-steps $(STEPS)) $(ARGS)
+	$(VENV)/bin/hepn-train sweep --task $(TASK) --method $(METHOD) --num-agents $(N) --seeds $(SEEDS) $(if $(SWEEP),--sweep $(SWEEP),--coefs $(COEFS)) $(if $(STEPS),--total-steps $(STEPS)) $(ARGS)
 
 bench: $(STAMP)
 	$(PY) experiments/bench_envs.py

@@ -15,7 +15,8 @@ skips the runs whose ``outcome.json`` exists, so an interrupted stage resumes wh
   on the held-out seed ``TUNE_SEED`` (never reported in ``compare``), at ``--steps`` per run on
   Collection and Pursuit. The chosen rate is the one with the best mean rank of the
   deterministic evaluation return over the two tasks.
-* ``compare``: seeds 0..S-1 at ``--steps`` per run with the defaults.
+* ``compare``: seeds 0..S-1 at ``--steps`` per run (default: the task's
+  ``config.TASK_STEPS``, the budget of ``make train``) with the defaults.
 """
 from __future__ import annotations
 
@@ -75,10 +76,11 @@ def tune(methods, lrs, steps):
 
 
 def compare(methods, tasks, seeds, steps):
+    from hepn_jax.train.config import TASK_STEPS
     for seed in range(seeds):
         for task in tasks:
             for method in methods:
-                run_one("compare", task, method, seed, steps)
+                run_one("compare", task, method, seed, steps or TASK_STEPS[task])
 
 
 KEYS = {"pursuit": [("captures", "eval_terminated"), ("median steps", "eval_end_step_median"),
@@ -158,10 +160,11 @@ def main():
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=160_000)
+    ap.add_argument("--steps", type=int, default=None,
+                    help="env steps per run (tune: 64k; compare: the task's TASK_STEPS)")
     a = ap.parse_args()
     if a.stage == "tune":
-        tune(a.methods, a.lrs, a.steps)
+        tune(a.methods, a.lrs, a.steps or 64_000)
     elif a.stage == "compare":
         compare(a.methods, a.tasks, a.seeds, a.steps)
     report()

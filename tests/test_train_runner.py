@@ -13,7 +13,8 @@ from hepn_jax.train.runner import (Runner, TrainingDiverged, member_keys, open_r
                                    stack_hparams)
 
 TINY = TrainConfig(task="rendezvous", method="mlp", num_agents=3, num_envs=4, rollout_length=10,
-                   episode_length=15, num_epochs=2, total_steps=4 * 10 * 4, chunk_updates=2,
+                   episode_length=15, num_epochs=2, num_minibatches=1, total_steps=4 * 10 * 4,
+                   chunk_updates=2,
                    eval_envs=2, eval_length=15, eval_metric_steps=(5, 15), eval_every=2,
                    checkpoint_every=2)
 MEMBERS = [(0, HParams()), (7, HParams(ent_coef=0.01))]

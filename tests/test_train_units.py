@@ -122,7 +122,7 @@ def test_cli_help_lists_every_option_and_default(capsys):
     out = capsys.readouterr().out
     for f in dataclasses.fields(TrainConfig) + dataclasses.fields(HParams):
         assert "--" + f.name.replace("_", "-") in out, f.name
-    assert "default: 0.001)" in out and "--coefs" in out and "--sweep" in out and "run_dir" in out
+    assert "default: 0.0005)" in out and "--coefs" in out and "--sweep" in out and "run_dir" in out
     assert "TASK_STEPS" in out                       # the task's budget when not given
 
 

@@ -31,7 +31,9 @@ from __future__ import annotations
 import dataclasses
 import os
 
-from hepn_jax.train.config import HParams, TrainConfig
+from hepn_jax.envs import ORIGINAL_RULES
+from hepn_jax.nets import LEGACY_DEFAULTS
+from hepn_jax.train.config import REFERENCE_SCHEDULE, HParams, TrainConfig
 
 TASKS = ("rendezvous", "pursuit", "collection")
 MAIN_METHODS = ("hepn", "mlp", "esp", "graphsage", "gcs")
@@ -96,21 +98,32 @@ def budget(study: str, task: str, scale: str = "paper") -> Budget:
     raise ValueError(f"invalid config: study={study!r}; allowed: a training study")
 
 
+# These studies ran before the library's learning defaults changed; they keep that setup (the
+# MAPPO reference schedule, the original task rules, the unbounded log-std, unscaled inputs but
+# HEPN/EPN/HPN's x_scale = 1 / arena_size), so their runs resume and re-evaluate as trained.
+OLD_NET = dict(LEGACY_DEFAULTS[2]["*"])
+OLD_X_SCALE = {"hepn": 0.02, "epn": 0.02, "hpn": 0.02}
+
+
 def base_config(task: str, method: str, num_agents: int, total_steps: int,
                 scale: str = "paper") -> TrainConfig:
-    """The schedule every method shares (trainer defaults plus evaluation/checkpoint cadence)."""
+    """The schedule every method shares (the old setup plus evaluation/checkpoint cadence)."""
     common = dict(task=task, method=method, num_agents=num_agents, total_steps=total_steps,
                   eval_every=10, eval_envs=16, eval_length=300, eval_metric_steps=(50, 100, 200),
-                  checkpoint_every=5, keep_checkpoints=1)
+                  checkpoint_every=5, keep_checkpoints=1, **REFERENCE_SCHEDULE["config"],
+                  env=dict(ORIGINAL_RULES[task]), critic={"obs_scale": 1.0}, eval_noise=False)
     if scale == "tiny":
         common.update(num_envs=4, rollout_length=20, episode_length=20, num_epochs=2,
                       eval_every=2, eval_envs=2, eval_length=30, eval_metric_steps=(5, 10, 20),
                       checkpoint_every=2, chunk_updates=2)
-    return TrainConfig(net=dict(STUDY_NET.get(method, {})), **common).validate()
+    net = {**OLD_NET, **({"x_scale": OLD_X_SCALE[method]} if method in OLD_X_SCALE else {}),
+           **STUDY_NET.get(method, {})}
+    return TrainConfig(net=net, **common).validate()
 
 
 def base_hparams(**overrides) -> HParams:
-    return HParams(partition_coef=PARTITION_COEF, **overrides).validate()
+    return HParams(partition_coef=PARTITION_COEF, **{**REFERENCE_SCHEDULE["hparams"], **overrides}
+                   ).validate()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -183,6 +183,17 @@ def _study_section(study: str, root: str, rel: str) -> str:
     return "\n".join(out)
 
 
+def _current_md(root: str) -> str:
+    """The current setup's results (``experiments/learning_study.py report``), if written."""
+    path = os.path.join(root, "learning", "README.md")
+    if not os.path.exists(path):
+        return "*The current defaults' study (`experiments/learning_study.py`) has not run.*\n"
+    with open(path) as f:
+        body = f.read()
+    return ("# The current setup\n\n" + body.split("\n", 1)[1].lstrip("\n")
+            .replace("\n## ", "\n### "))
+
+
 def write(root: str, path: str, scale: str = "paper") -> str:
     rel = os.path.relpath(root, os.path.dirname(os.path.abspath(path)))
     rows = plan_rows(root, scale)
@@ -196,6 +207,14 @@ def write(root: str, path: str, scale: str = "paper") -> str:
         f"`experiments/results/`. {done} of {len(rows)} training runs finished"
         + (f"; in progress: {', '.join('`' + p + '`' for p in partial)}" if partial else "")
         + ". Everything marked *not run* or *partial* has not been (fully) run yet.*\n",
+        _current_md(root),
+        "# The old setup: the studies below\n",
+        "Every study from here on trained with the earlier defaults: the MAPPO reference "
+        "schedule (16 envs x 200 steps, 10 epochs, 1 minibatch, lr 7e-4, entropy 0.01, team "
+        "credit, unbounded log-std), on the original task rules (`envs.ORIGINAL_RULES`: Pursuit's "
+        "capped nearest-pursuer reward and local sighting, Collection's 0.01 distance shaping and "
+        "fixed pool order). Under it no method did better than standing still on Pursuit or "
+        "Collection. The runs stay as they were trained and evaluated.\n",
         "## How to reproduce\n",
         "```\nmake reproduce STUDY=main          # or ablation | sensitivity | agents | "
         "behaviour | transfer | all\nmake reproduce STUDY=all   # the whole queue: one worker on "

@@ -9,3 +9,15 @@ import os as _os
 _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 __version__ = "0.1.0"
+
+
+def _import_brax_quietly():
+    """brax imports mujoco, whose optional GPU back-end (warp) prints "Failed to import warp"
+    to stdout when absent; the library never uses it, so that line is swallowed here, once."""
+    import contextlib
+    import io
+    with contextlib.redirect_stdout(io.StringIO()):
+        import brax.envs  # noqa: F401
+
+
+_import_brax_quietly()

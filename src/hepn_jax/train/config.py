@@ -7,7 +7,7 @@ sweep over them. Both validate before anything is traced and round-trip through 
 
 The defaults are continuous-control PPO for these tasks, one set for every method (chosen as
 docs/hepn.md, "Training defaults", describes): per-agent credit, 64 envs x 50-step rollouts per
-update (3,200 env steps), 5 epochs x 4 minibatches, Adam (eps 1e-5) at lr 1e-3 for actor and
+update (3,200 env steps), 5 epochs x 4 minibatches, Adam (eps 1e-5) at lr 5e-4 for actor and
 critic, no entropy bonus (the log-std is bounded instead, see ``nets.api``), clip 0.2, Huber value
 loss (delta 10) with value clipping, value and advantage normalisation, grad-norm clip 10,
 gamma 0.99, lambda 0.95, 200-step episodes, every observation vector divided by the arena size.
@@ -165,8 +165,8 @@ class TrainConfig:
 class HParams:
     """Traced training scalars: inputs of the compiled program (vmappable in a sweep)."""
 
-    lr: float = 1e-3
-    critic_lr: float = 1e-3
+    lr: float = 5e-4
+    critic_lr: float = 5e-4
     ent_coef: float = 0.0
     vf_coef: float = 1.0
     clip_eps: float = 0.2
