@@ -111,9 +111,15 @@ def report():
              "Written by `experiments/learning_study.py report` from the run folders beside it.",
              "Deterministic = mean actions; noisy = the training noise; the references run on",
              "the same episodes (seed 0's starts for the mean of a method).", ""]
+    notes = os.path.join(OUT, "notes.md")       # the measured ladder and findings, by hand
+    if os.path.exists(notes):
+        with open(notes) as f:
+            lines += [f.read().strip(), ""]
     tune_rows = _load("tune")
     if tune_rows:
-        lines += ["## Tuning grid (held-out seed %d)" % TUNE_SEED, "",
+        lines += ["## Tuning grid (held-out seed %d, 64k env steps)" % TUNE_SEED, "",
+                  "Run with the log-std at init -1.0, max -0.5 (today's default) and lr the "
+                  "grid value for actor and critic; every method the same grid.", "",
                   "| task | method | lr | deterministic | noisy | no action | wall s |",
                   "|---|---|---|---|---|---|---|"]
         for r in tune_rows:

@@ -236,3 +236,19 @@ def test_sweep_in_pinned_processes_equals_the_single_process_sweep(tmp_path):
                 np.testing.assert_allclose(float(b[key]), float(value), rtol=1e-3, atol=1e-4,
                                            err_msg=f"{name} {key} member {a['member']}")
     assert out["single"]["metrics"][0]["policy_loss"] != out["single"]["metrics"][2]["policy_loss"]
+
+
+@pytest.mark.parametrize("env", [{"num_obstacles": 0}, {"num_pools": 1, "num_obstacles": 0}])
+def test_edge_configs_train_save_and_resume(tmp_path, env):
+    """A Collection without obstacles has zero-size arrays in its state (orbax cannot write
+    those): it trains, checkpoints and resumes to the uninterrupted run's state."""
+    cfg = dataclasses.replace(TINY, task="collection", env=env, total_steps=4 * TINY.batch_steps)
+    whole = Runner(cfg, MEMBERS[:1], str(tmp_path / "whole"), progress=False)
+    whole.run()
+    part = Runner(cfg, MEMBERS[:1], str(tmp_path / "part"), progress=False)
+    part.run(max_chunks=1)
+    resumed = Runner(cfg, MEMBERS[:1], str(tmp_path / "part"), resume=True, progress=False)
+    assert resumed.update == 2
+    resumed.run()
+    for a, b in zip(_leaves(whole.state), _leaves(resumed.state)):
+        np.testing.assert_array_equal(a, b)

@@ -126,9 +126,11 @@ def make_sweep(config, shard: bool = False):
     return sharded
 
 
-def _merge(out_dir: str, parts: list[str], sizes: list[int]):
-    """Concatenate the parts' metrics/eval files with global member indices."""
-    from hepn_jax.train.runner import MetricsWriter, read_rows
+def _merge(out_dir: str, parts: list[str], sizes: list[int], members):
+    """Concatenate the parts' metrics/eval files with global member indices and the labels of
+    the whole sweep (a part alone does not know which fields vary across all members)."""
+    from hepn_jax.train.runner import MetricsWriter, member_labels, read_rows
+    labels = member_labels(members)
     for name in ("metrics", "eval"):
         writer = MetricsWriter(out_dir, name)
         writer.reset()
@@ -137,7 +139,7 @@ def _merge(out_dir: str, parts: list[str], sizes: list[int]):
         for part, size in zip(parts, sizes):
             path = os.path.join(part, f"{name}.jsonl")
             if os.path.exists(path):
-                rows += [{**r, "member": r["member"] + offset} for r in read_rows(path)]
+                rows += [{**r, **labels[r["member"] + offset]} for r in read_rows(path)]
             offset += size
         rows.sort(key=lambda r: (r["update"], r["member"]))
         writer.write(rows)
@@ -181,7 +183,7 @@ def run_sweep(config, members, out_dir: str, mode: str = "auto", processes: int 
     codes = [proc.wait() for proc in procs]
     if any(codes):
         raise RuntimeError(f"sweep worker(s) failed with exit codes {codes}; see {parts}")
-    _merge(out_dir, parts, [len(g) for g in groups])
+    _merge(out_dir, parts, [len(g) for g in groups], members)
     summaries = []
     for part in parts:
         with open(os.path.join(part, "summary.json")) as f:
