@@ -12,7 +12,7 @@ FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive
 # For programs that run long. Level 0 runs some programs orders of magnitude slower (the gradient
 # of a Rendezvous step through coincident agents: 16 s against 0.03 s at level 1), and level 1
 # without the expensive LLVM passes compiles about as fast as level 0 and runs about as fast as
-# XLA's default (level 3). Measured in one process, session 17: HEPN's training chunk of the
+# XLA's default (level 3). Measured in one process, 2026-12: HEPN's training chunk of the
 # learning test compiled in 21.4 / 21.5 / 29.4 s and ran 2 chunks in 8.0 / 29.5 / 8.8 s at
 # this / level 0 / level 3; the MLP's whole training program 15.9-19.8 / 14.2 / 21.1-22.3 s and
 # 1.3-1.8 / 5.6 / 1.3-1.8 s.

@@ -70,7 +70,7 @@ def test_hepn_learns_rendezvous():
     # (measured -23.5 -> -8.9, MLP -23.2 -> -11.5).
     # Trained as `make train` trains (init, then update chunks; `train` composes the same two and
     # the MLP tests cover it): one init compile, not two. The chunk compiles with RUN_OPT, which
-    # compiled as fast as level 0 and ran 3.7x faster (session 17).
+    # compiled as fast as level 0 and ran 3.7x faster (2026-12).
     tr = make_train(HEPN)
     assert tr.config.net["obs_scale"] == pytest.approx(1 / 20)    # resolved from the arena size
     assert tr.config.critic["obs_scale"] == pytest.approx(1 / 20)
@@ -132,7 +132,7 @@ def test_sweep_element_equals_single_run(mlp_run, sweep_run):
         single = jax.device_get(train(jax.random.PRNGKey(seed), hp.as_arrays()))
         element = jax.tree.map(lambda x: x[i], sweep_run)
         _assert_same_run(single[1], element[1])
-        # 40 updates later the rounding has grown chaotically (session 15, member 1: 0.01 at
+        # 40 updates later the rounding has grown chaotically (measured 2026-12, member 1: 0.01 at
         # update 5, 1.6 at the end; seed-to-seed std of the final return 1.2 and 2.3 for the two
         # members), so the final returns are compared on the scale of what the run learned. The
         # first updates above catch a wrong key or hyper-parameter; this catches an element that

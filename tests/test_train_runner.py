@@ -140,7 +140,7 @@ def test_cli_train_leaves_outputs(tmp_path, capsys):
 
 
 def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(tmp_path):
-    """Format 1 (before session 7) recorded only the net fields that were set, when HEPN's
+    """Format 1 (the earliest files) recorded only the net fields that were set, when HEPN's
     edge width defaulted to 32 (now 16): a config.json, actor.json or checkpoint of that format
     must rebuild the network it was trained with, not today's default."""
     from hepn_jax import nets

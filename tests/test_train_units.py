@@ -162,7 +162,7 @@ def test_cli_rejects_bad_input(capsys):
 
 def test_sweep_auto_mode_is_the_measured_fastest():
     from hepn_jax.train.sweep import auto_mode, run_sweep
-    # bench_train.md, session 9: pinned processes 1.09-1.24x for MLP, HEPN, EPN and HPN
+    # bench_train.md, 2026-12: pinned processes 1.09-1.24x for MLP, HEPN, EPN and HPN
     assert auto_mode("mlp", members=4, cores=2) == "processes"
     assert auto_mode("hepn", members=4, cores=2) == "processes"
     assert auto_mode("epn", members=2, cores=8) == "processes"

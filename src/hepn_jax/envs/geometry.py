@@ -238,7 +238,7 @@ def _rank_search(key: jax.Array, k: int) -> jax.Array:
     The comparisons' minor axis is padded with +inf keys of index >= N up to a multiple of
     RANK_LANES: such a key never precedes a real one, so the ranks are unchanged, and the
     kernel runs on whole vector registers (whole step 1.15-1.24x faster at N = 10, 1.5x at
-    N = 15, 1.03x at N = 20, 1.16x at N = 30, on a 2-core AVX2 CPU; session 19).
+    N = 15, 1.03x at N = 20, 1.16x at N = 30, on a 2-core AVX2 CPU, 2026-12).
     """
     n = key.shape[-1]
     width = -(-n // RANK_LANES) * RANK_LANES
@@ -264,7 +264,7 @@ def neighbour_key(dist: jax.Array, radius: float, fully_connected: bool = False)
 
     Equal to the key built from ``adj``, but one compare from ``dist`` instead of the float
     adjacency's compare, multiply and compare: the whole scanned env step (N = 10, 4096 envs)
-    ran 1.11-1.14x faster on every task, 1.03x at N = 30 (session 20, interleaved A/B).
+    ran 1.11-1.14x faster on every task, 1.03x at N = 30 (2026-12, interleaved A/B).
     """
     off_diag = ~jnp.eye(dist.shape[0], dtype=bool)
     edge = off_diag if fully_connected else (dist < radius) & off_diag

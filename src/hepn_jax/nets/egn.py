@@ -15,7 +15,7 @@ Choices made where the paper and spec are silent:
   output is linear, sum_j A_ij m_ij = W_2 (sum_j A_ij s_ij) + b_2 deg_i exactly, and phi_m's first
   (linear) layer composes with W_2: m_ij itself (width F) is never materialised. This is the same
   function, reassociated; it is what keeps the layer memory-cheap.
-* The edge width E defaults to 16 (32 until session 7, which the studies keep): HEPN trains
+* The edge width E defaults to 16 (32 in the earliest studies, which keep it): HEPN trains
   1.30-1.41x faster with it, and on Rendezvous (3 seeds x 400k, ``variants`` study) it evaluated at
   -31.5 +- 2.6 against -35.7 +- 4.5 for 32 (converged training return -64.4 +- 28.2 against
   -51.8 +- 5.9, one seed still catching up): with 3 seeds, no evidence of a difference either way.
@@ -51,10 +51,10 @@ Choices made where the paper and spec are silent:
   run as ONE matmul, and phi_h's message part is composed with phi_e's output layer too.
 * The SiLU's tanh is differentiated through a rational float32 form and the rank-M distance term
   has a hand-written weight gradient (:mod:`kernels`: the same functions to <= 3e-7, HEPN fwd+bwd
-  1.15-1.24x and forward 1.35-1.45x faster on CPU, session 6).
+  1.15-1.24x and forward 1.35-1.45x faster on CPU, 2026-12).
 * ``remat_edges=True`` (default) runs the edge stage (everything N x N x E) under
   ``jax.checkpoint``, so the backward pass recomputes it instead of storing it: less memory, at
-  a speed within noise of storing (session 1: 1.8x faster; after the einsum below, 1.06x slower,
+  a speed within noise of storing (first measured: 1.8x faster; after the einsum below, 1.06x slower,
   in interleaved CPU A/B timings).
 """
 from __future__ import annotations

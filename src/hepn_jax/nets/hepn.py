@@ -59,7 +59,7 @@ class HEPNConfig:
     low_layers: int = 2            # EGN layers in the Equivariant Cluster Module
     high_layers: int = 1           # EGN layers in the Equivariant Remap Module
     width: int = 64                # scalar feature width (h, phi_h, phi_x hidden)
-    edge_width: int = 16           # phi_e hidden: the only N x N x E tensor (32 before session 7)
+    edge_width: int = 16           # phi_e hidden: the only N x N x E tensor (32 in the earliest studies)
     message_width: int = 64        # phi_e output width F (never materialised per edge)
     coord_hidden: int = 0          # phi_m hidden width (0: phi_m is linear)
     head_hidden: int = 64          # phi_o hidden width

@@ -3,7 +3,7 @@
 Both compute the same function as the plain JAX expression they replace (to float32 rounding,
 <= 3e-7); only how XLA evaluates them changes. Measured in one process on HEPN's forward and
 forward+backward (N = 10, 4,096 graphs, width 64, edge width 32; ``experiments/bench_nets.py``),
-session 6:
+2026-12:
 
 * :func:`tanh` (used by the EGN's SiLU): in the backward pass XLA:CPU's ``tanh`` fusion over
   the N x N x E edge tensor (the rematerialised forward) took 2.7x as long as a plain element-wise
@@ -15,7 +15,7 @@ session 6:
   evaluates ``jnp.tanh`` and, when differentiated (``custom_jvp``), computes its value by
   :func:`rational_tanh` and its derivative as 1 - tanh^2, which the backward pass reuses instead of
   differentiating the polynomial. Together with :func:`edge_linear`'s gradient: HEPN fwd+bwd
-  1.15-1.24x (in-process A/B, session 6). A rollout (evaluated) and the PPO loss (differentiated)
+  1.15-1.24x (in-process A/B, 2026-12). A rollout (evaluated) and the PPO loss (differentiated)
   therefore see tanh values that differ by <= 3e-7, far below the rounding differences between
   batch shapes that the PPO ratio already absorbs.
 * :func:`edge_linear` (the rank-M distance term d_ij @ W of phi_e's first layer): autodiff makes

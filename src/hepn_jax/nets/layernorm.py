@@ -15,7 +15,7 @@ envs adds one (batch, width) array per parameter before summing it).
 
 Alone it is 1.05-1.09x on the MAPPO MLP actor's fwd+bwd; with the MLP saved under
 ``jax.checkpoint(policy=everything_saveable)`` (:func:`hepn_jax.nets.mlp.core`) 1.44x
-(32,000 agents, N = 10 Rendezvous flat observations, 2-core CPU, session 9).
+(32,000 agents, N = 10 Rendezvous flat observations, 2-core CPU, 2026-12).
 """
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ LayerNorms are :class:`hepn_jax.nets.layernorm.LayerNorm` (flax's forward, bit f
 hand-written backward pass) and :func:`core` builds the MLP under
 ``jax.checkpoint(policy=everything_saveable)``, which saves every forward value for the backward
 pass instead of letting it recompute some. Together: the actor's fwd+bwd 1.44x faster on CPU
-(32,000 agents, session 9), MAPPO training 1.08x for the MLP and 1.17x for ESP (interleaved A/B,
+(32,000 agents, 2026-12), MAPPO training 1.08x for the MLP and 1.17x for ESP (interleaved A/B,
 ``experiments/results/bench_train.md``); gradients agree with plain autodiff to float32 rounding.
 ``fast_backward=False`` is flax's LayerNorm under plain autodiff.
 

@@ -1,7 +1,7 @@
 """JAX's persistent compilation cache for the command line and the experiment scripts.
 
 A HEPN run compiles three programs (init, the update chunk, evaluation) in about 46 s on 2 CPU
-cores (Pursuit, N = 10, session 17), and every new process compiled them again: a ``resume``, an
+cores (Pursuit, N = 10, 2026-12), and every new process compiled them again: a ``resume``, an
 ``eval``, an ``export``, the next ``make train`` of the same config, each parked study run. With
 the cache, a process that builds a program an earlier one compiled loads the executable instead
 (same binary, so the same bits).

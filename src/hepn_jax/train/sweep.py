@@ -13,9 +13,9 @@
   process, the member axis sharded over the devices it sees) or ``processes`` (the grid split over
   P worker processes, each pinned to one core, results merged). ``auto`` picks the mode measured
 fastest on the 2-core CPU (experiments/bench_train.py, 2 seeds, N = 10, studies paused;
-experiments/results/bench_train.md): ``processes`` for every method. Session 9, against one
+experiments/results/bench_train.md): ``processes`` for every method. Measured 2026-12, against one
 process with the seeds vmapped: HEPN 1.09-1.10x (two runs; sharded 1.06-1.08x), EPN 1.24x
-(sharded 1.04x), HPN 1.18x (sharded 1.14x), MLP 1.11-1.15x (sharded 1.06-1.13x). Session 2 had
+(sharded 1.04x), HPN 1.18x (sharded 1.14x), MLP 1.11-1.15x (sharded 1.06-1.13x). An earlier measurement had
 found one process fastest for HEPN (two processes 0.62x, sharded 0.61x), at edge width 32 and
 before ``nets/kernels.py``, when its edge stage was memory-bound. With one member or one core:
 single.
@@ -37,7 +37,7 @@ MODES = ("auto", "single", "shard", "processes")
 
 def auto_mode(method: str, members: int, cores: int) -> str:
     """The sweep mode ``auto`` resolves to (see the module docstring for the measurements; the
-    same for every method since session 9)."""
+    same for every method)."""
     if members < 2 or cores < 2:
         return "single"
     return "processes"
