@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from learning import constant_action_returns, learner, train_eval
+from learning import constant_action_returns, learner
 from hepn_jax.train.config import HParams
 
 from fastjit import optimized_jit
