@@ -1,11 +1,11 @@
-"""The prepared accelerator script (issue 5): the heaviest runs at the paper's full budgets.
+"""The prepared accelerator script: the heaviest runs at the paper's full budgets.
 
-When a session is lent a GPU by the ``device`` tool (15 minutes in all, 10 per command), run this
+On a machine with a GPU for a short time (say 15 minutes, 10 per command), run this
 script as ONE command; everything it produces is written under ``--out`` as it finishes, so a run
 that hits the time limit still returns what it did. The device image has jax (CUDA), flax, optax,
 chex and orbax but not brax and its import-time needs, which travel as wheels:
 
-    # here, once per session (``.whl/``, 18 MB, is git-ignored):
+    # here, once per machine (``.whl/``, 18 MB, is git-ignored):
     make device-wheels
     # device run, carry [".whl"], timeout_s 590:
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \\

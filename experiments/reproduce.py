@@ -21,14 +21,14 @@ checkpoint, evaluations are cached. Results go to ``experiments/results/<study>/
 tables, PNG figures, ``log.txt``, ``timing.md``, ``protocol.md``); the trained runs themselves
 (metrics, config, exported actors, git-ignored checkpoints) to ``experiments/results/runs/``.
 Before committing at the end of a working session, ``park`` copies the latest checkpoint of each
-unfinished run to its ``parked/`` folder, which git keeps, so the next session's fresh checkout
+unfinished run to its ``parked/`` folder, which git keeps, so a later fresh checkout
 resumes those runs instead of restarting them.
 ``--workers 2`` runs two worker processes, each pinned to one core, on one shared queue. In
-session 9's sweep measurements (experiments/results/bench_train.md), two pinned processes beat
+the sweep measurements of 2026-12 (experiments/results/bench_train.md), two pinned processes beat
 one process using both cores for every method: HEPN 1.09-1.10x, EPN 1.24x, HPN 1.18x, MLP
-1.11-1.15x. Session 2 had found one process faster for HEPN (726 env-steps/s against 452 for two
+1.11-1.15x. An earlier measurement had found one process faster for HEPN (726 env-steps/s against 452 for two
 pinned processes), at edge width 32 and before ``nets/kernels.py``. For this queue the two were
-level in session 9 (1,007 member-env-steps/s for two runs on two workers, 953-1,102 for one run on
+level in 2026-12 (1,007 member-env-steps/s for two runs on two workers, 953-1,102 for one run on
 both cores), and two 18-member sensitivity sweeps do not fit in the 24 GB together (~11.6 GB each;
 the second was OOM-killed), so runs of 12 or more members train one at a time across workers.
 ``--scale tiny`` shrinks every budget to a smoke test (results under ``--root``).

@@ -28,7 +28,7 @@ LOCK = ".lock"
 PARKED = "parked"               # git-kept copy of an unfinished run's latest checkpoint
 FAILED = "failed.json"          # written when a run crashed or stalled; delete it to retry
 # Runs of this many members or more train one at a time across workers (``--workers 2``): an
-# 18-member HEPN sensitivity sweep holds ~11.6 GB, and in session 9 a second one started beside
+# 18-member HEPN sensitivity sweep holds ~11.6 GB, and a second one started beside
 # it was killed by the OOM killer on the 24 GB machine.
 BIG_MEMBERS = 12
 BIG_LOCK_DIR = ".big-run"

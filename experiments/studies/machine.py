@@ -1,7 +1,7 @@
 """What machine a figure came from: the CPU's model and widest vector ISA.
 
-The 2-core VMs behind these sessions change (an Intel Xeon with AVX512 up to session 18, an AMD
-EPYC with AVX2 from session 19, the EPYC training HEPN ~2.4x faster), so every benchmark header
+The 2-core VMs that ran these studies changed (an Intel Xeon with AVX512 until 2026-12-17, an
+AMD EPYC with AVX2 after, the EPYC training HEPN ~2.4x faster), so every benchmark header
 and every run's timing record names the CPU beside its timings.
 """
 from __future__ import annotations

@@ -20,12 +20,12 @@ from studies import evalreport, execute, plan, report
 STUDIES = ("main", "ablation", "sensitivity", "agents", "behaviour", "transfer", "variants",
            "fullbudget")
 
-# issue 5 priority: every task's main comparison and ablation (with their evaluations) before the
+# Priority: every task's main comparison and ablation (with their evaluations) before the
 # sensitivity sweeps (the HEPN variants on Rendezvous just before them); then the agent-count
 # study at N = 5, 15, 20 (paper Table 2 tests a claim of the paper, "HEPN stable as N grows", the
-# Pursuit and Collection sweeps do not; reordered in session 10), the Pursuit and Collection
+# Pursuit and Collection sweeps do not), the Pursuit and Collection
 # sweeps, the agent-count runs at N = 30 at the very end (``plan.LAST_AGENT_COUNTS``, deferred by
-# :func:`items`), then the runs beyond the issue's budgets (fullbudget)
+# :func:`items`), then the runs beyond the studies' budgets (fullbudget)
 PRIORITY = [("main", "rendezvous"), ("ablation", "rendezvous"),
             ("behaviour", "rendezvous"), ("transfer", "rendezvous"),
             ("main", "pursuit"), ("main", "collection"),

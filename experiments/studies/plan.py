@@ -12,14 +12,14 @@ Choices made where the paper is silent (recorded in every study's ``protocol.md`
 * Every method gets the trainer's defaults (``TrainConfig``/``HParams``: the on-policy MAPPO
   reference, 16 envs x 200 steps per update, 10 epochs, 1 minibatch, lr 7e-4) and every network
   its defaults: nothing is tuned for any method. One exception, for consistency only: HEPN and EPN
-  keep edge width 32 (``STUDY_NET``), the library default when the studies started (it is 16 since
-  session 7, after the ``variants`` study). The HParams are identical for all methods; the
+  keep edge width 32 (``STUDY_NET``), the library default when the studies started (it became 16
+  after the ``variants`` study). The HParams are identical for all methods; the
   partition-loss coefficient is fixed a priori at 0.05 (the paper reports that early reward
   drops above 0.05; it has no effect on methods without a partition).
-* Budgets (issue 5): Rendezvous 400k env steps (the paper's 390k convergence checkpoint), 5 seeds;
+* Budgets: Rendezvous 400k env steps (the paper's 390k convergence checkpoint), 5 seeds;
   Pursuit and Collection 600k env steps (twice the paper's 300k early checkpoint), 3 seeds.
   Sensitivity: 3 seeds per coefficient, early checkpoint at the paper's 150k / 300k. Agent count
-  ("at budgets that fit", issue 5): 3 seeds, half the main budgets (Rendezvous 200k, Pursuit and
+  ("at budgets that fit"): 3 seeds, half the main budgets (Rendezvous 200k, Pursuit and
   Collection 300k, the paper's early checkpoint), because at the main budgets the study alone
   would need ~51 h on the 2 cores (N = 30 HEPN trains at ~110 member-env-steps/s); its "converged"
   return is the return at that budget. ``fullbudget`` (beyond the issue, queued last): HEPN and
@@ -44,8 +44,8 @@ LAST_AGENT_COUNTS = (30,)      # queued after every other run of the issue (pipe
 TRANSFER_METHODS = ("hepn", "graphsage")
 TRANSFER_COUNTS = (5, 10, 20, 30, 50)
 PARTITION_COEF = 0.05
-# Network settings every study pins: the library's HEPN/EPN edge width became 16 in session 7
-# (after the variants study); the studies keep the 32 that all their finished runs trained with.
+# Network settings every study pins: the library's HEPN/EPN edge width became 16
+# after the variants study; the studies keep the 32 that all their finished runs trained with.
 STUDY_NET = {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}}
 SCALES = ("paper", "tiny")
 # Beyond the paper: HEPN variants, each on seeds 0-2 with the main study's budget and schedule,
