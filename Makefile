@@ -44,7 +44,8 @@ bench: $(STAMP)
 reproduce: $(STAMP)
 	$(PY) experiments/reproduce.py $(STUDY) $(ARGS)
 
-# Wheels for the device tool's GPU image (Python 3.12; it lacks brax and brax's import-time needs);
+# Wheels for a GPU machine's Python 3.12 image without network access (it lacks brax and brax's
+# import-time needs);
 # see experiments/device_runs.py. The versions are the ones tested here.
 DEVICE_WHEELS := brax==0.14.2 mujoco==4.0.1 mujoco-core==4.0.1 mujoco-mjx==3.17.0 glfw==2.11.1 jaxopt==0.8.5 trimesh==5.2.5
 device-wheels: $(STAMP)

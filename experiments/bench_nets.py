@@ -11,9 +11,9 @@ For each method of ``hepn_jax.nets.make`` at N = 10 (4096 graphs per minibatch) 
 
 Compile time is reported apart from run time; run time is the median of ``--repeats`` calls.
 ``--variants`` adds HEPN configurations (the optimisation log); ``--interleave R`` times the chosen
-networks' fwd+bwd in R interleaved rounds instead (ratios robust to the machine's drift: session
-7's numbers, ``--methods mlp hepn --variants --interleave 8``). Writes a markdown table to
-``experiments/results/bench_nets.md`` (``--out``) and prints it.
+networks' fwd+bwd in R interleaved rounds instead (ratios robust to the machine's drift: the
+2026-12-14 21:00 UTC numbers, ``--methods mlp hepn --variants --interleave 8``). Writes a
+markdown table to ``experiments/results/bench_nets.md`` (``--out``) and prints it.
 
     .venv/bin/python experiments/bench_nets.py [--quick] [--variants] [--methods hepn mlp]
 """

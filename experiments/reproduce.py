@@ -9,7 +9,7 @@
     python experiments/reproduce.py variants      # HEPN settings (edge width 16, the paper's EGN)
     python experiments/reproduce.py references    # no action and scripted controllers, same eval
     python experiments/reproduce.py fullbudget    # HEPN, MLP at the paper's 2.1M (Pursuit, Collection)
-    python experiments/reproduce.py all           # everything, in the issue's priority order
+    python experiments/reproduce.py all           # everything, in the studies' priority order
                                                   # (and the references first, if missing)
     python experiments/reproduce.py park          # copy unfinished runs' checkpoints to git
     make reproduce STUDY=main ARGS="--tasks rendezvous"
@@ -20,9 +20,9 @@ resumable: finished runs are skipped, interrupted ones continue from their last
 checkpoint, evaluations are cached. Results go to ``experiments/results/<study>/`` (CSV, markdown
 tables, PNG figures, ``log.txt``, ``timing.md``, ``protocol.md``); the trained runs themselves
 (metrics, config, exported actors, git-ignored checkpoints) to ``experiments/results/runs/``.
-Before committing at the end of a working session, ``park`` copies the latest checkpoint of each
-unfinished run to its ``parked/`` folder, which git keeps, so a later fresh checkout
-resumes those runs instead of restarting them.
+Before committing from a machine that will not carry on training, ``park`` copies the latest
+checkpoint of each unfinished run to its ``parked/`` folder, which git keeps, so a later fresh
+checkout resumes those runs instead of restarting them.
 ``--workers 2`` runs two worker processes, each pinned to one core, on one shared queue. In
 the sweep measurements of 2026-12 (experiments/results/bench_train.md), two pinned processes beat
 one process using both cores for every method: HEPN 1.09-1.10x, EPN 1.24x, HPN 1.18x, MLP
@@ -117,8 +117,8 @@ def _pin(argv) -> None:
 
 
 def _compile_cache() -> None:
-    """JAX's persistent compilation cache (``HEPN_XLA_CACHE``): a run resumed by the next
-    session loads its programs instead of compiling them again."""
+    """JAX's persistent compilation cache (``HEPN_XLA_CACHE``): a run resumed by a later
+    process loads its programs instead of compiling them again."""
     from hepn_jax.train import compile_cache
     compile_cache.enable()
 

@@ -41,7 +41,7 @@ def test_large_n_runs_train_one_seed_per_program():
     assert len({s.run_id for s in big}) == len(big)
 
 
-def test_issue_budgets():
+def test_study_budgets():
     assert plan.budget("main", "rendezvous") == plan.Budget(400_000, (0, 1, 2, 3, 4), 150_000)
     for task in ("pursuit", "collection"):
         b = plan.budget("main", task)
@@ -96,7 +96,7 @@ def test_runs_are_shared_between_studies():
     assert {it.spec.num_agents for it in agents[-15:]} == {30}  # the N = 30 runs come last
     train = [it for it in queue if it.kind == "train"]
     pos = {(it.study, it.task, it.spec.num_agents): i for i, it in enumerate(train)}
-    # agent counts 5-20 before the Pursuit/Collection sweeps, N = 30 after every issue run
+    # agent counts 5-20 before the Pursuit/Collection sweeps, N = 30 after the other studies
     assert pos[("agents", "collection", 20)] < pos[("sensitivity", "pursuit", 10)]
     assert pos[("sensitivity", "collection", 10)] < min(
         i for i, it in enumerate(train) if it.study == "agents" and it.spec.num_agents == 30)
@@ -319,7 +319,7 @@ def test_a_killed_training_session_keeps_its_timing_and_resumes(tmp_path):
         first = json.load(f)["sessions"]
     assert len(first) == 1 and first[0]["from_update"] == 0 and first[0]["to_update"] == 2
     assert first[0]["wall_s"] > 0 and first[0]["src_sha256"]
-    assert f"({machine.cpu_model()})" in first[0]["device"]     # the VM changes between sessions
+    assert f"({machine.cpu_model()})" in first[0]["device"]     # the VM can change between runs
     assert execute.status(spec, str(tmp_path))["state"] == "partial"
     assert execute.train(spec, str(tmp_path), block_chunks=1) == "done"
     with open(os.path.join(d, "timing.json")) as f:
@@ -412,7 +412,7 @@ def test_device_script_plans_the_paper_budgets_and_rejects_bad_runs():
 
 
 def test_plan_prefers_the_rates_measured_on_this_cpu(tmp_path):
-    """The VMs change between sessions: a run that has not trained takes the median rate of its
+    """The VM can change between runs: a run that has not trained takes the median rate of its
     method's runs measured on the CPU it will run on, over the runs of other CPUs; scaled to N."""
     root = str(tmp_path)
     hepn = {sp.task: sp for _, sp in plan.runs_for("main") if sp.method == "hepn"}

@@ -54,7 +54,7 @@ def _length(scale):
 
 def behaviour(root, tasks, scale, log_path=None) -> float:
     """Table 3 (evaluate what is finished, then write the table); returns the evaluation
-    seconds of every cached evaluation (this session's and earlier ones)."""
+    seconds of every cached evaluation (this process's and earlier ones)."""
     base = os.path.join(root, "behaviour")
     length, steps, episodes = _length(scale)
     spent, csv_rows, table = 0.0, [], []

@@ -7,11 +7,12 @@
 
 A run folder is claimed with a lock file (``.lock``, holding the pid) so that several workers can
 share one queue; a lock whose process is gone is stale and taken over. Wall-clock time is recorded
-per session in ``timing.json`` (resumed runs add up), and each member's final actor is exported to
+per training process (one ``sessions`` entry each) in ``timing.json`` (resumed runs add up),
+and each member's final actor is exported to
 ``actors/seed<s>[-beta<c>]/`` (small, kept in the repository; checkpoints are not).
 
-Checkpoints live on the machine only, so a run that a session leaves unfinished would restart in
-a fresh checkout. :func:`park` (``reproduce.py park``, run before the last commit of a session)
+Checkpoints live on the machine only, so a run left unfinished on one machine would restart in
+a fresh checkout. :func:`park` (``reproduce.py park``, run before the last commit from a machine)
 copies the latest checkpoint of every unfinished run to ``parked/<step>/``, which git keeps;
 :func:`train` restores ``checkpoints/`` from it when there is none (the restore verifies every
 leaf's checksum, and the metric rows written after that step are dropped), and a finished run

@@ -69,7 +69,7 @@ def stages_for(study: str, tasks) -> list[tuple[str, str]]:
 def items(stages, scale: str) -> list[Item]:
     """Queue items of ``stages``; the agent-count stages are expanded together, N by N over
     their tasks, and the runs at ``plan.LAST_AGENT_COUNTS`` (N = 30) wait until every other
-    stage of the issue's studies is queued: they come last, before only ``fullbudget``."""
+    stage of the paper's studies is queued: they come last, before only ``fullbudget``."""
     out, seen, deferred = [], set(), []
     agent_tasks = [t for s, t in stages if s == "agents"]
     last = {plan._n(n, scale) for n in plan.LAST_AGENT_COUNTS}

@@ -22,7 +22,7 @@ Choices made where the paper is silent (recorded in every study's ``protocol.md`
   ("at budgets that fit"): 3 seeds, half the main budgets (Rendezvous 200k, Pursuit and
   Collection 300k, the paper's early checkpoint), because at the main budgets the study alone
   would need ~51 h on the 2 cores (N = 30 HEPN trains at ~110 member-env-steps/s); its "converged"
-  return is the return at that budget. ``fullbudget`` (beyond the issue, queued last): HEPN and
+  return is the return at that budget. ``fullbudget`` (beyond these budgets, queued last): HEPN and
   the MLP on Pursuit and Collection at the paper's 2.1M, seeds 0-2. The ``tiny`` scale shrinks
   everything for smoke tests.
 """
@@ -40,7 +40,7 @@ MAIN_METHODS = ("hepn", "mlp", "esp", "graphsage", "gcs")
 ABLATION_METHODS = ("hepn", "epn", "hpn", "gpn")
 COEFS = (0.0, 0.01, 0.05, 0.1, 0.5, 1.0)
 AGENT_COUNTS = (5, 15, 20, 30)
-LAST_AGENT_COUNTS = (30,)      # queued after every other run of the issue (pipeline.items)
+LAST_AGENT_COUNTS = (30,)      # queued after every other paper-study run (pipeline.items)
 TRANSFER_METHODS = ("hepn", "graphsage")
 TRANSFER_COUNTS = (5, 10, 20, 30, 50)
 PARTITION_COEF = 0.05
@@ -55,7 +55,7 @@ VARIANTS = {
     "paper_egn": (("aggregation", "sum"), ("coord_gate", "none")),   # the paper's EGN form
 }
 VARIANT_SEEDS = (0, 1, 2)
-# Beyond the issue's CPU budgets: HEPN and the MLP at the paper's full budget on the two tasks
+# Beyond the CPU budgets above: HEPN and the MLP at the paper's full budget on the two tasks
 # where the main study stops at 600k (Rendezvous's main runs already have it). Queued last; the
 # device script (experiments/device_runs.py) trains the same runs, under the same run ids.
 FULLBUDGET_METHODS = ("hepn", "mlp")

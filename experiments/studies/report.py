@@ -423,9 +423,9 @@ def report_variants(root, tasks, scale):
         f.write("# HEPN variants (beyond the paper)\n\nEach variant changes only the network "
                 "settings shown, with the main study's budget, schedule and hyper-parameters, on "
                 "the seeds listed; 'HEPN (main run)' is the same seeds of the main comparison's "
-                "HEPN run. Training rate = member-env-steps/s of the run's last session (runs "
-                "with different member counts and machine load: see experiments/bench_train.py "
-                "for controlled ratios).\n\n")
+                "HEPN run. Training rate = member-env-steps/s of the run's last training process "
+                "(runs with different member counts and machine load: see "
+                "experiments/bench_train.py for controlled ratios).\n\n")
         f.write(an.markdown(["task", "variant", "net overrides", "converged", "mean over run",
                              "final eval", "training rate"], rows))
 
@@ -471,7 +471,7 @@ def report_fullbudget(root, tasks, scale):
               f"{paper.TASK_NAMES[task]}, N = {specs[0][1].num_agents}: the paper's full budget")
     an.write_csv(os.path.join(base, "fullbudget.csv"), csv_rows)
     with open(os.path.join(base, "table.md"), "w") as f:
-        f.write("# The paper's full budget (beyond the issue's CPU budgets)\n\nHEPN and the MLP "
+        f.write("# The paper's full budget (beyond the studies' CPU budgets)\n\nHEPN and the MLP "
                 "trained to the paper's 2.1M env steps with the main study's schedule, "
                 "hyper-parameters, network settings and seeds; the main runs (600k) of the same "
                 "methods beside them. converged = mean training return over the last 10% of "

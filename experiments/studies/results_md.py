@@ -5,7 +5,7 @@ states), except the discussion, which is the hand-written ``results/discussion.m
 verbatim. So RESULTS.md never claims a number that is not in a result file; rerun
 ``python experiments/reproduce.py results`` (the pipeline also does it after every refresh).
 
-The compute plan simulates the queue: the issue's priority order, ``workers`` workers (default
+The compute plan simulates the queue: the studies' priority order, ``workers`` workers (default
 one, as ``reproduce.py`` runs) taking the next unfinished run when free, each run's time = its
 remaining member-env-steps / its rate. A rate is the run's own measured rate when it has one,
 else the median measured rate of the same method's trained runs (any task) at the nearest N on
@@ -143,7 +143,7 @@ BEYOND = {"transfer": "beyond the paper (zero-shot transfer across N).",
                         "trained policies: what the returns above mean on our tasks).",
           "variants": "beyond the paper (HEPN settings: a narrower edge MLP, the paper's own EGN "
                       "form; same seeds and budget as the main run).",
-          "fullbudget": "beyond the issue's CPU budgets (HEPN and the MLP at the paper's full "
+          "fullbudget": "beyond the studies' CPU budgets (HEPN and the MLP at the paper's full "
                         "2.1M env steps on Pursuit and Collection, queued after every other study; "
                         "the GPU script trains the same runs).",
           "stability": "beyond the paper (how often a PPO update moved a policy far: the check "

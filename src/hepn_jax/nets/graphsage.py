@@ -12,7 +12,7 @@ then the Gaussian mean head Dense(n) (orthogonal gain 0.01, as the MAPPO head).
 Choices where the spec is silent:
 * Node input (``features``): ``'node'`` (default) = the agent's own structured observation,
   x_i flattened (n * M) concatenated with h_i (D). Its size does not depend on N, so parameters
-  trained at N = 10 apply at N = 30 (an issue requirement). ``'flat'`` = ``obs.flat`` (own features
+  trained at N = 10 apply at N = 30 (the transfer study). ``'flat'`` = ``obs.flat`` (own features
   plus the k-nearest-neighbour table), whose size changes with k = min(N - 1, 10).
 * The input is LayerNorm-ed per agent (MAPPO input normalisation), ReLU non-linearity, width 64,
   no neighbour sampling (the full neighbourhood; N is small), no self-loop beyond the concat.
