@@ -194,6 +194,33 @@ def _current_md(root: str) -> str:
             .replace("\n## ", "\n### "))
 
 
+KEPT_MD = (
+    "## What is kept here and how to regenerate the rest\n\n"
+    "Kept in git under `experiments/results/`: each run's `config.json`, `metrics.csv`, "
+    "`eval.csv`, `timing.json` and `summary.json` (`outcome.json`/`outcome.md` for the current "
+    "setup's runs); the exported actors of finished study runs (`runs/*/actors/`, parameters "
+    "only: the evaluations and `experiments/probe_placement.py` load them, and a run counts as "
+    "finished only with them); the study tables, summary CSVs, figures, cached evaluations, logs "
+    "and markdown reports; one episode GIF per task (`main/episode_<task>_hepn.gif`). Not kept: "
+    "training checkpoints (`checkpoints/` is git-ignored and a finished run's parked copy is "
+    "deleted; an unfinished run keeps only its latest one, under `parked/`) and the JSONL twins "
+    "of the metric CSVs.\n\n"
+    "```\nmake reproduce STUDY=main                 # a study's runs, evaluations, tables and "
+    "figures (main | ablation | sensitivity | agents | behaviour | transfer | variants | "
+    "references | fullbudget | all)\n"
+    "python experiments/reproduce.py results   # this file, from the result folders\n"
+    ".venv/bin/python experiments/learning_study.py compare   # the current setup's runs\n"
+    ".venv/bin/python experiments/learning_study.py report    # their tables "
+    "(results/learning/README.md)\n```\n\n"
+    "Finished runs are skipped, so a finished study run's checkpoints come back only by "
+    "training it again: move its folder out of `results/runs/` and rerun its study (`make "
+    "reproduce STUDY=<study> ARGS=\"--tasks <task>\"`), which trains it with the same config, "
+    "seeds and schedule and leaves its checkpoints in the (git-ignored) `checkpoints/` folder. "
+    "The current setup's runs delete theirs when they finish; `make train TASK=<task> "
+    "METHOD=<method>` trains one run with the library's defaults and keeps its checkpoints "
+    "under `runs/`.\n")
+
+
 def write(root: str, path: str, scale: str = "paper") -> str:
     rel = os.path.relpath(root, os.path.dirname(os.path.abspath(path)))
     rows = plan_rows(root, scale)
@@ -207,6 +234,7 @@ def write(root: str, path: str, scale: str = "paper") -> str:
         f"`experiments/results/`. {done} of {len(rows)} training runs finished"
         + (f"; in progress: {', '.join('`' + p + '`' for p in partial)}" if partial else "")
         + ". Everything marked *not run* or *partial* has not been (fully) run yet.*\n",
+        KEPT_MD,
         _current_md(root),
         "# The old setup: the studies below\n",
         "Every study from here on trained with the earlier defaults: the MAPPO reference "
