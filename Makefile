@@ -28,6 +28,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check src tests experiments
 	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile
 
 train: $(STAMP)

@@ -73,7 +73,6 @@ def bench_method(method, n, updates, repeats, task, members=0):
 
 
 def timed(compiled, state, hp, repeats):
-    import jax
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()

@@ -15,7 +15,8 @@ CONFIGS = {
     "disk-original": dict(num_agents=6, shaping="distance", shaping_coef=0.01),
     "no-obstacles": dict(num_agents=5, num_obstacles=0),
     # tiny pools empty within the rollout; N > 16 takes the top_k neighbour path
-    "square": dict(num_agents=18, arena="square", pool_capacity=6.0, comm_radius=30.0),
+    "square": dict(num_agents=18, arena="square", pool_capacity=6.0, comm_radius=30.0,
+                   collision_penalty=0.5, collision_depth=1.5),
 }
 
 
@@ -49,7 +50,11 @@ def np_reward(old, new, c):
         own_shaping = edge(nearest(np.asarray(old.pos, np.float64))) - edge(nearest(pos))
     else:
         own_shaping = -nearest(pos) / c.num_agents
-    reward = mined - pairs - hits + c.shaping_coef * own_shaping.sum()
+    cost = lambda d: c.collision_penalty + c.collision_depth * (1 - d / (2 * c.agent_radius))
+    paid = sum(cost(np.linalg.norm(pos[i] - pos[j]))
+               for i, j in itertools.combinations(range(c.num_agents), 2)
+               if np.linalg.norm(pos[i] - pos[j]) < 2 * c.agent_radius)
+    reward = mined - paid - hits + c.shaping_coef * own_shaping.sum()
     # each agent's share: what it mined, half of each of its collisions, its own obstacle hit
     # and its own shaping term
     agent = c.shaping_coef * own_shaping
@@ -60,8 +65,8 @@ def np_reward(old, new, c):
             agent[i] += min(len(inside) * c.mine_rate, rem[k]) / len(inside)
     for i, j in itertools.combinations(range(c.num_agents), 2):
         if np.linalg.norm(pos[i] - pos[j]) < 2 * c.agent_radius:
-            agent[i] -= 0.5
-            agent[j] -= 0.5
+            agent[i] -= 0.5 * cost(np.linalg.norm(pos[i] - pos[j]))
+            agent[j] -= 0.5 * cost(np.linalg.norm(pos[i] - pos[j]))
     for i, p in enumerate(pos):
         agent[i] -= any(np.linalg.norm(p - o) < c.agent_radius + c.obstacle_radius
                         for o in obstacles)

@@ -6,6 +6,7 @@ advantage normalisation, the clipped surrogate and its clip fraction, the entrop
 the partition-loss wiring, the clipped Huber value loss, gradient clipping, Adam's first step,
 the learning rate and the log-std projection.
 """
+import dataclasses
 import math
 
 import jax
@@ -167,3 +168,23 @@ def test_log_std_stays_in_its_bounds():
     assert float(tr.policy.project(p)["log_std"]) == tr.policy.log_std_max
     p = {"net": {}, "log_std": jnp.asarray(-9.0)}
     assert float(tr.policy.project(p)["log_std"]) == tr.policy.log_std_min
+
+
+def test_log_std_cap_falls_to_log_std_end():
+    """With ``log_std_end`` the log-std's cap falls linearly over the updates and reaches it in
+    the last one; without it the log-std is free below ``log_std_max``."""
+    config = dataclasses.replace(CONFIG, log_std_end=-2.5, total_steps=3 * CONFIG.batch_steps)
+    tr = make_train(config)
+    hp = HParams().as_arrays()
+    state = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
+    step = jax.jit(tr.update)
+    top = tr.policy.log_std_max
+    for u in range(3):
+        state, _ = step(state, hp)
+        cap = top + (-2.5 - top) * (u + 1) / 3
+        assert float(state.actor_params["log_std"]) <= cap + 1e-6
+    assert float(state.actor_params["log_std"]) == pytest.approx(-2.5)
+    free = make_train(CONFIG)
+    s0 = jax.jit(free.init)(jax.random.PRNGKey(0), hp)
+    s1, _ = jax.jit(free.update)(s0, hp)
+    assert abs(float(s1.actor_params["log_std"]) - free.policy.init_log_std) < 0.1

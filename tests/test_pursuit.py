@@ -18,13 +18,51 @@ CONFIGS = {  # name: overrides; small N, the rank path (N > 10) and the top_k pa
     "disk-original": dict(num_agents=6, **ORIGINAL),
     "torus": dict(num_agents=12, arena="torus", reward_norm="global", **ORIGINAL),
     "square": dict(num_agents=20, arena="square", comm_radius=30.0, evader_visibility="local"),
+    "disk-cell": dict(num_agents=6, cell_coef=2.0, surround_coef=0.5),
+    "torus-cell": dict(num_agents=12, arena="torus", cell_coef=1.0, cell_rays=16),
 }
 
 
-def np_reward(dist, c):
-    """The team reward of docs/tasks.md from the pursuer-to-evader distances."""
+def np_arena_area(c):
+    return math.pi * c.arena_size ** 2 if c.arena == "disk" else 4 * c.arena_size ** 2
+
+
+def np_cell(rel, evader, c):
+    """The evader's cell along c.cell_rays rays (docs/tasks.md), one ray and one pursuer at a
+    time."""
+    g = -rel
+    start = g[np.argmin(np.linalg.norm(g, axis=-1))]
+    start = start / np.linalg.norm(start)
+    area = 0.0
+    for k in range(c.cell_rays):
+        th = 2 * math.pi * k / c.cell_rays
+        u = math.cos(th) * start + math.sin(th) * np.array([-start[1], start[0]])
+        if c.arena == "disk":        # |evader + t u| = R
+            b = evader @ u
+            wall = -b + math.sqrt(b * b - evader @ evader + c.arena_size ** 2)
+        else:                        # square walls, or the torus box around the evader
+            centre = evader if c.arena == "square" else np.zeros(2)
+            wall = min((c.arena_size - np.sign(u[a]) * centre[a]) / abs(u[a])
+                       for a in range(2) if abs(u[a]) > 1e-12)
+        best = min([gi @ gi / (2 * (u @ gi)) for gi in g if u @ gi > 0] + [wall])
+        area += best ** 2 * math.pi / c.cell_rays
+    return area
+
+
+def np_one_sided(rel):
+    away = -rel / np.linalg.norm(rel, axis=-1, keepdims=True)
+    return np.linalg.norm(away.mean(0))
+
+
+def np_reward(dist, c, rel=None, evader=None):
+    """The team reward of docs/tasks.md from the pursuer-to-evader vectors e - x_i."""
     if c.reward == "distance":
-        return -dist.mean() / c.arena_size + c.capture_reward * float(dist.min() < c.capture_radius)
+        out = -dist.mean() / c.arena_size + c.capture_reward * float(dist.min() < c.capture_radius)
+        if c.surround_coef:
+            out -= c.surround_coef * np_one_sided(rel)
+        if c.cell_coef:
+            out -= c.cell_coef * np_cell(rel, evader, c) / np_arena_area(c)
+        return out
     big_r = c.evader_sense_radius if c.reward_norm == "sense" else {
         "disk": 2 * c.arena_size, "square": 2 * math.sqrt(2) * c.arena_size,
         "torus": math.sqrt(2) * c.arena_size}[c.arena]
@@ -100,11 +138,19 @@ def test_rollout_matches_numpy(name):
         want_x, want_v = np_integrate(old["pos"], old["vel"], action.astype(np.float64), c)
         np.testing.assert_allclose(new["pos"], want_x, atol=1e-3)
         np.testing.assert_allclose(new["vel"], want_v, atol=1e-3)
-        dist = np.linalg.norm(np_wrap(new["evader"] - new["pos"], c), axis=-1)
-        np.testing.assert_allclose(float(state.reward), np_reward(dist, c), rtol=1e-4, atol=1e-6)
-        share = (-dist / (c.num_agents * c.arena_size)
-                 + c.capture_reward * float(dist.min() < c.capture_radius) / c.num_agents
-                 if c.reward == "distance" else np.full(c.num_agents, np_reward(dist, c) / c.num_agents))
+        rel = np_wrap(new["evader"] - new["pos"], c)
+        dist = np.linalg.norm(rel, axis=-1)
+        np.testing.assert_allclose(float(state.reward), np_reward(dist, c, rel, new["evader"]),
+                                   rtol=1e-4, atol=1e-6)
+        if c.reward == "distance":
+            area = np_cell(rel, new["evader"], c)
+            shared = (c.capture_reward * float(dist.min() < c.capture_radius)
+                      - c.surround_coef * np_one_sided(rel) - c.cell_coef * area / np_arena_area(c))
+            share = -dist / (c.num_agents * c.arena_size) + shared / c.num_agents
+            np.testing.assert_allclose(float(state.metrics["cell_area"]),
+                                       area / np_arena_area(c), rtol=1e-3, atol=1e-6)
+        else:
+            share = np.full(c.num_agents, np_reward(dist, c) / c.num_agents)
         np.testing.assert_allclose(np.asarray(state.info["agent_reward"]), share, rtol=1e-4,
                                    atol=1e-6)
         m = state.metrics
@@ -188,7 +234,8 @@ def test_coincident_pursuers_give_no_nan():
     ("dim", 3), ("arena", "hex"), ("reward_norm", "diameter"), ("evader_speed", 0.0),
     ("evader_sense_radius", -1.0), ("pursuer_sense_radius", 0.0), ("capture_radius", 0.0),
     ("max_candidates", 0), ("num_agents", 1), ("reward", "capped"), ("capture_reward", -1.0),
-    ("evader_visibility", "radius"), ("distance_unit", "metre")])
+    ("evader_visibility", "radius"), ("distance_unit", "metre"), ("cell_coef", -1.0),
+    ("cell_rays", 5), ("cell_rays", 2)])
 def test_invalid_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         Pursuit(**{field: value})
@@ -247,6 +294,40 @@ def assert_step_equivariant(env, reset, step, qs, atol):
 
 def test_step_is_o2_equivariant_on_disk():
     assert_step_equivariant(*env_fns("disk"), random_orthogonal(0), atol=1e-4)
+
+
+def test_step_with_cell_reward_is_o2_equivariant_on_disk():
+    assert_step_equivariant(*env_fns("disk-cell"), random_orthogonal(1), atol=1e-4)
+
+
+def np_clipped_cell_area(rel, evader, size):
+    """The exact area of the evader's Voronoi cell in the square arena: the square clipped by
+    every half-plane "closer to the evader than to pursuer i" (Sutherland-Hodgman)."""
+    poly = [np.array(p, float) for p in ((-size, -size), (size, -size), (size, size), (-size, size))]
+    for gi in evader - rel:              # pursuer positions
+        normal, offset = gi - evader, (gi @ gi - evader @ evader) / 2   # x . normal <= offset
+        out = []
+        for a, b in zip(poly, poly[1:] + poly[:1]):
+            fa, fb = a @ normal - offset, b @ normal - offset
+            if fa <= 0:
+                out.append(a)
+            if fa * fb < 0:
+                out.append(a + (b - a) * fa / (fa - fb))
+        poly = out
+    x, y = np.array(poly).T
+    return 0.5 * abs(x @ np.roll(y, -1) - y @ np.roll(x, -1))
+
+
+def test_cell_area_converges_to_the_exact_voronoi_cell():
+    from hepn_jax.envs.pursuit import evader_cell
+    rng = np.random.default_rng(5)
+    c = PursuitConfig(arena="square", num_agents=7, cell_rays=4096)
+    cell = jax.jit(evader_cell, static_argnums=2)
+    for _ in range(3):
+        evader = rng.uniform(-40, 40, size=2)
+        rel = evader - rng.uniform(-50, 50, size=(7, 2))
+        area = cell(jnp.asarray(rel, jnp.float32), jnp.asarray(evader, jnp.float32), c)
+        assert float(area) == pytest.approx(np_clipped_cell_area(rel, evader, 50.0), rel=2e-3)
 
 
 def test_step_is_equivariant_under_square_symmetries():

@@ -1,6 +1,5 @@
 """Rendering: a tiny rollout of every task becomes a valid animated GIF and a PNG."""
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from PIL import Image

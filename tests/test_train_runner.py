@@ -208,8 +208,10 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     meta = {"config_shapes": {"method": "hepn", "net": {"x_scale": 0.02}}, "seeds": [0]}
     assert upgrade_meta(meta)["config_shapes"]["net"] == {"x_scale": 0.02, "edge_width": 32,
                                                            **fmt2}
-    assert upgrade_meta({**meta, "format": 3}) == {**meta, "format": 3}
-    mlp_meta = {"config_shapes": {"method": "mlp", "net": {}}, "format": 3}
+    from hepn_jax.train.config import ADDED_FIELDS
+    assert upgrade_meta({**meta, "format": 3}) == {
+        **meta, "format": 3, "config_shapes": {**meta["config_shapes"], **ADDED_FIELDS}}
+    mlp_meta = {"config_shapes": {"method": "mlp", "net": {}, **ADDED_FIELDS}, "format": 3}
     assert upgrade_meta(mlp_meta) == mlp_meta
 
 

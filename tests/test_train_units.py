@@ -1,6 +1,5 @@
 """Trainer pieces without compiling a training program: configs, GAE, value norm, losses, CLI."""
 import dataclasses
-import json
 
 import jax.numpy as jnp
 import numpy as np
@@ -23,6 +22,7 @@ SMALL = TrainConfig(task="rendezvous", method="mlp", num_agents=3, num_envs=4, r
     (dict(num_minibatches=3), "num_minibatches"),                # 4 * 10 = 40 is not divisible by 3
     (dict(num_envs=0), "num_envs"),
     (dict(eval_metric_steps=(5, 11)), "eval_metric_steps"),
+    (dict(log_std_end="low"), "log_std_end"),
 ])
 def test_bad_config_rejected_before_compile(change, field):
     with pytest.raises(ValueError, match=field):
@@ -73,9 +73,9 @@ def test_gae_truncation_bootstraps_termination_does_not():
     rng = np.random.default_rng(0)
     t_len = 12
     r, v, nv = rng.normal(size=(3, t_len))
-    done = np.zeros(t_len); trunc = np.zeros(t_len)
+    done, trunc = np.zeros(t_len), np.zeros(t_len)
     done[3] = 1.0                      # termination
-    done[8] = 1.0; trunc[8] = 1.0      # time limit
+    done[8] = trunc[8] = 1.0           # time limit
     adv, ret = ppo.gae(*(jnp.asarray(a, jnp.float32) for a in (r, v, nv, done, trunc)), 0.9, 0.8)
     ref = _gae_reference(r, v, nv, done, trunc, 0.9, 0.8)
     np.testing.assert_allclose(np.asarray(adv), ref, rtol=1e-5, atol=1e-6)
@@ -170,3 +170,15 @@ def test_sweep_auto_mode_is_the_measured_fastest():
     assert auto_mode("mlp", members=4, cores=1) == "single"
     with pytest.raises(ValueError, match="mode='fast'.*auto"):
         run_sweep(SMALL, [(0, HParams())], "/nonexistent", mode="fast")
+
+
+
+def test_fields_newer_than_a_saved_config_take_their_defaults():
+    from hepn_jax.train.config import upgrade_config
+    from hepn_jax.train.runner import upgrade_meta
+    saved = SMALL.to_dict()
+    del saved["log_std_end"]
+    assert TrainConfig.from_dict(upgrade_config(saved, 3)) == SMALL
+    shapes = {k: v for k, v in saved.items() if k != "total_steps"}
+    meta = upgrade_meta({"config_shapes": shapes, "format": 3})["config_shapes"]
+    assert "total_steps" not in meta and meta["log_std_end"] is None

@@ -144,7 +144,7 @@ def write_protocol(study: str, root: str, tasks, scale: str) -> str:
              "first method listed, and the others keep their defaults except where "
              "`plan.STUDY_NET` pins a setting); no method was tuned.\n"]
     seen = set()
-    for label, spec in plan.runs_for(study, tasks, scale):
+    for _label, spec in plan.runs_for(study, tasks, scale):
         key = (spec.task, spec.num_agents, spec.total_steps, spec.seeds, spec.coefs, spec.net)
         if key in seen:
             continue
@@ -212,7 +212,7 @@ def report_main(root, tasks, scale):
         specs = [(m, s) for m, s in plan.runs_for("main", [task], scale)]
         sums = {paper.METHOD_NAMES[m]: run_summary(s, root) for m, s in specs}
         by_task[task] = sums
-        for (m, s), (name, summ) in zip(specs, sums.items()):
+        for (m, s), summ in zip(specs, sums.values()):
             curve_rows += _curve_rows(task, m, s, summ, None)
             for mem in summ["members"].values():
                 final_rows.append({"task": task, "method": m, "seed": mem["seed"],
@@ -225,9 +225,9 @@ def report_main(root, tasks, scale):
         _plot(_curves(sums), os.path.join(base, f"fig3_{task}.png"),
               f"{paper.TASK_NAMES[task]}, N = {specs[0][1].num_agents} (Fig. 3)")
         ev_curves = {}
-        for name, summ in sums.items():
+        for name in sums:
             rows, evals = _run_rows(dict(specs)[_key(name)], root)
-            for m, (x, y, seed, _) in an.member_series(evals, "eval_return").items():
+            for x, y, seed, _ in an.member_series(evals, "eval_return").values():
                 ev_curves.setdefault(name, {})[seed] = (x, y)
         _plot(ev_curves, os.path.join(base, f"fig3_{task}_eval.png"),
               f"{paper.TASK_NAMES[task]}: deterministic evaluation", "eval return (mean action)",

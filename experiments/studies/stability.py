@@ -24,7 +24,7 @@ def run_stability(spec, root) -> list[dict]:
     """One row per member of ``spec``'s run: updates, updates with KL > SPIKE, max and median KL."""
     rows = an.read_jsonl(os.path.join(spec.directory(root), "metrics.jsonl"))
     out = []
-    for _, (x, kl, seed, coef) in an.member_series(rows, "approx_kl").items():
+    for _, (_x, kl, seed, coef) in an.member_series(rows, "approx_kl").items():
         kl = kl[np.isfinite(kl)]
         if not kl.size:
             continue

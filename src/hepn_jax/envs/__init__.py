@@ -17,6 +17,7 @@ from hepn_jax.envs.collection import Collection, CollectionConfig
 from hepn_jax.envs.pursuit import Pursuit, PursuitConfig
 from hepn_jax.envs.rendezvous import Rendezvous, RendezvousConfig
 from hepn_jax.envs.wrappers import Rollout, TrainingWrapper, rollout
+from hepn_jax.errors import ConfigError
 
 TASKS = ("rendezvous", "pursuit", "collection")
 ENV_CLASSES: dict[str, type[SwarmEnv]] = {
@@ -40,7 +41,7 @@ def config_fields(name: str) -> tuple[str, ...]:
 
 def _env_class(name: str) -> type[SwarmEnv]:
     if name not in ENV_CLASSES:
-        raise ValueError(f"invalid config: task={name!r}; allowed: {' | '.join(TASKS)}")
+        raise ConfigError(f"invalid config: task={name!r}; allowed: {' | '.join(TASKS)}")
     return ENV_CLASSES[name]
 
 
@@ -50,7 +51,7 @@ def make(name: str, num_agents: int = 10, **config) -> SwarmEnv:
     allowed = config_fields(name)
     unknown = sorted(set(config) - set(allowed))
     if unknown:
-        raise ValueError(f"invalid config: unknown field(s) {', '.join(unknown)} for task "
+        raise ConfigError(f"invalid config: unknown field(s) {', '.join(unknown)} for task "
                          f"{name!r}; allowed: {', '.join(allowed)}")
     return cls(num_agents=num_agents, **config)
 

@@ -17,10 +17,11 @@ from brax.envs.base import Env, State
 from flax import struct
 
 from hepn_jax.envs.geometry import ARENAS, NEIGHBOUR_SEARCHES, materialize
+from hepn_jax.errors import ConfigError, fail
 
 
-def _fail(field: str, value: Any, allowed: str) -> None:
-    raise ValueError(f"invalid config: {field}={value!r}; allowed: {allowed}")
+def _fail(field: str, value, allowed: str):
+    fail(field, value, allowed)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,7 +147,7 @@ class SwarmEnv(Env):
             allowed = [f.name for f in dataclasses.fields(config)]
             unknown = sorted(set(overrides) - set(allowed))
             if unknown:
-                raise ValueError(f"invalid config: unknown field(s) {', '.join(unknown)} for "
+                raise ConfigError(f"invalid config: unknown field(s) {', '.join(unknown)} for "
                                  f"{type(self).__name__}; allowed: {', '.join(allowed)}")
             config = dataclasses.replace(config, **overrides)
         self.config = config.validate()

@@ -56,6 +56,7 @@ from flax import struct
 
 from hepn_jax.envs import geometry as geo
 from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
+from hepn_jax.errors import ConfigError
 
 
 DISTANCE_UNITS = ("arena", "world")
@@ -76,6 +77,9 @@ class CollectionConfig(WorldConfig):
     mine_rate: float = 1.0               # units an agent removes per step from a non-empty pool
     mine_reward: float = 1.0             # team reward per unit mined
     collision_penalty: float = 1.0       # per overlapping agent pair per step
+    # plus this times the pair's overlap depth max(0, 2 r - d) / (2 r) (0 at contact, 1 when
+    # coincident), so the penalty also says how far apart to move (docs/tasks.md)
+    collision_depth: float = 0.0
     obstacle_penalty: float = 1.0        # per agent overlapping an obstacle per step
     # "progress": +shaping_coef per unit each agent moved towards the edge of its nearest
     # non-empty pool this step, summed over agents (at most ~1 per agent and step, the scale of
@@ -113,7 +117,8 @@ class CollectionConfig(WorldConfig):
                      "mine_rate"):
             if not getattr(self, name) > 0:
                 _fail(name, getattr(self, name), "a number > 0")
-        for name in ("mine_reward", "collision_penalty", "obstacle_penalty", "shaping_coef",
+        for name in ("mine_reward", "collision_penalty", "collision_depth", "obstacle_penalty",
+                     "shaping_coef",
                      "placement_gap"):
             if not getattr(self, name) >= 0:
                 _fail(name, getattr(self, name), "a number >= 0")
@@ -137,7 +142,7 @@ class CollectionConfig(WorldConfig):
             region = ball * free ** n if self.arena == "disk" else (2 * free) ** n
             blocked = sum(ball * (radii[i] + r + self.placement_gap) ** n for i in range(j))
             if blocked > self.placement_max_fill * region:
-                raise ValueError(
+                raise ConfigError(
                     f"invalid config: num_pools={self.num_pools}, num_obstacles="
                     f"{self.num_obstacles} (pool_radius={self.pool_radius}, obstacle_radius="
                     f"{self.obstacle_radius}, placement_gap={self.placement_gap}) cannot be "
@@ -252,8 +257,10 @@ class Collection(SwarmEnv):
         moved = moved.replace(remaining=remaining)
         _, dist = geo.pairwise(pos, c.arena, c.arena_size)
         close = (dist < 2.0 * c.agent_radius) & ~jnp.eye(c.num_agents, dtype=bool)
+        depth = jnp.where(close, 1.0 - dist / (2.0 * c.agent_radius), 0.0)   # (N, N) in [0, 1]
+        pair_cost = c.collision_penalty * close.astype(jnp.float32) + c.collision_depth * depth
         pairs = 0.5 * geo.total(close.astype(jnp.float32))
-        own_pairs = 0.5 * jnp.sum(close.astype(jnp.float32), axis=1)    # half of each pair
+        own_pairs = 0.5 * jnp.sum(pair_cost, axis=1)                    # half of each pair
         _, _, hit = self._obstacle_geometry(moved)
         hits = jnp.sum(hit.astype(jnp.float32))
         d_near = self._nearest_pool_dist(d_pool, remaining)
@@ -267,9 +274,9 @@ class Collection(SwarmEnv):
             own_shaping = -d_near / c.num_agents
         shaping = jnp.sum(own_shaping)
         total = jnp.sum(mined)
-        reward = (c.mine_reward * total - c.collision_penalty * pairs
+        reward = (c.mine_reward * total - jnp.sum(own_pairs)
                   - c.obstacle_penalty * hits + c.shaping_coef * shaping)
-        agent_reward = (c.mine_reward * own_mined - c.collision_penalty * own_pairs
+        agent_reward = (c.mine_reward * own_mined - own_pairs
                         - c.obstacle_penalty * hit.astype(jnp.float32)
                         + c.shaping_coef * own_shaping)
         metrics = {"mined": total, "agent_collisions": pairs, "obstacle_collisions": hits,

@@ -10,6 +10,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+from hepn_jax.errors import ConfigError
 
 ARENAS = ("disk", "square", "torus")
 _EPS = 1e-12
@@ -147,7 +148,7 @@ def _boundary_components(p: list, v: list, arena: str, size: float):
         return [jnp.clip(pi, -half, half) for pi in p], v
     if arena == "torus":
         return [jnp.mod(pi + half, 2.0 * half) - half for pi in p], v
-    raise ValueError(f"arena must be one of {ARENAS}, got {arena!r}")
+    raise ConfigError(f"arena must be one of {ARENAS}, got {arena!r}")
 
 
 def apply_boundary(pos: jax.Array, vel: jax.Array, arena: str, size: float):
@@ -274,7 +275,7 @@ def neighbour_key(dist: jax.Array, radius: float, fully_connected: bool = False)
 def _table_from_key(diff: jax.Array, key: jax.Array, k: int, search: str):
     n = key.shape[0]
     if search not in NEIGHBOUR_SEARCHES:
-        raise ValueError(f"invalid config: neighbour_search={search!r}; allowed: "
+        raise ConfigError(f"invalid config: neighbour_search={search!r}; allowed: "
                          + " | ".join(NEIGHBOUR_SEARCHES))
     if k == 0:
         return (jnp.zeros((n, 0), jnp.int32), jnp.zeros((n, 0) + diff.shape[-1:], diff.dtype),

@@ -50,6 +50,7 @@ from flax import struct
 
 from hepn_jax.envs import geometry as geo
 from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
+from hepn_jax.errors import ConfigError
 
 _COINCIDENT = 1e-4    # candidates this close to p share its bisector: no extra half-plane
 _ON_EVADER = 1e-6     # |xi| below this: no direction (p sits on the evader)
@@ -75,6 +76,10 @@ class PursuitConfig(WorldConfig):
     # "distance" reward: minus this times |mean_i unit(x_i - e)|, how one-sided the pursuers are
     # around the evader (0 when they surround it evenly, 1 when all on one side)
     surround_coef: float = 0.0
+    # "distance" reward: minus this times the area of the evader's Voronoi cell / the arena's
+    # area (Zhou et al. 2016: pursuers that shrink the cell the evader escapes into capture it)
+    cell_coef: float = 0.0
+    cell_rays: int = 64                  # rays that measure the cell (:func:`evader_cell`)
     reward_norm: str = "sense"           # "nearest" reward: R = evader_sense_radius | diameter
     # "global": every pursuer observes the vector to the evader; "local": only within
     # pursuer_sense_radius (the original; zero vector and a capped distance beyond it).
@@ -104,7 +109,9 @@ class PursuitConfig(WorldConfig):
             _fail("reward_norm", self.reward_norm, " | ".join(REWARD_NORMS))
         if self.reward not in REWARDS:
             _fail("reward", self.reward, " | ".join(REWARDS))
-        for name in ("capture_reward", "surround_coef"):
+        if not isinstance(self.cell_rays, int) or self.cell_rays < 4 or self.cell_rays % 2:
+            _fail("cell_rays", self.cell_rays, "an even integer >= 4")
+        for name in ("capture_reward", "surround_coef", "cell_coef"):
             if not getattr(self, name) >= 0:
                 _fail(name, getattr(self, name), "a number >= 0")
         if self.evader_visibility not in VISIBILITIES:
@@ -112,6 +119,11 @@ class PursuitConfig(WorldConfig):
         if self.distance_unit not in DISTANCE_UNITS:
             _fail("distance_unit", self.distance_unit, " | ".join(DISTANCE_UNITS))
         return self
+
+
+def arena_area(arena: str, size: float) -> float:
+    """The arena's area (the torus: one period, side 2 * size)."""
+    return math.pi * size * size if arena == "disk" else 4.0 * size * size
 
 
 def arena_diameter(arena: str, size: float, dim: int = 2) -> float:
@@ -122,7 +134,7 @@ def arena_diameter(arena: str, size: float, dim: int = 2) -> float:
         return 2.0 * size * math.sqrt(dim)
     if arena == "torus":
         return size * math.sqrt(dim)
-    raise ValueError(f"invalid arena={arena!r}; allowed: {' | '.join(geo.ARENAS)}")
+    raise ConfigError(f"invalid arena={arena!r}; allowed: {' | '.join(geo.ARENAS)}")
 
 
 @struct.dataclass
@@ -178,7 +190,7 @@ def evader_direction(evader: jax.Array, pursuers: jax.Array, sense_radius: float
     ``sense_radius``, at most the ``max_candidates`` nearest. Pure and fixed-shape (vmap it).
     """
     if arena not in geo.ARENAS:
-        raise ValueError(f"invalid arena={arena!r}; allowed: {' | '.join(geo.ARENAS)}")
+        raise ConfigError(f"invalid arena={arena!r}; allowed: {' | '.join(geo.ARENAS)}")
     evader = jnp.asarray(evader)
     pursuers = jnp.asarray(pursuers)
     n_p = pursuers.shape[0]
@@ -222,30 +234,59 @@ def one_sidedness(rel: jax.Array) -> jax.Array:
                                   axis=0))
 
 
+def evader_cell(rel: jax.Array, evader: jax.Array, c: PursuitConfig) -> jax.Array:
+    """The area of the evader's Voronoi cell, measured along ``c.cell_rays`` rays.
+
+    ``rel`` (N, 2) = e - x_i, ``evader`` (2,) world position. Along the unit ray u the cell
+    ends at rho(u) = min(wall, min_i |g_i|^2 / (2 u . g_i) over u . g_i > 0), g_i = x_i - e
+    (where the bisector of e and pursuer i cuts the ray). The rays are evenly spaced starting at
+    the nearest pursuer's bearing, so the measure is O(2)-invariant; the area is the polar sum
+    sum_k rho_k^2 pi / K (the exact cell as K grows).
+    """
+    g = -rel
+    sq = jnp.sum(g * g, axis=-1)
+    near = g[jnp.argmin(sq)]
+    u0 = near / jnp.maximum(geo.safe_norm(near), _ON_EVADER)
+    theta = 2.0 * jnp.pi * jnp.arange(c.cell_rays) / c.cell_rays
+    u = jnp.cos(theta)[:, None] * u0 + jnp.sin(theta)[:, None] * jnp.stack([-u0[1], u0[0]])
+    proj = u @ g.T                                                         # (K, N)
+    ahead = proj > 0
+    t = jnp.where(ahead, sq / (2.0 * jnp.where(ahead, proj, 1.0)), jnp.inf)
+    wall = jax.vmap(lambda v: _arena_interval(evader, jnp.zeros(2), v, c.arena,
+                                              c.arena_size)[1])(u)       # (K,)
+    rho = jnp.minimum(jnp.min(t, axis=-1), wall)
+    return jnp.sum(rho * rho) * jnp.pi / c.cell_rays
+
+
 def pursuit_reward(rel: jax.Array, dist: jax.Array, captured: jax.Array,
-                   c: PursuitConfig) -> jax.Array:
+                   c: PursuitConfig, cell_area: jax.Array = 0.0) -> jax.Array:
     """The team reward from the vectors ``rel`` = e - x_i (N, 2) and distances ``dist`` (N,)
-    after the move.
+    after the move, and the evader's cell area (:func:`evader_cell`).
 
     ``distance``: r = -mean_i |e - x_i| / arena_size + capture_reward * [captured]
                       - surround_coef * |mean_i unit(x_i - e)|
+                      - cell_coef * cell_area / arena_area
     ``nearest``:  r = -min(min_i |e - x_i|, R) / R
     """
     if c.reward == "distance":
         return (-jnp.mean(dist) / c.arena_size + c.capture_reward * captured
-                - c.surround_coef * one_sidedness(rel))
+                - c.surround_coef * one_sidedness(rel)
+                - c.cell_coef * cell_area / arena_area(c.arena, c.arena_size))
     big_r = c.reward_radius
     return -jnp.minimum(jnp.min(dist), big_r) / big_r
 
 
 def pursuit_agent_reward(rel: jax.Array, dist: jax.Array, captured: jax.Array,
-                         c: PursuitConfig) -> jax.Array:
+                         c: PursuitConfig, cell_area: jax.Array = 0.0) -> jax.Array:
     """The team reward split over the pursuers (N,): each its own distance term and an equal
-    share of the capture bonus and the surround term (``distance``), or an equal share
-    (``nearest``)."""
+    share of the capture bonus, the surround term and the cell term (``distance``), or an equal
+    share (``nearest``). The cell is shared, not split by the edges each pursuer bounds: with
+    that split a pursuer lowered its own share by backing off until the wall bounded the cell
+    instead, and the learnt cell grew (docs/tasks.md)."""
     n = dist.shape[0]
     if c.reward == "distance":
-        shared = c.capture_reward * captured - c.surround_coef * one_sidedness(rel)
+        shared = (c.capture_reward * captured - c.surround_coef * one_sidedness(rel)
+                  - c.cell_coef * cell_area / arena_area(c.arena, c.arena_size))
         return -dist / (n * c.arena_size) + shared / n
     return jnp.full((n,), pursuit_reward(rel, dist, captured, c) / n)
 
@@ -254,7 +295,7 @@ class Pursuit(SwarmEnv):
     """Pursuit task; ``pipeline_state`` is a :class:`PursuitWorld`."""
 
     config_cls = PursuitConfig
-    metric_names = ("captures", "d_min", "d_max", "d_mean")
+    metric_names = ("captures", "d_min", "d_max", "d_mean", "cell_area")
 
     def _evader_dist(self, evader, pos):
         c = self.config
@@ -283,10 +324,12 @@ class Pursuit(SwarmEnv):
         rel, dist = self._evader_dist(evader, pos)
         d_min = jnp.min(dist)
         captured = d_min < c.capture_radius
-        reward = pursuit_reward(rel, dist, captured, c)
-        agent_reward = pursuit_agent_reward(rel, dist, captured, c)
+        cell = evader_cell(rel, evader, c)
+        reward = pursuit_reward(rel, dist, captured, c, cell)
+        agent_reward = pursuit_agent_reward(rel, dist, captured, c, cell)
         metrics = {"captures": captured.astype(jnp.float32), "d_min": d_min,
-                   "d_max": jnp.max(dist), "d_mean": jnp.mean(dist)}
+                   "d_max": jnp.max(dist), "d_mean": jnp.mean(dist),
+                   "cell_area": cell / arena_area(c.arena, c.arena_size)}
         return world, reward, agent_reward, captured, metrics
 
     def _observe(self, world: PursuitWorld) -> Obs:

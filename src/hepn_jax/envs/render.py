@@ -25,6 +25,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 from PIL import Image
+from hepn_jax.errors import ConfigError
 
 _AGENT = "#1f77b4"
 _EDGE = "#9ecae1"
@@ -144,9 +145,9 @@ def save_gif(worlds: Any, env_or_config: Any, path: str | Path, fps: int = 10, s
              title: str | None = None, dpi: int = 80) -> Path:
     """Write every ``stride``-th frame of the stacked ``worlds`` as an animated GIF (pillow)."""
     if not isinstance(stride, int) or stride < 1:
-        raise ValueError(f"invalid config: stride={stride!r}; allowed: an integer >= 1")
+        raise ConfigError(f"invalid config: stride={stride!r}; allowed: an integer >= 1")
     if not fps > 0:
-        raise ValueError(f"invalid config: fps={fps!r}; allowed: a number > 0")
+        raise ConfigError(f"invalid config: fps={fps!r}; allowed: a number > 0")
     worlds = _to_numpy(worlds)
     frames = [_figure(_frame(worlds, i), env_or_config, title, dpi)
               for i in range(0, num_frames(worlds), stride)]

@@ -20,10 +20,10 @@ acceleration 10) critically damped before the action's norm saturates at 1.
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from hepn_jax.envs import geometry as geo
+from hepn_jax.errors import ConfigError
 
 
 def zero(obs, num_neighbours: int = 0):
@@ -108,9 +108,9 @@ def make(task: str, name: str = "scripted"):
     """``act(obs) -> actions`` for one env: ``name`` is 'scripted' (the task's controller above),
     'zero', or a privileged controller of the task (``PRIVILEGED``, e.g. Pursuit's 'encircle')."""
     if task not in POLICIES:
-        raise ValueError(f"invalid config: task={task!r}; allowed: {' | '.join(POLICIES)}")
+        raise ConfigError(f"invalid config: task={task!r}; allowed: {' | '.join(POLICIES)}")
     if name not in names(task):
-        raise ValueError(f"invalid config: policy={name!r}; allowed: {' | '.join(names(task))}")
+        raise ConfigError(f"invalid config: policy={name!r}; allowed: {' | '.join(names(task))}")
     if name in PRIVILEGED.get(task, {}):
         return PRIVILEGED[task][name]
     return zero if name == "zero" else POLICIES[task]

@@ -30,6 +30,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
+from hepn_jax.errors import ConfigError
 
 
 def _where(mask: jax.Array, a, b):
@@ -50,7 +51,7 @@ class TrainingWrapper(Wrapper):
     def __init__(self, env: Env, episode_length: int = 200):
         if not isinstance(episode_length, int) or isinstance(episode_length, bool) \
                 or episode_length < 1:
-            raise ValueError(f"invalid config: episode_length={episode_length!r}; "
+            raise ConfigError(f"invalid config: episode_length={episode_length!r}; "
                              "allowed: an integer >= 1")
         super().__init__(env)
         self.episode_length = episode_length
@@ -134,7 +135,7 @@ def rollout(env: Env, policy: Callable[[object, jax.Array], jax.Array], key: jax
     still simulated; ``alive`` masks them out.
     """
     if not isinstance(num_steps, int) or num_steps < 1:
-        raise ValueError(f"invalid config: num_steps={num_steps!r}; allowed: an integer >= 1")
+        raise ConfigError(f"invalid config: num_steps={num_steps!r}; allowed: an integer >= 1")
     key, reset_key = jax.random.split(key)
     first = env.reset(reset_key)
 

@@ -24,17 +24,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable
+from typing import Callable
 
 from hepn_jax.nets.api import Policy
 from hepn_jax.nets import esp as esp_choices   # its choice tuples validate the config
+from hepn_jax.errors import fail
 
 METHODS = ("hepn", "epn", "hpn", "gpn", "mlp", "esp", "graphsage", "gcs")
 _ACTIVATIONS = ("relu", "tanh", "silu")
 
 
-def _fail(field: str, value: Any, allowed: str):
-    raise ValueError(f"invalid config: {field}={value!r}; allowed: {allowed}")
+def _fail(field: str, value, allowed: str):
+    fail(field, value, allowed)
 
 
 def _int(lo: int) -> Callable:
@@ -61,10 +62,7 @@ def _number(lo: float = -math.inf) -> Callable:
 # field -> (default, validator), per method family (defaults must match the classes').
 _COMMON = {"init_log_std": (-1.0, _number()), "log_std_min": (-3.0, _number()),
            "log_std_max": (-0.5, _number()), "obs_scale": (1.0, _number(1e-12))}
-# fast_backward: the same function with a faster gradient (hand-written LayerNorm VJP, saved
-# forward values; nets.mlp); False gives flax's LayerNorm under plain autodiff.
-_MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS)),
-        "fast_backward": (True, _choice(True, False))}
+_MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS))}
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
          "normalise": (True, _choice(True, False))}
@@ -155,8 +153,7 @@ def make(method: str, **config) -> Policy:
         return Policy(method, hepn.build(method, **cfg), log_std, **dist)
     if method in ("mlp", "esp"):
         from hepn_jax.nets.mlp import MLPActor
-        module = MLPActor(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"),
-                          cfg.pop("fast_backward"))
+        module = MLPActor(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"))
         if method == "mlp":
             return Policy(method, module, log_std, **dist)
         from hepn_jax.nets.esp import ESPPolicy
@@ -165,19 +162,18 @@ def make(method: str, **config) -> Policy:
         from hepn_jax.nets.graphsage import GraphSAGE
         return Policy(method, GraphSAGE(**cfg), log_std, **dist)
     from hepn_jax.nets.gcs import GCSNet, GCSPolicy
-    module = GCSNet(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"), cfg.pop("gen_hidden"),
-                    cfg.pop("fast_backward"))
+    module = GCSNet(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"), cfg.pop("gen_hidden"))
     return GCSPolicy(method, module, log_std, **dist, **cfg)
 
 
 _CRITIC = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
-           "activation": ("relu", _choice(*_ACTIVATIONS)), "fast_backward": (True, _choice(True, False)),
+           "activation": ("relu", _choice(*_ACTIVATIONS)),
            "obs_scale": (1.0, _number(1e-12)), "per_agent": (False, _choice(True, False))}
 
 
 def make_critic(**config):
     """The centralised MAPPO critic (nets.critic.Critic): fields hidden=64, layers=2, activation,
-    fast_backward=True, obs_scale=1.0 (multiplies the state's vectors), per_agent=False (one
+    obs_scale=1.0 (multiplies the state's vectors), per_agent=False (one
     value per agent from the state and its own observation)."""
     from hepn_jax.nets.critic import Critic, CriticNet
     for key, value in config.items():

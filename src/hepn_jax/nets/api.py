@@ -72,9 +72,11 @@ class Policy:
         """``obs`` with every vector multiplied by ``obs_scale``."""
         return scale_obs(obs, self.obs_scale)
 
-    def project(self, params: Params) -> Params:
-        """``params`` with the log-std clipped into its bounds (after an optimiser step)."""
-        return {**params, "log_std": jnp.clip(params["log_std"], self.log_std_min, self.log_std_max)}
+    def project(self, params: Params, log_std_max=None) -> Params:
+        """``params`` with the log-std clipped into its bounds (after an optimiser step);
+        ``log_std_max`` (may be traced) replaces the upper bound when given."""
+        upper = self.log_std_max if log_std_max is None else log_std_max
+        return {**params, "log_std": jnp.clip(params["log_std"], self.log_std_min, upper)}
 
     def mean(self, params: Params, obs: Obs):
         """(mean (N, n), aux dict) for one env."""

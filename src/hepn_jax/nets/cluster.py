@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from hepn_jax.errors import ConfigError
 
 POOLINGS = ("mean", "sum")
 
@@ -15,7 +16,7 @@ POOLINGS = ("mean", "sum")
 def check_clusters(num_clusters: int, num_agents: int) -> None:
     """K must satisfy 1 <= K < N (the paper's high-level system is strictly smaller)."""
     if not isinstance(num_clusters, int) or not 1 <= num_clusters < num_agents:
-        raise ValueError(f"invalid config: num_clusters={num_clusters!r}; allowed: an integer "
+        raise ConfigError(f"invalid config: num_clusters={num_clusters!r}; allowed: an integer "
                          f"1 <= num_clusters < num_agents = {num_agents}")
 
 
@@ -26,7 +27,7 @@ def pooling_weights(p: jax.Array, pooling: str, eps: float = 1e-6) -> jax.Array:
         return p
     if pooling == "mean":
         return p / jnp.maximum(jnp.sum(p, axis=0, keepdims=True), eps)
-    raise ValueError(f"invalid config: pooling={pooling!r}; allowed: {' | '.join(POOLINGS)}")
+    raise ConfigError(f"invalid config: pooling={pooling!r}; allowed: {' | '.join(POOLINGS)}")
 
 
 def coarsen(p: jax.Array, h: jax.Array, adj: jax.Array, x: jax.Array | None = None,

@@ -30,13 +30,14 @@ from hepn_jax.nets.init import haar_orthogonal
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.api import Policy
+from hepn_jax.errors import fail
 
 GROUP_KINDS = ("c4", "d4", "random")
 OLD_LOG_PROBS = ("behaviour", "recomputed")   # ESPPolicy.old_log_prob choices
 
 
-def _fail(field, value, allowed):
-    raise ValueError(f"invalid config: {field}={value!r}; allowed: {allowed}")
+def _fail(field: str, value, allowed: str):
+    fail(field, value, allowed)
 
 
 def _planar(mats2: jax.Array, dim: int) -> jax.Array:

@@ -57,7 +57,8 @@ import jax.numpy as jnp
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.api import Policy, gaussian_entropy, gaussian_log_prob
-from hepn_jax.nets.mlp import HIDDEN_GAIN, core, dense, layer_norm_class
+from hepn_jax.nets.mlp import HIDDEN_GAIN, MLPCore, dense
+from hepn_jax.errors import ConfigError
 
 ACYCLICITY = ("none", "notears", "poly")
 
@@ -87,14 +88,13 @@ class GCSActor(nn.Module):
     hidden: int = 64
     layers: int = 2
     activation: str = "relu"
-    fast_backward: bool = True
 
     @nn.compact
     def __call__(self, flat: jax.Array, parents: jax.Array, n: int):
-        norm = layer_norm_class(self.fast_backward)(name="input_norm")
+        norm = nn.LayerNorm(name="input_norm")
         z = jnp.concatenate([norm(flat), parents], axis=-1)
-        return core(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
-                    input_norm=False, fast_backward=self.fast_backward, name="mlp")(z)
+        return MLPCore(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
+                       input_norm=False, name="mlp")(z)
 
 
 class GCSNet(nn.Module):
@@ -104,13 +104,12 @@ class GCSNet(nn.Module):
     layers: int = 2
     activation: str = "relu"
     gen_hidden: int = 64
-    fast_backward: bool = True
 
     @nn.compact
     def __call__(self, obs: Obs):
         num, n = obs.flat_vec.shape[0], obs.flat_vec.shape[-1]
         logits, scores = GraphGenerator(self.gen_hidden, name="generator")(obs.flat)
-        actor = GCSActor(self.hidden, self.layers, self.activation, self.fast_backward,
+        actor = GCSActor(self.hidden, self.layers, self.activation,
                          name="actor")
         mean = actor(obs.flat, jnp.zeros((num, num * n), obs.flat.dtype), n)
         return mean, {"edge_logits": logits, "order_scores": scores}
@@ -119,7 +118,7 @@ class GCSNet(nn.Module):
 def standalone_parts(net: GCSNet):
     """Unbound copies of ``net``'s generator and actor, applied to their own parameter subtrees."""
     return (GraphGenerator(net.gen_hidden, parent=None),
-            GCSActor(net.hidden, net.layers, net.activation, net.fast_backward, parent=None))
+            GCSActor(net.hidden, net.layers, net.activation, parent=None))
 
 
 def plackett_luce_log_prob(scores: jax.Array, order: jax.Array) -> jax.Array:
@@ -154,7 +153,7 @@ class GCSPolicy(Policy):
 
     def __post_init__(self):
         if self.acyclicity not in ACYCLICITY:
-            raise ValueError(f"invalid config: acyclicity={self.acyclicity!r}; allowed: "
+            raise ConfigError(f"invalid config: acyclicity={self.acyclicity!r}; allowed: "
                              + " | ".join(ACYCLICITY))
 
     def _apply(self, params, obs: Obs):

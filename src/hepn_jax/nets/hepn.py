@@ -30,19 +30,19 @@ from __future__ import annotations
 import dataclasses
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets import cluster
-from hepn_jax.nets.egn import (ACTIVATIONS, AGGREGATIONS, COORD_GATES, MIXINGS, EGNLayer,
+from hepn_jax.nets.egn import (ACTIVATIONS, AGGREGATIONS, COORD_GATES, FORMS, MIXINGS, EGNLayer,
                                check_choice)
 from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.partition import edge_weights, partition_loss_from_weights
+from hepn_jax.errors import fail
 
 
-def _fail(field: str, value, allowed: str) -> None:
-    raise ValueError(f"invalid config: {field}={value!r}; allowed: {allowed}")
+def _fail(field: str, value, allowed: str):
+    fail(field, value, allowed)
 
 
 def _check_int(cfg, name: str, lo: int) -> None:
@@ -75,6 +75,7 @@ class HEPNConfig:
     head_init_gain: float = 0.01   # phi_o output kernel at init (MAPPO's action-head gain)
     aggregation: str = "mean"      # EGN message aggregation for h: 'mean' | 'sum' (paper)
     coord_gate: str = "tanh"       # EGN phi_x = 1 + tanh, phi_m = tanh | 'none' (paper, linear)
+    egn_form: str = "plain"        # EGN as the equations | 'folded' (same function, faster; egn.py)
 
     def validate(self) -> "HEPNConfig":
         for name, lo in (("num_clusters", 1), ("low_layers", 1), ("high_layers", 0), ("width", 1),
@@ -83,7 +84,7 @@ class HEPNConfig:
             _check_int(self, name, lo)
         for name, allowed in (("activation", ACTIVATIONS), ("pooling", cluster.POOLINGS),
                               ("mixing", MIXINGS), ("aggregation", AGGREGATIONS),
-                              ("coord_gate", COORD_GATES)):
+                              ("coord_gate", COORD_GATES), ("egn_form", FORMS)):
             check_choice(name, getattr(self, name), allowed)
         if not isinstance(self.hierarchical, bool):
             _fail("hierarchical", self.hierarchical, "True | False")
@@ -113,7 +114,7 @@ class HEPN(nn.Module):
                         coord_hidden=c.coord_hidden, mixing=c.mixing, activation=c.activation,
                         log_invariants=c.log_invariants, remat_edges=c.remat_edges,
                         coord_init_gain=c.coord_init_gain, aggregation=c.aggregation,
-                        coord_gate=c.coord_gate, name=name)
+                        coord_gate=c.coord_gate, form=c.egn_form, name=name)
 
     @nn.compact
     def __call__(self, obs: Obs):

@@ -26,6 +26,7 @@ from hepn_jax.nets import cluster
 from hepn_jax.nets.egn import ACTIVATIONS, AGGREGATIONS, check_choice
 from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.partition import edge_weights, partition_loss_from_weights
+from hepn_jax.errors import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,16 +49,16 @@ class HPNConfig:
                          ("edge_width", 1), ("head_hidden", 1)):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < lo:
-                raise ValueError(f"invalid config: {name}={value!r}; allowed: an integer >= {lo}")
+                raise ConfigError(f"invalid config: {name}={value!r}; allowed: an integer >= {lo}")
         for name, allowed in (("activation", ACTIVATIONS), ("aggregation", AGGREGATIONS),
                               ("pooling", cluster.POOLINGS)):
             check_choice(name, getattr(self, name), allowed)
         if not self.x_scale > 0:
-            raise ValueError(f"invalid config: x_scale={self.x_scale!r}; allowed: a number > 0")
+            raise ConfigError(f"invalid config: x_scale={self.x_scale!r}; allowed: a number > 0")
         if not self.partition_eps > 0:
-            raise ValueError(f"invalid config: partition_eps={self.partition_eps!r}; allowed: > 0")
+            raise ConfigError(f"invalid config: partition_eps={self.partition_eps!r}; allowed: > 0")
         if not self.head_init_gain >= 0:
-            raise ValueError(f"invalid config: head_init_gain={self.head_init_gain!r}; allowed: >= 0")
+            raise ConfigError(f"invalid config: head_init_gain={self.head_init_gain!r}; allowed: >= 0")
         return self
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from hepn_jax.errors import ConfigError
 
 ENV = "HEPN_XLA_CACHE"
 OFF = ("off", "0", "none", "false", "no")
@@ -45,9 +46,9 @@ def folder_for(value: str) -> str | None:
         os.makedirs(folder, exist_ok=True)
     except OSError as e:
         if not value:
-            warnings.warn(f"no compilation cache: cannot create {folder} ({e}); set {ENV}")
+            warnings.warn(f"no compilation cache: cannot create {folder} ({e}); set {ENV}", stacklevel=2)
             return None
-        raise ValueError(f"invalid {ENV}={value!r}: cannot create the folder ({e}); allowed: a "
+        raise ConfigError(f"invalid {ENV}={value!r}: cannot create the folder ({e}); allowed: a "
                          f"writable folder, or one of {', '.join(OFF)}") from e
     return folder
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from typing import Any
+from hepn_jax.errors import fail
 
 TASKS = ("rendezvous", "pursuit", "collection")
 METHODS = ("hepn", "epn", "hpn", "gpn", "mlp", "esp", "graphsage", "gcs")
@@ -29,8 +29,8 @@ HIERARCHICAL = ("hepn", "hpn")          # methods with K clusters (K < N)
 CLUSTER_KEYS = ("num_clusters",)        # the net-config name(s) of K
 
 
-def _fail(field: str, value: Any, allowed: str) -> None:
-    raise ValueError(f"invalid config: {field}={value!r}; allowed: {allowed}")
+def _fail(field: str, value, allowed: str):
+    fail(field, value, allowed)
 
 
 def _is_int(v) -> bool:
@@ -54,6 +54,10 @@ class TrainConfig:
     num_minibatches: int = 4
     total_steps: int = 64_000         # env steps (one env step = N agent steps); quick default
     lr_schedule: str = "constant"     # "constant" | "linear" (decay to 0 at num_updates)
+    # The policy's log-std cap falls linearly from the net's log_std_max to this at the last
+    # update (None: the cap stays), so the final policy acts with little noise and its mean
+    # action, which evaluation applies, is what it trained (docs/hepn.md, "Policy distribution")
+    log_std_end: float | None = None
     # "agent": every agent's advantage comes from its own share of the team reward and its own
     # critic value (docs/hepn.md, "Credit assignment"); "team": the team reward for all agents
     credit: str = "agent"
@@ -129,6 +133,9 @@ class TrainConfig:
             _fail("credit", self.credit, " | ".join(CREDITS))
         if self.lr_schedule not in LR_SCHEDULES:
             _fail("lr_schedule", self.lr_schedule, " | ".join(LR_SCHEDULES))
+        if self.log_std_end is not None and not (isinstance(self.log_std_end, (int, float))
+                                                 and math.isfinite(self.log_std_end)):
+            _fail("log_std_end", self.log_std_end, "null or a finite number")
         if not isinstance(self.eval_noise, bool):
             _fail("eval_noise", self.eval_noise, "true | false")
         if not self.huber_delta > 0:
@@ -233,11 +240,16 @@ def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | 
         json.dump(payload, f, indent=2, sort_keys=True)
 
 
+# TrainConfig fields newer than some saved files, with the value that reproduces those files.
+ADDED_FIELDS = {"log_std_end": None}
+
+
 def upgrade_config(saved: dict, file_format: int) -> dict:
     """A saved config dict of an older ``format`` with the settings it was trained under filled
     in: the network defaults of that format (:func:`hepn_jax.nets.legacy_defaults`) and, before
     format 3, team credit, no noisy evaluation, unscaled critic inputs, a constant learning rate
-    and the original task rules (``envs.ORIGINAL_RULES``)."""
+    and the original task rules (``envs.ORIGINAL_RULES``); fields added to ``TrainConfig`` since
+    (``ADDED_FIELDS``) take the value that behaves as before they existed."""
     saved = dict(saved)
     if file_format < 3:
         from hepn_jax.envs import ORIGINAL_RULES
@@ -250,6 +262,8 @@ def upgrade_config(saved: dict, file_format: int) -> dict:
         from hepn_jax import nets
         saved["net"] = nets.with_legacy_defaults(saved["method"], saved.get("net", {}),
                                                  file_format)
+        for key, value in ADDED_FIELDS.items():
+            saved.setdefault(key, value)
     return saved
 
 

@@ -27,6 +27,7 @@ from hepn_jax import nets
 from hepn_jax.train import checkpoint as ckpt
 from hepn_jax.train.config import HParams, TrainConfig, load_json, save_json, upgrade_config
 from hepn_jax.train.trainer import make_train
+from hepn_jax.errors import ConfigError
 
 SKIP_NAN_CHECK = ("episode_return",)   # NaN until the first episode ends, by design
 # An update whose approximate KL exceeds this is reported on stderr (healthy: ~0.001-0.01). Such
@@ -129,6 +130,8 @@ def upgrade_meta(meta: dict) -> dict:
     if not isinstance(cfg, dict) or "method" not in cfg:
         return meta
     new = upgrade_config(cfg, meta.get("format", 1))
+    if "total_steps" not in cfg:          # left out on purpose: a resumed run may be extended
+        new.pop("total_steps", None)
     return meta if new == cfg else {**meta, "config_shapes": new}
 
 
@@ -150,7 +153,7 @@ class Runner:
         self.config = self.trainer.config          # resolved (task-dependent defaults filled)
         self.members = [(int(s), h.validate()) for s, h in members]
         if not self.members:
-            raise ValueError("invalid config: members=[]; allowed: at least one (seed, hparams)")
+            raise ConfigError("invalid config: members=[]; allowed: at least one (seed, hparams)")
         self.run_dir = run_dir
         self.progress = progress
         os.makedirs(run_dir, exist_ok=True)

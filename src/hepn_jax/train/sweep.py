@@ -31,6 +31,7 @@ import json
 import os
 import subprocess
 import sys
+from hepn_jax.errors import ConfigError
 
 MODES = ("auto", "single", "shard", "processes")
 
@@ -59,17 +60,17 @@ def parse_sweep(specs) -> dict:
         name, sep, values = str(spec).partition("=")
         name = name.strip().replace("-", "_")
         if not sep or not values.strip():
-            raise ValueError(f"invalid config: sweep={spec!r}; allowed: NAME=V1,V2,... with NAME "
+            raise ConfigError(f"invalid config: sweep={spec!r}; allowed: NAME=V1,V2,... with NAME "
                              f"one of {', '.join(fields)}")
         if name not in fields:
-            raise ValueError(f"invalid config: sweep field {name!r}; allowed (traced "
+            raise ConfigError(f"invalid config: sweep field {name!r}; allowed (traced "
                              f"hyper-parameters): {', '.join(fields)}")
         if name in axes:
-            raise ValueError(f"invalid config: sweep field {name!r} given twice; allowed: once")
+            raise ConfigError(f"invalid config: sweep field {name!r} given twice; allowed: once")
         try:
             axes[name] = [float(v) for v in values.split(",") if v.strip()]
         except ValueError:
-            raise ValueError(f"invalid config: sweep={spec!r}; allowed: numbers separated by "
+            raise ConfigError(f"invalid config: sweep={spec!r}; allowed: numbers separated by "
                              "commas") from None
     return axes
 
@@ -78,14 +79,14 @@ def settings(axes: dict, mode: str = "grid") -> list[dict]:
     """The hyper-parameter settings of a sweep: the Cartesian product of ``axes`` (``grid``,
     first axis slowest) or the i-th value of every axis together (``list``: equal lengths)."""
     if mode not in SWEEP_MODES:
-        raise ValueError(f"invalid config: sweep_mode={mode!r}; allowed: {' | '.join(SWEEP_MODES)}")
+        raise ConfigError(f"invalid config: sweep_mode={mode!r}; allowed: {' | '.join(SWEEP_MODES)}")
     names = list(axes)
     if not names:
         return [{}]
     if mode == "list":
         sizes = {len(v) for v in axes.values()}
         if len(sizes) != 1:
-            raise ValueError(f"invalid config: sweep lists of lengths "
+            raise ConfigError(f"invalid config: sweep lists of lengths "
                              f"{[len(v) for v in axes.values()]}; allowed: equal lengths in "
                              "sweep_mode=list")
         return [dict(zip(names, vals)) for vals in zip(*axes.values())]
@@ -120,7 +121,7 @@ def make_sweep(config, shard: bool = False):
 
     def sharded(keys, hparams):
         if keys.shape[0] % len(jax.devices()):
-            raise ValueError(f"invalid config: members={keys.shape[0]}; allowed: a multiple of "
+            raise ConfigError(f"invalid config: members={keys.shape[0]}; allowed: a multiple of "
                              f"the {len(jax.devices())} devices when sharding")
         return fn(jax.device_put(keys, spec), jax.device_put(hparams, spec))
     return sharded
@@ -150,7 +151,7 @@ def run_sweep(config, members, out_dir: str, mode: str = "auto", processes: int 
     """Train ``members`` (list of (seed, HParams)) for ``config`` into ``out_dir``."""
     from hepn_jax.train.config import save_json
     if mode not in MODES:
-        raise ValueError(f"invalid config: mode={mode!r}; allowed: {' | '.join(MODES)}")
+        raise ConfigError(f"invalid config: mode={mode!r}; allowed: {' | '.join(MODES)}")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if mode == "auto":
         mode = auto_mode(config.method, len(members), cores or 1)

@@ -224,6 +224,15 @@ class Trainer:
             return jnp.float32(1.0)
         return 1.0 - update.astype(jnp.float32) / self.config.num_updates
 
+    def _log_std_cap(self, update):
+        """The log-std's upper bound during update ``update`` (0-based): the net's
+        ``log_std_max``, falling linearly to ``log_std_end`` in the last update when set."""
+        top, end = self.policy.log_std_max, self.config.log_std_end
+        if end is None:
+            return None
+        done = jnp.minimum(update.astype(jnp.float32) + 1.0, self.config.num_updates)
+        return top + (end - top) * done / self.config.num_updates
+
     def _sgd_step(self, state: RunnerState, mb, group, hp):
         c = self.config
         grads, metrics = jax.grad(self._loss, has_aux=True)(
@@ -236,7 +245,7 @@ class Trainer:
         frac = self._lr_fraction(state.update)
         actor_params = optax.apply_updates(state.actor_params,
                                            jax.tree.map(lambda u: -frac * hp["lr"] * u, u_actor))
-        actor_params = self.policy.project(actor_params)     # log-std back into its bounds
+        actor_params = self.policy.project(actor_params, self._log_std_cap(state.update))
         critic_params = optax.apply_updates(
             state.critic_params, jax.tree.map(lambda u: -frac * hp["critic_lr"] * u, u_critic))
         metrics = {**metrics, "grad_norm_actor": n_actor, "grad_norm_critic": n_critic}
