@@ -408,77 +408,6 @@ def test_gradients_finite_on_zero_inputs(method):
     assert sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0
 
 
-def test_layer_norm_is_flax_forward_bit_for_bit_with_the_exact_gradient():
-    """The hand-written LayerNorm: flax's outputs exactly; its VJP against autodiff of flax's,
-    also under vmap with shared parameters (the trainer's use) and for a constant row."""
-    from hepn_jax.nets.layernorm import LayerNorm
-    x = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (4, 6, 9)) + 1.0
-    x = x.at[0, 0].set(2.5)                                   # a constant row: variance 0
-    params = nn.LayerNorm().init(jax.random.PRNGKey(1), x)
-    params = jax.tree.map(lambda v: v + jax.random.normal(jax.random.PRNGKey(2), v.shape), params)
-    assert jax.tree.structure(LayerNorm().init(jax.random.PRNGKey(1), x)) == jax.tree.structure(params)
-    weights = jax.random.normal(jax.random.PRNGKey(3), x.shape)
-
-    def run(x, params):
-        out = {}
-        for name, mod in (("flax", nn.LayerNorm()), ("ours", LayerNorm())):
-            loss = lambda p, z, mod=mod: jnp.sum(jnp.sin(jax.vmap(mod.apply, (None, 0))(p, z)) * weights)
-            out[name] = (jax.vmap(mod.apply, (None, 0))(params, x), jax.grad(loss, (0, 1))(params, x))
-        return out
-
-    out = fast_jit(run)(x, params)
-    assert bool(jnp.all(out["flax"][0] == out["ours"][0]))
-    for a, b in zip(jax.tree.leaves(out["flax"][1]), jax.tree.leaves(out["ours"][1])):
-        assert bool(jnp.all(jnp.isfinite(b)))
-        np.testing.assert_allclose(b, a, rtol=2e-5, atol=2e-5 * float(jnp.abs(a).max()))
-
-
-@pytest.mark.parametrize("method", ("mlp", "gcs", "critic"))
-def test_fast_backward_changes_the_gradient_computation_not_the_function(method):
-    """fast_backward=False (flax LayerNorm, plain autodiff) and the default build the same
-    parameters, the same outputs bit for bit, and the same gradients to float32 rounding; with
-    a deliberately wrong LayerNorm derivative the comparison fails (so it can)."""
-    from hepn_jax.nets import layernorm
-    build = (lambda **kw: nets.make_critic(**kw)) if method == "critic" else (lambda **kw: nets.make(method, **kw))
-    fast, plain = build(), build(fast_backward=False)
-    obs = stack(*[make_obs(jax.random.PRNGKey(i), 6) for i in range(3)])
-    one = jax.tree.map(lambda v: v[0], obs)
-
-    @fast_jit                                   # one program, not one compile per eager op
-    def init(one):
-        key = jax.random.PRNGKey(4)
-        p_fast, p_plain = fast.init(key, one), plain.init(key, one)
-        noise = lambda v: 0.3 * jax.random.normal(jax.random.PRNGKey(5), v.shape)
-        return p_fast, p_plain, jax.tree.map(lambda v: v + noise(v), p_fast)
-
-    p_fast, p_plain, params = init(one)
-    p_fast_np, p_plain_np = jax.device_get((p_fast, p_plain))
-    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p_fast_np), jax.tree.leaves(p_plain_np)))
-    out = (lambda pol: pol.apply) if method == "critic" else (lambda pol: (lambda p, o: pol.mean(p, o)[0]))
-
-    def value_and_grads(params, obs):
-        res = []
-        for pol in (fast, plain):
-            f = jax.vmap(out(pol), (None, 0))
-            res.append((f(params, obs), jax.grad(lambda p: jnp.sum(jnp.sin(3.0 * f(p, obs))))(params)))
-        return res
-
-    def max_rel_error(results):
-        (y_fast, g_fast), (y_plain, g_plain) = jax.device_get(results)      # checked in NumPy
-        assert np.array_equal(y_fast, y_plain)
-        return max(float(np.abs(a - b).max()) / max(float(np.abs(b).max()), 1e-30)
-                   for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_plain)))
-
-    assert max_rel_error(fast_jit(value_and_grads)(params, obs)) < 1e-5
-    backward = layernorm._backward
-    broken = lambda res, dy: (lambda dx, ds, db: (dx, 1.01 * ds, db))(*backward(res, dy))
-    layernorm.layer_norm.defvjp(layernorm._forward, broken)
-    try:
-        assert max_rel_error(fast_jit(lambda *a: value_and_grads(*a))(params, obs)) > 1e-3
-    finally:
-        layernorm.layer_norm.defvjp(layernorm._forward, backward)
-
-
 def test_make_rejects_bad_methods_and_configs():
     with pytest.raises(ValueError, match="method.*hepn.*gcs"):
         nets.make("transformer")
@@ -501,8 +430,6 @@ def test_make_rejects_bad_methods_and_configs():
         nets.make_critic(hidden=-1)
     with pytest.raises(ValueError, match="depth"):
         nets.make_critic(depth=2)
-    with pytest.raises(ValueError, match="fast_backward.*True.*False"):
-        nets.make("mlp", fast_backward="yes")
     assert nets.defaults("gcs")["gcs_coef"] == nets.make("gcs").gcs_coef
     assert nets.defaults("esp")["group"] == nets.make("esp").group == "c4"
     assert nets.make("mlp", init_log_std=0.0).init_log_std == 0.0

@@ -17,7 +17,7 @@ import pytest
 from fastjit import fast_jit
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.api import Policy
-from hepn_jax.nets.egn import EGNLayer
+from hepn_jax.nets.egn import FORMS, EGNLayer
 from hepn_jax.nets.hepn import EPN, HEPN, HEPNConfig, build
 from hepn_jax.nets.hpn import HPNConfig
 
@@ -137,11 +137,12 @@ def test_orthogonal_equivariance_and_log_prob_invariance(method, shape):
         np.testing.assert_allclose(aux_q["adj_high"], aux["adj_high"], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("form", FORMS)
 @pytest.mark.parametrize("mixing,out_channels", [("scalar", None), ("matrix", 3)])
-def test_egn_layer_weighted_graph_equivariance(mixing, out_channels):
+def test_egn_layer_weighted_graph_equivariance(mixing, out_channels, form):
     """One EGN layer with a weighted adjacency (as on the high-level graph), both mixings."""
     layer = EGNLayer(width=16, edge_width=8, message_width=12, coord_hidden=6, mixing=mixing,
-                     out_channels=out_channels)
+                     out_channels=out_channels, form=form)
     obs = random_obs(jax.random.PRNGKey(11), 8, 3)
     adj = obs.adj * jax.random.uniform(jax.random.PRNGKey(12), obs.adj.shape)
     h = jax.random.normal(jax.random.PRNGKey(13), (8, 16))

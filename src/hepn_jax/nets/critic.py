@@ -21,14 +21,13 @@ import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.api import scale_obs
-from hepn_jax.nets.mlp import core
+from hepn_jax.nets.mlp import MLPCore
 
 
 class CriticNet(nn.Module):
     hidden: int = 64
     layers: int = 2
     activation: str = "relu"
-    fast_backward: bool = True            # same function, faster gradient (nets.mlp)
     per_agent: bool = False               # one value per agent from (state, own observation)
 
     @nn.compact
@@ -38,8 +37,8 @@ class CriticNet(nn.Module):
             flat = obs.flat
             state = jnp.broadcast_to(inputs, flat.shape[:-1] + inputs.shape[-1:])
             inputs = jnp.concatenate([state, flat], axis=-1)
-        v = core(out=1, hidden=self.hidden, layers=self.layers, activation=self.activation,
-                 out_gain=1.0, fast_backward=self.fast_backward, name="mlp")(inputs)
+        v = MLPCore(out=1, hidden=self.hidden, layers=self.layers, activation=self.activation,
+                    out_gain=1.0, name="mlp")(inputs)
         return v[..., 0]
 
 

@@ -6,15 +6,24 @@
 
 ``x`` is (N, n, M) (M world-frame column vectors per agent), ``h`` is (N, D), ``adj`` is (N, N)
 and may be weighted (the high-level graph P^T A P); |N(i)| is the weighted degree sum_j A_ij.
+:class:`EGNLayer` computes these four steps one after the other, with the messages m_ij
+(N x N x F) materialised (``form='plain'``, the default).
+
+``form='folded'`` (``HEPNConfig.egn_form``) is the same function of the same parameters,
+reassociated (equal to float32 rounding, tests/test_egn.py). phi_e's output layer is linear, so
+sum_j A_ij m_ij = W_2 (sum_j A_ij s_ij) + b_2 deg_i with s_ij = act(phi_e's first layer), and
+phi_m's first (linear) layer composes with W_2: the only edge-sized tensor is the E-wide s_ij
+(E = 16 against F = 64 at the defaults). The node-wise projections of h run as one matmul, and
+the x update is x_i sum_j A_ij phi_ij - sum_j A_ij phi_ij x_j. What it buys: HEPN's whole MAPPO
+update (rollout, GAE, 5 epochs x 4 minibatches; Pursuit, N = 10, 64 envs x 50 steps) 1.56x
+faster, 7.18 -> 4.59 s per update (median of 9 interleaved rounds; 2026-12-21, 2-core AMD EPYC
+VM, CPU, jax 0.10.2; ``experiments/bench_egn.py``, docs/benchmarks.md).
 
 Choices made where the paper and spec are silent:
 
-* phi_e is a two-layer MLP with a linear output, Linear(E) -> act -> Linear(F). Its first layer
-  is split as W_a h_i + W_b h_j + W_c d_ij, so W_a h and W_b h are node-wise projections broadcast
-  over the edges and the only edge-sized tensor is the E-wide hidden ``s_ij``. Because phi_e's
-  output is linear, sum_j A_ij m_ij = W_2 (sum_j A_ij s_ij) + b_2 deg_i exactly, and phi_m's first
-  (linear) layer composes with W_2: m_ij itself (width F) is never materialised. This is the same
-  function, reassociated; it is what keeps the layer memory-cheap.
+* phi_e is a two-layer MLP with a linear output, Linear(E) -> act -> Linear(F), on
+  [d_ij, h_i, h_j]; its first layer's weight is stored in three parts, ``e_dist`` (d_ij),
+  ``e_src`` (h_i, with the bias) and ``e_dst`` (h_j).
 * The edge width E defaults to 16 (32 in the earliest studies, which keep it): HEPN trains
   1.30-1.41x faster with it, and on Rendezvous (3 seeds x 400k, ``variants`` study) it evaluated at
   -31.5 +- 2.6 against -35.7 +- 4.5 for 32 (converged training return -64.4 +- 28.2 against
@@ -47,15 +56,9 @@ Choices made where the paper and spec are silent:
 * Isolated agents: the 1/|N(i)| factor uses max(deg, eps), and the sum it divides is then 0, so
   the update is x_i phi_x(h_i). Squared distances have no square root, so coincident agents give
   finite values and gradients.
-* All node-wise projections of h (phi_e's h_i and h_j parts, phi_x's and phi_h's first layers)
-  run as ONE matmul, and phi_h's message part is composed with phi_e's output layer too.
-* The SiLU's tanh is differentiated through a rational float32 form and the rank-M distance term
-  has a hand-written weight gradient (:mod:`kernels`: the same functions to <= 3e-7, HEPN fwd+bwd
-  1.15-1.24x and forward 1.35-1.45x faster on CPU, 2026-12).
-* ``remat_edges=True`` (default) runs the edge stage (everything N x N x E) under
-  ``jax.checkpoint``, so the backward pass recomputes it instead of storing it: less memory, at
-  a speed within noise of storing (first measured: 1.8x faster; after the einsum below, 1.06x slower,
-  in interleaved CPU A/B timings).
+* ``remat_edges=True`` (default) runs the edge stage (everything N x N x E or N x N x F) under
+  ``jax.checkpoint``, so the backward pass recomputes it instead of storing it: less memory, for
+  1.06x (folded) to 1.09x (plain) slower training updates in the measurement above.
 """
 from __future__ import annotations
 
@@ -65,27 +68,21 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from hepn_jax.nets import kernels
-
-
-def silu(x: jax.Array) -> jax.Array:
-    """x * sigmoid(x), with sigmoid(x) = (1 + tanh(x / 2)) / 2: the same function, through
-    :func:`kernels.tanh` (whose backward pass avoids XLA:CPU's slow tanh over the edge tensor)."""
-    return x * (0.5 + 0.5 * kernels.tanh(0.5 * x))
-
+from hepn_jax.errors import ConfigError, fail
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
-    "silu": silu, "relu": nn.relu, "tanh": jnp.tanh, "gelu": nn.gelu, "elu": nn.elu,
+    "silu": nn.silu, "relu": nn.relu, "tanh": jnp.tanh, "gelu": nn.gelu, "elu": nn.elu,
 }
 MIXINGS = ("scalar", "matrix")
 AGGREGATIONS = ("mean", "sum")
 COORD_GATES = ("tanh", "none")
+FORMS = ("plain", "folded")
 
 
 def check_choice(field: str, value, allowed) -> None:
     """Raise the project's config error unless ``value`` is one of ``allowed``."""
     if value not in allowed:
-        raise ValueError(f"invalid config: {field}={value!r}; allowed: {' | '.join(allowed)}")
+        fail(field, value, " | ".join(allowed))
 
 
 def activation(name: str) -> Callable[[jax.Array], jax.Array]:
@@ -97,29 +94,6 @@ def column_sq_dists(x: jax.Array) -> jax.Array:
     """(N, n, M) -> (N, N, M): ||x_i[:, m] - x_j[:, m]||^2 for every pair and column."""
     diff = x[:, None] - x[None, :]
     return jnp.sum(diff * diff, axis=-2)
-
-
-def _edge_stage(act, coord_hidden: int, gate: bool, a, b, c, d, adj, wm, bm, w2m, b2m):
-    """Everything edge-sized (one graph), kept in one function so it can be rematerialised.
-
-    a (N, E) incl. bias, b (N, E), c (M, E), d (N, N, M), adj (N, N);
-    phi_m maps s (E) -> k outputs via wm (E, C|k), bm, and (if coord_hidden) w2m (C, k), b2m.
-    Returns S (N, E) = sum_j A_ij s_ij and (N, N, k) A_ij phi_m(m_ij), reduced by the caller.
-    """
-    # The rank-M term d_ij @ c with a hand-written gradient (:func:`kernels.edge_linear`): plain
-    # broadcast FMAs made autodiff materialise c at the full (B, N, N, E) edge shape (14% of
-    # HEPN's fwd+bwd in a profile), a plain einsum a transposed copy of the edge cotangent.
-    pre = a[:, None, :] + b[None, :, :] + kernels.edge_linear(d, c)
-    s = act(pre)                                              # (N, N, E)
-    # A contraction, not broadcast-multiply-reduce: XLA then never materialises adj broadcast to
-    # N x N x E (halved the layer's fwd+bwd time on CPU, profiled).
-    s_sum = jnp.einsum("ij,ije->ie", adj, s)                  # (N, E)
-    phi = s @ wm + bm
-    if coord_hidden:
-        phi = act(phi) @ w2m + b2m                            # (N, N, k)
-    if gate:
-        phi = kernels.tanh(phi)
-    return s_sum, adj[:, :, None] * phi
 
 
 class EGNLayer(nn.Module):
@@ -138,6 +112,7 @@ class EGNLayer(nn.Module):
     coord_init_gain: float = 1e-3
     aggregation: str = "mean"
     coord_gate: str = "tanh"
+    form: str = "plain"
 
     def _dense(self, name: str, fan_in: int, fan_out: int, bias_init=nn.initializers.zeros,
                gain: float = 1.0):
@@ -151,16 +126,18 @@ class EGNLayer(nn.Module):
         check_choice("mixing", self.mixing, MIXINGS)
         check_choice("aggregation", self.aggregation, AGGREGATIONS)
         check_choice("coord_gate", self.coord_gate, COORD_GATES)
+        check_choice("form", self.form, FORMS)
         _, _, m_in = x.shape
         m_out = m_in if self.out_channels is None else self.out_channels
         if self.mixing == "scalar" and m_out != m_in:
-            raise ValueError(f"invalid config: out_channels={self.out_channels!r}; allowed: None or "
+            raise ConfigError(f"invalid config: out_channels={self.out_channels!r}; allowed: None or "
                              f"{m_in} with mixing='scalar' (use mixing='matrix' to change M)")
-        k = m_in if self.mixing == "scalar" else m_in * m_out
+        k = m_in if self.mixing == "scalar" else m_in * m_out       # phi_x / phi_m outputs
         e, f, width, d_in = self.edge_width, self.message_width, self.width, h.shape[-1]
+        gate = self.coord_gate == "tanh"
         adj = adj.astype(x.dtype)
 
-        # Parameters, named after the spec's MLPs.
+        # Parameters (created in this order, so a seed gives the same initial values as before).
         wa, ba = self._dense("e_src", d_in, e)                   # phi_e layer 1, h_i part
         wb = self.param("e_dst", nn.initializers.lecun_normal(), (d_in, e))       # h_j part
         wc = self.param("e_dist", nn.initializers.lecun_normal(), (m_in, e))      # d_ij part
@@ -168,59 +145,117 @@ class EGNLayer(nn.Module):
         hid = self.coord_hidden if self.coord_hidden else k
         gain = self.coord_init_gain
         u1, c1 = self._dense("m_in", f, hid, gain=1.0 if self.coord_hidden else gain)  # phi_m 1
-        wxh, bxh = self._dense("x_hidden", d_in, width)          # phi_x
+        wxh, bxh = self._dense("x_hidden", d_in, width)          # phi_x layer 1
         x_base = (jnp.ones((k,), x.dtype) if self.mixing == "scalar"
                   else jnp.eye(m_in, m_out, dtype=x.dtype).reshape(-1))
-        base_init = nn.initializers.zeros if self.coord_gate == "tanh" else (lambda *_: x_base)
-        wxo, bxo = self._dense("x_out", width, k, base_init, gain=gain)
+        base_init = nn.initializers.zeros if gate else (lambda *_: x_base)
+        wxo, bxo = self._dense("x_out", width, k, base_init, gain=gain)          # phi_x layer 2
         whh, bhh = self._dense("h_hidden", d_in + f, width)      # phi_h on [h_i, sum_j m_ij]
         who, bho = self._dense("h_out", width, width)
+        u2, c2 = self._dense("m_out", hid, k, gain=gain) if self.coord_hidden else (None, None)
 
-        # Every node-wise projection of h in ONE matmul: e_src | e_dst | x_hidden | h_hidden[h].
-        node = h @ jnp.concatenate([wa, wb, wxh, whh[:d_in]], axis=1)
-        node = node + jnp.concatenate([ba, jnp.zeros((e,), ba.dtype), bxh, bhh])
-        a, b, gx, hh = jnp.split(node, [e, 2 * e, 2 * e + width], axis=1)
-        # phi_m's first layer and phi_h's message part composed with phi_e's linear output layer,
-        # so the F-wide messages are never materialised (the same function, reassociated).
-        wm, bm = w2 @ u1, b2 @ u1 + c1
-        w_msg, b_msg = w2 @ whh[d_in:], b2 @ whh[d_in:]
-        if self.coord_hidden:
-            w2m, b2m = self._dense("m_out", hid, k, gain=gain)
-        else:
-            w2m = b2m = None
+        def phi_e(d, h_i, h_j):                                  # (..., F)
+            return act(d @ wc + h_i @ wa + ba + h_j @ wb) @ w2 + b2
 
-        d = column_sq_dists(x)
+        def phi_m(m):                                            # (..., k)
+            out = m @ u1 + c1
+            if self.coord_hidden:
+                out = act(out) @ u2 + c2
+            return jnp.tanh(out) if gate else out
+
+        def phi_x(h_i):                                          # (..., k)
+            out = act(h_i @ wxh + bxh) @ wxo + bxo
+            return x_base + jnp.tanh(out) if gate else out
+
+        def phi_h(h_i, msg):                                     # (..., width)
+            return act(jnp.concatenate([h_i, msg], axis=-1) @ whh + bhh) @ who + bho
+
+        d = column_sq_dists(x)                                   # (N, N, M)
         if self.log_invariants:
             d = jnp.log1p(d)
-        gate = self.coord_gate == "tanh"
-        stage = lambda *args: _edge_stage(act, self.coord_hidden, gate, *args)  # noqa: E731
-        if self.remat_edges:
-            stage = jax.checkpoint(stage)
-        s_sum, a_phi = stage(a, b, wc, d, adj, wm, bm, w2m, b2m)
-
         deg = jnp.sum(adj, axis=-1)
         inv_deg = 1.0 / jnp.maximum(deg, self.degree_eps)
 
-        # x update: x_i phi_x(h_i) + (1/deg) sum_j A_ij (x_i - x_j) phi_m(m_ij).
-        gx = act(gx) @ wxo + bxo
-        if gate:                                    # phi_x = identity + tanh(raw), bounded
-            gx = x_base + jnp.tanh(gx)
+        if self.form == "folded":
+            return _folded(self, act, gate, x, h, adj, d, deg, inv_deg, x_base, m_in, m_out,
+                           (wa, ba, wb, wc, w2, b2, u1, c1, u2, c2, wxh, bxh, wxo, bxo, whh, bhh,
+                            who, bho))
+
+        def edges(d, h, adj):
+            """sum_j A_ij m_ij (N, F) and A_ij phi_m(m_ij) (N, N, k)."""
+            m = phi_e(d, h[:, None, :], h[None, :, :])          # (N, N, F)
+            return jnp.einsum("ij,ijf->if", adj, m), adj[:, :, None] * phi_m(m)
+
+        if self.remat_edges:
+            edges = jax.checkpoint(edges)
+        msg, a_phi = edges(d, h, adj)
+
+        # h_i' = phi_h(h_i, sum_j A_ij m_ij), the sum divided by |N(i)| for aggregation='mean'.
+        if self.aggregation == "mean":
+            msg = msg * inv_deg[:, None]
+        u = phi_h(h, msg)
+        h_new = h + u if d_in == width else u
+
+        # x_i' = x_i phi_x(h_i) + (1/|N(i)|) sum_j A_ij (x_i - x_j) phi_m(m_ij).
+        diff = x[:, None] - x[None, :]                           # (N, N, n, M)
+        gx = phi_x(h)
         if self.mixing == "scalar":
-            r = jnp.sum(a_phi, axis=1)                                                # (N, M)
-            agg = x * r[:, None, :] - jnp.einsum("ijm,jam->iam", a_phi, x)
-            x_new = x * gx[:, None, :] + agg * inv_deg[:, None, None]
+            x_new = x * gx[:, None, :] + jnp.einsum("ijam,ijm->iam", diff, a_phi) * inv_deg[:, None, None]
         else:
             gx = gx.reshape(-1, m_in, m_out)
             phi = a_phi.reshape(a_phi.shape[:2] + (m_in, m_out))
-            r = jnp.sum(phi, axis=1)                                                  # (N, M, M')
-            agg = jnp.einsum("iam,imk->iak", x, r) - jnp.einsum("jam,ijmk->iak", x, phi)
-            x_new = jnp.einsum("iam,imk->iak", x, gx) + agg * inv_deg[:, None, None]
-
-        # h update: phi_h(h_i, sum_j m_ij) with sum_j m_ij = W_2 s_sum_i + b_2 deg_i (divided by
-        # the degree for aggregation='mean'), residual.
-        if self.aggregation == "mean":
-            s_sum, deg = s_sum * inv_deg[:, None], deg * inv_deg
-        u = act(hh + s_sum @ w_msg + deg[:, None] * b_msg)
-        u = u @ who + bho
-        h_new = h + u if d_in == width else u
+            x_new = (jnp.einsum("iam,imk->iak", x, gx)
+                     + jnp.einsum("ijam,ijmk->iak", diff, phi) * inv_deg[:, None, None])
         return x_new, h_new
+
+
+def _folded(layer: EGNLayer, act, gate, x, h, adj, d, deg, inv_deg, x_base, m_in, m_out,
+            params):
+    """``form='folded'``: the same function as the plain form, reassociated (module docstring)."""
+    (wa, ba, wb, wc, w2, b2, u1, c1, u2, c2, wxh, bxh, wxo, bxo, whh, bhh, who, bho) = params
+    e, width, d_in = wa.shape[1], wxh.shape[1], h.shape[-1]
+    # Every node-wise projection of h in ONE matmul: e_src | e_dst | x_hidden | h_hidden[h].
+    node = h @ jnp.concatenate([wa, wb, wxh, whh[:d_in]], axis=1)
+    node = node + jnp.concatenate([ba, jnp.zeros((e,), ba.dtype), bxh, bhh])
+    a, b, gx, hh = jnp.split(node, [e, 2 * e, 2 * e + width], axis=1)
+    # phi_m's first layer and phi_h's message part composed with phi_e's linear output layer.
+    wm, bm = w2 @ u1, b2 @ u1 + c1
+    w_msg, b_msg = w2 @ whh[d_in:], b2 @ whh[d_in:]
+
+    def edges(a, b, d, adj):
+        """S (N, E) = sum_j A_ij s_ij and (N, N, k) A_ij phi_m(m_ij), s_ij phi_e's hidden layer."""
+        s = act(a[:, None, :] + b[None, :, :] + jnp.einsum("ijm,me->ije", d, wc))
+        # A contraction, not broadcast-multiply-reduce: XLA then never materialises adj
+        # broadcast to N x N x E.
+        s_sum = jnp.einsum("ij,ije->ie", adj, s)
+        phi = s @ wm + bm
+        if layer.coord_hidden:
+            phi = act(phi) @ u2 + c2
+        if gate:
+            phi = jnp.tanh(phi)
+        return s_sum, adj[:, :, None] * phi
+
+    if layer.remat_edges:
+        edges = jax.checkpoint(edges)
+    s_sum, a_phi = edges(a, b, d, adj)
+
+    # x update; sum_j A_ij (x_i - x_j) phi_ij = x_i sum_j A_ij phi_ij - sum_j A_ij phi_ij x_j.
+    gx = act(gx) @ wxo + bxo
+    if gate:
+        gx = x_base + jnp.tanh(gx)
+    if layer.mixing == "scalar":
+        r = jnp.sum(a_phi, axis=1)                                                # (N, M)
+        agg = x * r[:, None, :] - jnp.einsum("ijm,jam->iam", a_phi, x)
+        x_new = x * gx[:, None, :] + agg * inv_deg[:, None, None]
+    else:
+        gx = gx.reshape(-1, m_in, m_out)
+        phi = a_phi.reshape(a_phi.shape[:2] + (m_in, m_out))
+        r = jnp.sum(phi, axis=1)                                                  # (N, M, M')
+        agg = jnp.einsum("iam,imk->iak", x, r) - jnp.einsum("jam,ijmk->iak", x, phi)
+        x_new = jnp.einsum("iam,imk->iak", x, gx) + agg * inv_deg[:, None, None]
+
+    # h update: sum_j A_ij m_ij = W_2 S_i + b_2 deg_i (divided by the degree for 'mean').
+    if layer.aggregation == "mean":
+        s_sum, deg = s_sum * inv_deg[:, None], deg * inv_deg
+    u = act(hh + s_sum @ w_msg + deg[:, None] * b_msg) @ who + bho
+    return x_new, (h + u if d_in == width else u)

@@ -7,14 +7,8 @@ blocks, 0.01 for the action read-out as in the reference Gaussian head), biases 
 are shared by all agents (one MLP applied row-wise), so the module is permutation-equivariant over
 agents but, acting on raw world-frame coordinates, not rotation-equivariant.
 
-``fast_backward=True`` (default) changes how the gradient is computed, not the function: the
-LayerNorms are :class:`hepn_jax.nets.layernorm.LayerNorm` (flax's forward, bit for bit, with a
-hand-written backward pass) and :func:`core` builds the MLP under
-``jax.checkpoint(policy=everything_saveable)``, which saves every forward value for the backward
-pass instead of letting it recompute some. Together: the actor's fwd+bwd 1.44x faster on CPU
-(32,000 agents, 2026-12), MAPPO training 1.08x for the MLP and 1.17x for ESP (interleaved A/B,
-``experiments/results/bench_train.md``); gradients agree with plain autodiff to float32 rounding.
-``fast_backward=False`` is flax's LayerNorm under plain autodiff.
+The LayerNorms are flax's, differentiated by plain autodiff (a hand-written LayerNorm VJP with
+saved forward values measured 1.1x or less on the whole MAPPO update: docs/benchmarks.md).
 
 The flat observation's length depends on the neighbour table size k = min(N - 1, 10), so an MLP
 trained at one N applies at another only when k is the same (N >= 11 everywhere).
@@ -25,12 +19,10 @@ import math
 from typing import Callable
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.init import orthogonal
-from hepn_jax.nets.layernorm import LayerNorm
 
 ACTIVATIONS: dict[str, Callable] = {"relu": nn.relu, "tanh": jnp.tanh, "silu": nn.silu}
 
@@ -58,34 +50,16 @@ class MLPCore(nn.Module):
     activation: str = "relu"
     out_gain: float = ACTION_GAIN
     input_norm: bool = True
-    fast_backward: bool = True
 
     @nn.compact
-    def __call__(self, z: jax.Array) -> jax.Array:
+    def __call__(self, z):
         act = ACTIVATIONS[self.activation]
-        norm = layer_norm_class(self.fast_backward)
         if self.input_norm:
-            z = norm(name="input_norm")(z)
+            z = nn.LayerNorm(name="input_norm")(z)
         for i in range(self.layers):
             z = dense(self.hidden, HIDDEN_GAIN, name=f"dense_{i}")(z)
-            z = norm(name=f"norm_{i}")(act(z))
+            z = nn.LayerNorm(name=f"norm_{i}")(act(z))
         return dense(self.out, self.out_gain, name="out")(z)
-
-
-def layer_norm_class(fast_backward: bool):
-    """:class:`~hepn_jax.nets.layernorm.LayerNorm` or flax's (the same function)."""
-    return LayerNorm if fast_backward else nn.LayerNorm
-
-
-# MLPCore with every forward value saved for the backward pass (same parameters and names).
-_SAVED_CORE = nn.remat(MLPCore, policy=jax.checkpoint_policies.everything_saveable)
-
-
-def core(*, fast_backward: bool = True, **fields) -> MLPCore:
-    """An :class:`MLPCore`; with ``fast_backward`` it runs under ``jax.checkpoint`` with the
-    ``everything_saveable`` policy and uses the hand-written LayerNorm backward (module doc)."""
-    cls = _SAVED_CORE if fast_backward else MLPCore
-    return cls(fast_backward=fast_backward, **fields)
 
 
 class MLPActor(nn.Module):
@@ -94,11 +68,10 @@ class MLPActor(nn.Module):
     hidden: int = 64
     layers: int = 2
     activation: str = "relu"
-    fast_backward: bool = True
 
     @nn.compact
     def __call__(self, obs: Obs):
         n = obs.flat_vec.shape[-1]
-        mean = core(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
-                    fast_backward=self.fast_backward, name="mlp")(obs.flat)
+        mean = MLPCore(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
+                       name="mlp")(obs.flat)
         return mean, {}
