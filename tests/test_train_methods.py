@@ -51,13 +51,13 @@ def esp():
 
 
 def test_esp_group_and_augmented_batch(esp):
-    g = np.asarray(esp._group(jax.random.PRNGKey(0)))
+    g = np.asarray(esp.views.group(jax.random.PRNGKey(0)))
     assert g.shape == (4, 2, 2)
     np.testing.assert_array_equal(g[0], np.eye(2))
     params, mb = _minibatch(esp, jax.random.PRNGKey(1))
     critic = jax.jit(esp.critic.init)(jax.random.PRNGKey(2), jax.tree.map(lambda x: x[0], mb.obs))
     group = jnp.asarray(g)
-    lp, ent, _, cons = jax.jit(esp._actor_terms)(params, mb, group)
+    lp, ent, aux = jax.jit(esp.views.actor)(params, mb, group)
     assert lp.shape == (4, 6, 3)
     # copy k is the rotated transition: its log-prob equals the policy's on (g o, g a)
     q = group[1]
@@ -65,12 +65,12 @@ def test_esp_group_and_augmented_batch(esp):
     from hepn_jax.nets.api import gaussian_log_prob
     np.testing.assert_allclose(lp[1], gaussian_log_prob(mb.action @ q.T, mean_q, params["log_std"]),
                                rtol=1e-5, atol=1e-5)
-    assert float(cons) > 1e-6          # the MLP is not equivariant: the consistency term is active
-    mb = mb.replace(old_log_prob=lp, old_value=jax.jit(esp._values)(critic, mb.obs, group))
+    mb = mb.replace(old_log_prob=lp, old_value=jax.jit(esp.views.values)(critic, mb.obs, group))
     hp0 = HParams(esp_coef=0.0).as_arrays()
     hp1 = HParams(esp_coef=1.0).as_arrays()
     g0, m0 = _grads(esp, params, critic, mb, group, hp0)
     g1, m1 = _grads(esp, params, critic, mb, group, hp1)
+    assert float(m1["esp_actor_consistency"]) > 1e-6   # the MLP is not equivariant
     assert float(m1["esp_critic_consistency"]) > 0
     diff = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1))]
     assert max(diff) > 1e-6            # the consistency loss reaches actor and critic gradients
@@ -86,7 +86,7 @@ def test_esp_old_log_prob_choices_and_ratio_bound(esp):
     huge means, where 'recomputed' makes a copy's ratio overflow after a small parameter change."""
     params, mb = _minibatch(esp, jax.random.PRNGKey(5))
     from hepn_jax.nets.api import gaussian_log_prob
-    group = jax.jit(esp._group)(jax.random.PRNGKey(0))
+    group = jax.jit(esp.views.group)(jax.random.PRNGKey(0))
 
     @jax.jit                                  # the set-up as one program, not one per eager op
     def setup(params, obs):
@@ -100,15 +100,15 @@ def test_esp_old_log_prob_choices_and_ratio_bound(esp):
 
     big, nudged, mean0, action, behaviour = setup(params, mb.obs)
     mb = mb.replace(action=action)
-    old = np.asarray(jax.jit(esp._old_log_probs)(big, mb, behaviour, group))
+    old = np.asarray(jax.jit(esp.views.old_log_probs)(big, mb, behaviour, group))
     np.testing.assert_array_equal(old, np.broadcast_to(np.asarray(behaviour), old.shape))
     eps2 = np.sum(np.square((np.asarray(action) - np.asarray(mean0))
                             / np.exp(float(params["log_std"]))), axis=-1)
-    new, _, _, _ = jax.jit(esp._actor_terms)(nudged, mb, group)
+    new, _, _ = jax.jit(esp.views.actor)(nudged, mb, group)
     assert np.all(np.asarray(new) - old <= eps2 / 2 + 1e-3)
     assert float(jnp.max(jnp.abs(mean0))) > 20.0
     rec = dataclasses.replace(esp, policy=dataclasses.replace(esp.policy, old_log_prob="recomputed"))
-    old_rec = np.asarray(jax.jit(rec._old_log_probs)(big, mb, behaviour, group))
+    old_rec = np.asarray(jax.jit(rec.views.old_log_probs)(big, mb, behaviour, group))
     np.testing.assert_allclose(old_rec[0], behaviour, rtol=1e-4, atol=1e-3)   # identity copy
     assert np.max(np.abs(np.asarray(new)[1:] - old_rec[1:])) > 20.0        # |log ratio| > 20
     with pytest.raises(ValueError, match="old_log_prob"):

@@ -101,10 +101,3 @@ def value_loss(value, old_value, target, clip_eps, delta):
     """Reference MAPPO value loss: max of clipped and unclipped Huber errors (normalised scale)."""
     clipped = old_value + jnp.clip(value - old_value, -clip_eps, clip_eps)
     return jnp.mean(jnp.maximum(huber(target - clipped, delta), huber(target - value, delta)))
-
-
-def clip_by_global_norm(grads, max_norm):
-    """Scale ``grads`` to global norm <= ``max_norm`` (a traced scalar); returns (grads, norm)."""
-    norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
-    scale = jnp.minimum(1.0, max_norm / jnp.maximum(norm, 1e-12))
-    return jax.tree.map(lambda g: g * scale, grads), norm

@@ -6,10 +6,8 @@ the reward is a team reward), GAE, and ``num_epochs`` x ``num_minibatches`` PPO 
 in ``lax.scan``; ``update_chunk`` scans ``chunk`` updates, ``train`` scans every chunk, so one
 jitted call runs many updates with no host round-trip. Every method goes through the same code:
 a method is its network (``nets.make``) plus the policy's ``extra_loss`` (partition loss, GCS
-score function) plus, for ESP, augmentation of every sample by the symmetry group (the group's
-element 0 is the identity; the transformed copies' old log-probs are the behaviour log-probs of
-the sampled actions, see ``nets.esp.ESPPolicy.old_log_prob``, and their old values are
-recomputed with the pre-update critic) and the consistency loss weighted by ``esp_coef``.
+score function) plus how the losses see a sample (:mod:`hepn_jax.train.views`: as collected, or
+for ESP through every element of its symmetry group, with the consistency losses).
 
 Choices made where the reference is silent: a minibatch is a set of env steps (each with all N
 agents, so graph networks see whole graphs); with one minibatch the batch is not shuffled; the
@@ -27,10 +25,10 @@ import numpy as np
 import optax
 from flax import struct
 
-from hepn_jax.nets.api import gaussian_entropy, gaussian_log_prob
 from hepn_jax.train import ppo
 from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.evaluation import evaluate_policy
+from hepn_jax.train.views import make_views
 
 
 @struct.dataclass
@@ -98,7 +96,7 @@ class Trainer:
     wrapper: Any
     policy: Any
     critic: Any
-    esp: bool
+    views: Any          # train.views: how the losses see a sample (ESP: group copies)
 
     # --- setup ---------------------------------------------------------------------------------
     def init(self, key, hparams) -> RunnerState:
@@ -108,11 +106,11 @@ class Trainer:
         obs0 = self.env.reset(k_env).obs
         actor_params = self.policy.init(k_actor, obs0)
         critic_params = self.critic.init(k_critic, obs0)
-        adam = optax.scale_by_adam(eps=c.adam_eps)
+        opt = self._optimiser(1.0, 1.0)                 # the state does not depend on the values
         env_state = self.wrapper.reset(jax.random.split(k_env, c.num_envs))
         z = jnp.zeros((c.num_envs,), jnp.float32)
         return RunnerState(actor_params=actor_params, critic_params=critic_params,
-                           actor_opt=adam.init(actor_params), critic_opt=adam.init(critic_params),
+                           actor_opt=opt.init(actor_params), critic_opt=opt.init(critic_params),
                            value_norm=ppo.value_norm_init(), env_state=env_state, key=k_run,
                            update=jnp.zeros((), jnp.int32), ep_return=z, last_return=z, has_return=z)
 
@@ -151,70 +149,25 @@ class Trainer:
         return state, traj, jax.tree.map(jnp.mean, env_means)
 
     # --- losses --------------------------------------------------------------------------------
-    def _group(self, key):
-        """ESP group (G, n, n) with the identity first."""
-        dim = self.env.config.dim
-        g = self.policy.group_elements(dim, key=key)
-        eye = jnp.eye(dim, dtype=g.dtype)
-        if self.policy.group == "random":
-            g = jnp.concatenate([eye[None], g], axis=0)
-        return g
-
-    def _actor_terms(self, actor_params, mb, group):
-        """Per-sample log-probs (G, b, N), entropy, aux/extras-loss inputs for a minibatch."""
-        if not self.esp:
-            lp, ent, aux = _vmap_b(self.policy.evaluate, (None, 0, 0, 0))(
-                actor_params, mb.obs, mb.action, mb.extras)
-            return lp[None], jnp.mean(ent), aux, None
-
-        def one(q):
-            obs_q, act_q = mb.obs.transform(q), mb.action @ q.T
-            mean, _ = _vmap_b(self.policy.mean, (None, 0))(actor_params, obs_q)
-            return gaussian_log_prob(act_q, mean, actor_params["log_std"]), mean
-
-        lp, means = jax.vmap(one)(group)                      # (G, b, N), (G, b, N, n)
-        rotated = jnp.einsum("bnj,gij->gbni", means[0], group)  # g mu(o)
-        cons = jnp.mean(jnp.sum(jnp.square(means - rotated), axis=-1))
-        ent = gaussian_entropy(actor_params["log_std"], mb.action.shape[-1])
-        return lp, ent, {}, cons
-
-    def _old_log_probs(self, actor_params, batch, behaviour_log_prob, group):
-        """ESP: the PPO denominators (G, b, N) of the group copies (ESPPolicy.old_log_prob)."""
-        if self.policy.old_log_prob == "behaviour":
-            return jnp.broadcast_to(behaviour_log_prob[None],
-                                    (group.shape[0],) + behaviour_log_prob.shape)
-        return self._actor_terms(actor_params, batch, group)[0]
-
-    def _values(self, critic_params, obs, group):
-        if not self.esp:
-            return self._critic_b(critic_params, obs)[None]
-        return jax.vmap(lambda q: self._critic_b(critic_params, obs.transform(q)))(group)
-
     def _loss(self, params, mb, group, hp):
+        """PPO's clipped surrogate, entropy bonus and clipped value loss, plus the method's terms
+        (:mod:`views`): one scalar for the actor and critic parameters together."""
         actor_params, critic_params = params
-        lp, ent, aux, cons = self._actor_terms(actor_params, mb, group)
+        lp, ent, aux = self.views.actor(actor_params, mb, group)         # (G, b, N)
         n_agents = mb.action.shape[-2]
         adv_agents = jnp.broadcast_to(mb.adv.reshape(mb.adv.shape[:1] + (-1,)),
                                       mb.adv.shape[:1] + (n_agents,))   # (b, N) either credit
-        adv = adv_agents[None]                                         # (1, b, N)
-        pg, clip_frac, kl = ppo.policy_loss(lp, mb.old_log_prob, adv, hp["clip_eps"])
-        actor_loss = pg - hp["ent_coef"] * ent
-        metrics = {"policy_loss": pg, "entropy": ent, "clip_frac": clip_frac, "approx_kl": kl}
-        if not self.esp:
-            extra, extra_m = _vmap_b(self.policy.extra_loss, (0, 0, None))(aux, adv_agents, hp)
-            actor_loss = actor_loss + jnp.mean(extra)
-            metrics.update({k: jnp.mean(v) for k, v in extra_m.items()})
-            metrics["extra_loss"] = jnp.mean(extra)
-        values = self._values(critic_params, mb.obs, group)           # (G, b)
+        pg, clip_frac, kl = ppo.policy_loss(lp, mb.old_log_prob, adv_agents[None],
+                                            hp["clip_eps"])
+        values = self.views.values(critic_params, mb.obs, group)        # (G, b, ...)
         vloss = ppo.value_loss(values, mb.old_value, mb.target[None], hp["value_clip_eps"],
                                self.config.huber_delta)
-        critic_loss = hp["vf_coef"] * vloss
-        metrics["value_loss"] = vloss
-        if self.esp:
-            vcons = jnp.mean(jnp.square(values - values[:1]))
-            actor_loss = actor_loss + hp["esp_coef"] * cons
-            critic_loss = critic_loss + hp["esp_coef"] * vcons
-            metrics.update({"esp_actor_consistency": cons, "esp_critic_consistency": vcons})
+        actor_extra, critic_extra, extra_m = self.views.losses(actor_params, mb, group, aux,
+                                                               adv_agents, values, hp)
+        actor_loss = pg - hp["ent_coef"] * ent + actor_extra
+        critic_loss = hp["vf_coef"] * vloss + critic_extra
+        metrics = {"policy_loss": pg, "entropy": ent, "clip_frac": clip_frac, "approx_kl": kl,
+                   "value_loss": vloss, **extra_m}
         return actor_loss + critic_loss, metrics
 
     # --- one update ----------------------------------------------------------------------------
@@ -233,29 +186,34 @@ class Trainer:
         done = jnp.minimum(update.astype(jnp.float32) + 1.0, self.config.num_updates)
         return top + (end - top) * done / self.config.num_updates
 
+    def _optimiser(self, lr, max_grad_norm) -> optax.GradientTransformation:
+        """Clip the gradient's global norm, Adam, step of size ``lr`` (all may be traced)."""
+        return optax.chain(optax.clip_by_global_norm(max_grad_norm),
+                           optax.scale_by_adam(eps=self.config.adam_eps),
+                           optax.scale(-lr))
+
     def _sgd_step(self, state: RunnerState, mb, group, hp):
-        c = self.config
         grads, metrics = jax.grad(self._loss, has_aux=True)(
             (state.actor_params, state.critic_params), mb, group, hp)
-        g_actor, n_actor = ppo.clip_by_global_norm(grads[0], hp["max_grad_norm"])
-        g_critic, n_critic = ppo.clip_by_global_norm(grads[1], hp["max_grad_norm"])
-        adam = optax.scale_by_adam(eps=c.adam_eps)
-        u_actor, actor_opt = adam.update(g_actor, state.actor_opt)
-        u_critic, critic_opt = adam.update(g_critic, state.critic_opt)
         frac = self._lr_fraction(state.update)
-        actor_params = optax.apply_updates(state.actor_params,
-                                           jax.tree.map(lambda u: -frac * hp["lr"] * u, u_actor))
+        actor_opt = self._optimiser(frac * hp["lr"], hp["max_grad_norm"])
+        critic_opt = self._optimiser(frac * hp["critic_lr"], hp["max_grad_norm"])
+        u_actor, actor_state = actor_opt.update(grads[0], state.actor_opt)
+        u_critic, critic_state = critic_opt.update(grads[1], state.critic_opt)
+        actor_params = optax.apply_updates(state.actor_params, u_actor)
         actor_params = self.policy.project(actor_params, self._log_std_cap(state.update))
-        critic_params = optax.apply_updates(
-            state.critic_params, jax.tree.map(lambda u: -frac * hp["critic_lr"] * u, u_critic))
-        metrics = {**metrics, "grad_norm_actor": n_actor, "grad_norm_critic": n_critic}
+        critic_params = optax.apply_updates(state.critic_params, u_critic)
+        metrics = {**metrics, "grad_norm_actor": optax.global_norm(grads[0]),
+                   "grad_norm_critic": optax.global_norm(grads[1])}
         return state.replace(actor_params=actor_params, critic_params=critic_params,
-                             actor_opt=actor_opt, critic_opt=critic_opt), metrics
+                             actor_opt=actor_state, critic_opt=critic_state), metrics
 
     def update(self, state: RunnerState, hp):
         """One MAPPO update (rollout + GAE + epochs); returns (state, scalar metrics)."""
         c = self.config
+        # --- collect: rollout_length steps of num_envs envs
         state, traj, env_means = self._rollout(state)
+        # --- advantages: GAE per agent (or per env), value-norm statistics, targets
         vn = state.value_norm
         denorm = (lambda v: ppo.value_norm_denormalize(vn, v)) if c.value_norm else (lambda v: v)
         per_agent = (lambda x: x[..., None]) if c.credit == "agent" else (lambda x: x)
@@ -270,21 +228,23 @@ class Trainer:
         adv_n = ppo.normalize_advantages(adv) if c.adv_norm else adv
         key, k_perm, k_group = jax.random.split(state.key, 3)
         state = state.replace(key=key, value_norm=vn)
-        group = self._group(k_group) if self.esp else None
+        group = self.views.group(k_group)
+        # --- losses' fixed inputs: the batch flattened over steps, old log-probs and values
 
         flat = lambda x: x.reshape((c.batch_steps,) + x.shape[2:])
         batch = {"obs": traj.obs, "action": traj.action, "extras": traj.extras,
                  "adv": adv_n, "target": target}
         batch = jax.tree.map(flat, batch)
-        if self.esp:   # old log-probs / values of every group copy (see ESPPolicy.old_log_prob)
-            old_lp = self._old_log_probs(state.actor_params, _MB(**batch), flat(traj.log_prob),
-                                         group)
-            old_v = self._values(state.critic_params, batch["obs"], group)
-        else:
+        if group is None:
             old_lp, old_v = flat(traj.log_prob)[None], flat(traj.value)[None]
+        else:          # the old log-probs and values of every view (views.GroupCopies)
+            old_lp = self.views.old_log_probs(state.actor_params, _MB(**batch),
+                                              flat(traj.log_prob), group)
+            old_v = self.views.values(state.critic_params, batch["obs"], group)
         batch["old_log_prob"] = jnp.moveaxis(old_lp, 0, 1)    # sample axis first for shuffling
         batch["old_value"] = jnp.moveaxis(old_v, 0, 1)
 
+        # --- update: num_epochs passes over shuffled minibatches, one optimiser step each
         def epoch(carry, k):
             st = carry
             if c.num_minibatches == 1:
@@ -303,6 +263,7 @@ class Trainer:
 
         state, sgd_metrics = jax.lax.scan(epoch, state, jax.random.split(k_perm, c.num_epochs))
         state = state.replace(update=state.update + 1)
+        # --- diagnostics
         finished = jnp.sum(state.has_return)
         mean_std = ppo.value_norm_stats(vn)
         metrics = {
@@ -417,8 +378,9 @@ def make_train(config: TrainConfig) -> Trainer:
     policy = build_policy(config)
     critic = build_critic(config)
     wrapper = TrainingWrapper(env, episode_length=config.episode_length)
-    esp = hasattr(policy, "group_elements") and config.method == "esp"
-    return Trainer(config=config, env=env, wrapper=wrapper, policy=policy, critic=critic, esp=esp)
+    views = make_views(config.method, policy, critic, env.config.dim)
+    return Trainer(config=config, env=env, wrapper=wrapper, policy=policy, critic=critic,
+                   views=views)
 
 
 def check_hparams(hparams) -> dict:
