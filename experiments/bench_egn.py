@@ -1,6 +1,6 @@
 """EGN forms and the speed tricks of the nets, timed on the WHOLE MAPPO training update.
 
-    .venv/bin/python experiments/bench_egn.py [--task pursuit] [--repeats 7] [--only hepn mlp]
+    .venv/bin/python experiments/bench_egn.py [--task pursuit] [--repeats 9] [--only hepn mlp esp]
 
 One jitted update (rollout + GAE + epochs; ``TrainConfig`` defaults: N = 10, 64 envs x 50 steps,
 5 epochs x 4 minibatches) per variant, all compiled in this one process, then timed interleaved
@@ -114,7 +114,7 @@ def main():
     from hepn_jax.train.trainer import make_train
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--task", default="pursuit")
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--only", nargs="+", default=["hepn", "mlp", "esp"])
     a = ap.parse_args()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,

@@ -109,8 +109,8 @@ def test_layer_is_the_equations(form, mixing, aggregation, coord_gate, coord_hid
                          mixing=mixing, out_channels=None if mixing == "scalar" else m_out,
                          aggregation=aggregation, coord_gate=coord_gate, coord_init_gain=1.0,
                          form=form)
-    variables = layer.init(jax.random.PRNGKey(1), x, h, adj)
-    for variables in (variables, random_params(variables, 2)):   # the init and random params
+    init = layer.init(jax.random.PRNGKey(1), x, h, adj)
+    for variables in (init, random_params(init, 2)):             # the init and random params
         x_new, h_new = jax.jit(layer.apply)(variables, x, h, adj)
         x_ref, h_ref = reference(variables["params"], x, h, adj, mixing=mixing, m_out=m_out,
                                  aggregation=aggregation, coord_gate=coord_gate,

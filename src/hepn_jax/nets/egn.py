@@ -131,7 +131,7 @@ class EGNLayer(nn.Module):
         m_out = m_in if self.out_channels is None else self.out_channels
         if self.mixing == "scalar" and m_out != m_in:
             raise ConfigError(f"invalid config: out_channels={self.out_channels!r}; allowed: None or "
-                             f"{m_in} with mixing='scalar' (use mixing='matrix' to change M)")
+                              f"{m_in} with mixing='scalar' (use mixing='matrix' to change M)")
         k = m_in if self.mixing == "scalar" else m_in * m_out       # phi_x / phi_m outputs
         e, f, width, d_in = self.edge_width, self.message_width, self.width, h.shape[-1]
         gate = self.coord_gate == "tanh"
