@@ -9,7 +9,8 @@ and may be weighted (the high-level graph P^T A P); |N(i)| is the weighted degre
 :class:`EGNLayer` computes these four steps one after the other, with the messages m_ij
 (N x N x F) materialised (``form='plain'``, the default).
 
-``form='folded'`` (``HEPNConfig.egn_form``) is the same function of the same parameters,
+``form='folded'`` (what HEPN and EPN use by default, ``HEPNConfig.egn_form``) is the same
+function of the same parameters,
 reassociated (equal to float32 rounding, tests/test_egn.py). phi_e's output layer is linear, so
 sum_j A_ij m_ij = W_2 (sum_j A_ij s_ij) + b_2 deg_i with s_ij = act(phi_e's first layer), and
 phi_m's first (linear) layer composes with W_2: the only edge-sized tensor is the E-wide s_ij
