@@ -17,6 +17,8 @@ skips the runs whose ``outcome.json`` exists, so an interrupted stage resumes wh
   deterministic evaluation return over the two tasks.
 * ``compare``: seeds 0..S-1 at ``--steps`` per run (default: the task's
   ``config.TASK_STEPS``, the budget of ``make train``) with the defaults.
+* ``budget``: the same at the paper's budget per task (``PAPER_STEPS``: Rendezvous 400k,
+  Pursuit and Collection 2.1M env steps), or ``--steps``, into ``results/learning/budget/``.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 OUT = os.path.join(HERE, "results", "learning")
 TUNE_SEED = 100
 TASKS = ("rendezvous", "pursuit", "collection")
+PAPER_STEPS = {"rendezvous": 400_000, "pursuit": 2_112_000, "collection": 2_112_000}
 
 
 def _net(method):
@@ -75,12 +78,13 @@ def tune(methods, lrs, steps):
                         tag=f"-lr{lr:g}")
 
 
-def compare(methods, tasks, seeds, steps):
+def compare(methods, tasks, seeds, steps, stage="compare"):
     from hepn_jax.train.config import TASK_STEPS
+    default = PAPER_STEPS if stage == "budget" else TASK_STEPS
     for seed in range(seeds):
         for task in tasks:
             for method in methods:
-                run_one("compare", task, method, seed, steps or TASK_STEPS[task])
+                run_one(stage, task, method, seed, steps or default[task])
 
 
 KEYS = {"pursuit": [("captures", "eval_terminated"), ("median steps", "eval_end_step_median"),
@@ -106,7 +110,6 @@ def _fmt(v):
 
 
 def report():
-    import numpy as np
     lines = ["# Learning with the defaults", "",
              "Written by `experiments/learning_study.py report` from the run folders beside it.",
              "Deterministic = mean actions; noisy = the training noise; the references run on",
@@ -127,13 +130,24 @@ def report():
                          f"{_fmt(r['policy_eval_return'])} | {_fmt(r['policy_noisy_eval_return'])}"
                          f" | {_fmt(r['no_action_eval_return'])} | {r['wall_s']:.0f} |")
         lines.append("")
-    rows = _load("compare")
+    for stage in ("compare", "budget"):
+        lines += _stage_tables(stage)
+    os.makedirs(OUT, exist_ok=True)
+    with open(os.path.join(OUT, "README.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def _stage_tables(stage):
+    import numpy as np
+    lines = []
+    rows = _load(stage)
     for task in TASKS:
         sub = [r for r in rows if r["task"] == task]
         if not sub:
             continue
         keys = KEYS[task]
-        lines += [f"## {task} (N = 10, {sub[0]['env_steps']:,} env steps per seed)", "",
+        lines += [f"## {task} (N = 10, {sub[0]['env_steps']:,} env steps per seed; `{stage}`)", "",
                   "| policy | seeds | deterministic return | noisy return | "
                   + " | ".join(k for k, _ in keys) + " | env-steps/s | wall s |",
                   "|---|---|---|---|" + "---|" * len(keys) + "---|---|"]
@@ -153,26 +167,24 @@ def report():
             cells = [f"{ev['eval_return']:.1f}", "-"] + [_fmt(ev.get(k)) for _, k in keys]
             lines.append(f"| {name} (reference) | - | " + " | ".join(cells) + " | - | - |")
         lines.append("")
-    os.makedirs(OUT, exist_ok=True)
-    with open(os.path.join(OUT, "README.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    return lines
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("stage", choices=["tune", "compare", "report"])
+    ap.add_argument("stage", choices=["tune", "compare", "budget", "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--steps", type=int, default=None,
-                    help="env steps per run (tune: 64k; compare: the task's TASK_STEPS)")
+                    help="env steps per run (tune: 64k; compare: the task's TASK_STEPS; "
+                         "budget: PAPER_STEPS)")
     a = ap.parse_args()
     if a.stage == "tune":
         tune(a.methods, a.lrs, a.steps or 64_000)
-    elif a.stage == "compare":
-        compare(a.methods, a.tasks, a.seeds, a.steps)
+    elif a.stage in ("compare", "budget"):
+        compare(a.methods, a.tasks, a.seeds, a.steps, a.stage)
     report()
 
 
