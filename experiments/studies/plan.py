@@ -31,11 +31,10 @@ from __future__ import annotations
 import dataclasses
 import os
 
-from hepn_jax.envs import ORIGINAL_RULES
+from hepn_jax.envs import ORIGINAL_RULES, TASKS
 from hepn_jax.nets import LEGACY_DEFAULTS
 from hepn_jax.train.config import REFERENCE_SCHEDULE, HParams, TrainConfig
 
-TASKS = ("rendezvous", "pursuit", "collection")
 MAIN_METHODS = ("hepn", "mlp", "esp", "graphsage", "gcs")
 ABLATION_METHODS = ("hepn", "epn", "hpn", "gpn")
 COEFS = (0.0, 0.01, 0.05, 0.1, 0.5, 1.0)

@@ -19,10 +19,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from hepn_jax.errors import fail
 
-TASKS = ("rendezvous", "pursuit", "collection")
-METHODS = ("hepn", "epn", "hpn", "gpn", "mlp", "esp", "graphsage", "gcs")
+# The task and method names are defined once, by their registries (re-exported here).
+from hepn_jax.envs import TASKS
+from hepn_jax.errors import fail
+from hepn_jax.nets import METHODS
+
 LR_SCHEDULES = ("constant", "linear")
 CREDITS = ("agent", "team")
 HIERARCHICAL = ("hepn", "hpn")          # methods with K clusters (K < N)
