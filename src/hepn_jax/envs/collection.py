@@ -1,46 +1,103 @@
 """Resource Collection: N agents mine K resource pools while avoiding each other and obstacles.
 
 The paper names this task but gives no rules, so the rules below are THIS PROJECT'S DESIGN
-(docs/tasks.md, "Resource Collection", with the reasons for the defaults):
+(docs/tasks.md, "Resource Collection", with the reasons for the defaults; the original rules:
+``envs.ORIGINAL_RULES["collection"]``).
 
-* N agents are discs of radius ``agent_radius`` (1) with the shared holonomic dynamics; K =
-  ``num_pools`` (3) pools are discs of radius ``pool_radius`` (5) holding ``pool_capacity`` (800)
-  units each; ``num_obstacles`` (3) static obstacles are discs of radius ``obstacle_radius`` (4).
-  Obstacles only penalise: agents pass through them (no contact forces).
-* Placement at reset: pools first, then obstacles, each fully inside the arena and at least
-  ``placement_gap`` (2, one agent diameter, so an agent in a pool never touches an obstacle) from
-  every disc placed before it. Each disc draws ``placement_candidates`` (64) uniform candidates
-  and keeps the first one that clears all earlier discs (fixed-shape rejection sampling in a
-  ``lax.scan``; selection depends on distances only, so the layout's law is rotation invariant
-  on the disk and invariant under the square's symmetries). The constructor raises ``ValueError``
-  unless, for every disc, the arena volume excluded by the discs before it is at most
+Description
+-----------
+N agents are discs of radius ``agent_radius`` (1) with the shared holonomic dynamics; K =
+``num_pools`` (3) pools are discs of radius ``pool_radius`` (5) holding ``pool_capacity`` (800)
+units each; ``num_obstacles`` (3) static obstacles are discs of radius ``obstacle_radius`` (4).
+Obstacles only penalise: agents pass through them (no contact forces).
+
+Mining, after the move: agent i is in pool k when |x_i - c_k| < pool_radius (pools never
+overlap, so at most one pool). Pool k with n_k agents inside and R_k units left yields
+m_k = min(n_k * mine_rate, R_k) units this step, split equally between its n_k agents: each
+removes min(rate, R_k / n_k), so a lone agent removes min(1, remaining), the rule is
+permutation-invariant and deterministic, and the total never exceeds what remains.
+
+Observation
+-----------
+k = min(N - 1, ``max_neighbours``) table rows; pools per agent nearest first, empty pools last
+(``pool_order="fixed"``: the reset order).
+
+* ``x`` (N, n, K + 3): [pos, vel, vector to each pool centre (that order), vector to the
+  nearest obstacle centre].
+* ``h`` (N, K + 2): [each pool's remaining fraction (same order), in-pool flag (inside a
+  non-empty pool, i.e. mining), centre distance to the nearest obstacle divided by
+  ``arena_size``] (``obstacle_distance_unit='world'`` keeps world units). With no obstacles the
+  obstacle vector is zero and its distance the arena diameter.
+* ``adj`` (N, N): the comm-radius graph (no self-loops).
+* ``flat_vec`` (N, 2k + K + 3, n): [pos, vel, the k nearest neighbours' relative pos, relative
+  vel, pool vectors, obstacle vector]; ``flat_scalar`` (N, K + 2 + k): [h, neighbour valid
+  flags].
+* ``state_vec`` (2N + K + O, n): every position, velocity, pool and obstacle centre (reset
+  order); ``state_scalar`` (K + 2N,): the remaining fractions (reset order), in-pool flags and
+  obstacle distances.
+
+Action
+------
+The shared world model's (norm-squashed acceleration).
+
+Reward
+------
+The team reward, everything after the move and this step's mining (m_k above, r_a =
+``agent_radius``, d_ij agent centre distances, O_i = agent i overlaps at least one obstacle,
+centre distance < agent_radius + obstacle_radius)::
+
+    r = mine_reward * sum_k m_k
+        - sum_{i<j, d_ij < 2 r_a} (collision_penalty + collision_depth * (1 - d_ij / (2 r_a)))
+        - obstacle_penalty * #{i : O_i}
+        + shaping_coef * S
+
+``collision_depth`` is optional (0 by default): the pair's overlap depth max(0, 2 r_a - d) /
+(2 r_a), 0 at contact and 1 when coincident. The shaping S uses each agent's nearest pool c(i)
+among those non-empty after this step's mining (the nearest pool of all once every pool is
+empty):
+
+* ``shaping="progress"`` (default): S = sum_i (g_i(before the move) - g_i(after)),
+  g_i = max(|x_i - c(i)| - pool_radius, 0), the distance each agent closed this step to the
+  edge of its nearest non-empty pool c(i);
+* ``shaping="distance"`` (the original): S = -mean_i |x_i - c(i)| (the centre distance).
+
+Defaults: +``mine_reward`` (1) per unit mined, -``collision_penalty`` (1) per unordered agent
+pair with centre distance < 2 * agent_radius (counted once per pair), -``obstacle_penalty`` (1)
+per overlapping agent, ``shaping_coef`` 1. Each agent's share (``info["agent_reward"]``): its
+own mined units, half of each of its pairs' costs, its own obstacle penalty and its own shaping
+term.
+
+Start
+-----
+Agents uniform in the arena, velocities zero, every pool full. Placement at reset: pools first,
+then obstacles, each fully inside the arena and at least ``placement_gap`` (2, one agent
+diameter, so an agent in a pool never touches an obstacle) from every disc placed before it.
+
+Termination
+-----------
+Every pool empty; otherwise the time limit.
+
+Choices made where the paper is silent
+--------------------------------------
+Everything above; besides:
+
+* Placement: each disc draws ``placement_candidates`` (64) uniform candidates and keeps the
+  first one that clears all earlier discs (fixed-shape rejection sampling in a ``lax.scan``;
+  selection depends on distances only, so the layout's law is rotation invariant on the disk and
+  invariant under the square's symmetries). The constructor raises ``ValueError`` unless, for
+  every disc, the arena volume excluded by the discs before it is at most
   ``placement_max_fill`` (0.5) of the volume its centre may take; then a candidate is rejected
   with probability <= 0.5 and all 64 fail with probability <= 2^-64 (in that case the candidate
   with the largest clearance is kept).
-* Mining: agent i is in pool k when |x_i - c_k| < pool_radius (pools never overlap, so at most one
-  pool). Pool k with n_k agents inside and R_k units left yields min(n_k * mine_rate, R_k) units
-  this step, split equally between its n_k agents: each removes min(rate, R_k / n_k), so a lone
-  agent removes min(1, remaining), the rule is permutation-invariant and deterministic, and the
-  total never exceeds what remains. The team gets ``mine_reward`` (+1) per unit mined.
-* Collisions, evaluated after the move: -``collision_penalty`` (1) per unordered agent pair with
-  centre distance < 2 * agent_radius (counted once per pair; coincident agents count, without
-  NaN) and -``obstacle_penalty`` (1) per agent overlapping at least one obstacle (centre distance
-  < agent_radius + obstacle_radius).
-* Shaping (``shaping="progress"``): +``shaping_coef`` (1) times the distance each agent closed
-  this step to the edge of its nearest non-empty pool, summed over agents (both distances against
-  the pools non-empty after this step's mining); ``shaping="distance"`` (the original):
-  -``shaping_coef`` times the mean distance to the nearest non-empty pool's centre (the nearest
-  pool of all once every pool is empty). The episode terminates when every pool is empty.
-* Observations: x = [pos, vel, vector to each pool centre (per agent nearest first, empty pools
-  last; ``pool_order="fixed"``: the reset order), vector to the nearest obstacle centre]
-  (M = K + 3); h = [each pool's remaining fraction (same order), in-pool flag
-  (inside a non-empty pool, i.e. mining), centre distance to the nearest obstacle divided by
-  ``arena_size``] (D = K + 2; ``obstacle_distance_unit='world'`` keeps world units). With no
-  obstacles the obstacle vector is zero and its distance the arena diameter. The flat
-  vector is [pos, vel, k nearest neighbours' relative pos, relative vel, pool vectors, obstacle
-  vector] and scalars [h, neighbour valid flags]; the global state holds every position, velocity,
-  pool and obstacle centre (vectors) and the remaining fractions, in-pool flags and obstacle
-  distances (scalars).
+* Collisions are evaluated after the move; coincident agents count, without NaN.
+* Both shaping distances are taken against the pools non-empty after this step's mining, so a
+  pool running dry does not turn into a penalty; the progress shaping is at most ~1 per agent
+  and step, the scale of the penalties.
+* The pools are listed nearest first so that the first vector is where to go; the order depends
+  on distances only, so the observation stays equivariant.
+* The obstacle distance is divided by ``arena_size`` (O(1), like every other scalar): in world
+  units (up to ~80 in the default arena) HEPN, which feeds scalars un-normalised, reached
+  approximate KL ~1e3 in its PPO updates.
 * Metrics per step: ``mined`` (units), ``agent_collisions`` (pairs), ``obstacle_collisions``
   (agents), ``pool_dist`` (the shaping distance: behaviour metric of paper Table 3, read at steps
   50/100/200) and ``remaining`` (fraction of all units left).
@@ -244,6 +301,14 @@ class Collection(SwarmEnv):
         return jnp.where(jnp.any(full), to_full, jnp.min(d_pool, axis=1))
 
     def _step_world(self, world: CollectionWorld, action: jax.Array):
+        # Reward (module docstring, "Reward"), after the move and this step's mining:
+        #   r = mine_reward * sum_k mined_k
+        #       - sum_{i<j, d_ij < 2 r_a} (collision_penalty + collision_depth * (1 - d_ij / (2 r_a)))
+        #       - obstacle_penalty * (agents overlapping an obstacle)
+        #       + shaping_coef * S,  S = sum_i (gap_i(before) - gap_i(after))   ("progress")
+        #                            S = -mean_i d_near_i                        ("distance")
+        # agent_reward splits it: own mined units, half of each own pair's cost, own obstacle
+        # penalty, own shaping term (own_pairs and own_shaping below also build r).
         c = self.config
         pos, vel = geo.integrate(world.pos, world.vel, action, arena=c.arena,
                                  size=c.arena_size, dt=c.dt, substeps=c.substeps,

@@ -1,21 +1,63 @@
 """Pursuit (Hüttenrauch et al., JMLR 2019): N pursuers chase one faster Voronoi-escape evader.
 
-Rules, constants and the reasons for the defaults: docs/tasks.md, "Pursuit".
+Rules, constants and the reasons for the defaults: docs/tasks.md, "Pursuit" (the original rules:
+``envs.ORIGINAL_RULES["pursuit"]``).
 
-* Description: the evader moves first each step, ``evader_speed`` (2) units along
-  :func:`evader_direction` computed from the pursuers' positions before their move, and is
-  projected back into the arena (wrapped on the torus); then the pursuers integrate their actions.
-* Observation: x = [pos, vel, vector to the evader]; h = [evader-visible flag, distance to the
-  evader / arena_size]. ``evader_visibility="local"`` zeroes the vector and caps the distance
-  beyond ``pursuer_sense_radius``; ``distance_unit="world"`` keeps world units.
-* Action: the shared world model's (norm-squashed acceleration).
-* Reward (:func:`pursuit_reward`): ``reward="distance"``:
-  -mean_i |e - x_i| / arena_size + capture_reward * [captured]; ``reward="nearest"`` (the
-  original): -min(d_min, R) / R with R the evader sensing radius or the arena diameter.
-* Start: pursuers and evader uniform in the arena, velocities zero.
-* Termination: capture, d_min < ``capture_radius`` (1).
+Description
+-----------
+The evader moves first each step, ``evader_speed`` (2) units along :func:`evader_direction`
+computed from the pursuers' positions before their move (Voronoi escape from the candidates
+strictly closer than ``evader_sense_radius`` (20), at most the ``max_candidates`` (10) nearest;
+with none it stands still), and is projected back into the arena (wrapped on the torus); then
+the pursuers integrate their actions. Arenas: disk, square or torus; n = 2 only.
 
-Choices made where the original environment and the paper are silent:
+Observation
+-----------
+k = min(N - 1, ``max_neighbours``) table rows; e the evader, x_i pursuer i.
+
+* ``x`` (N, 2, 3): [pos, vel, vector to the evader e - x_i].
+* ``h`` (N, 2): [evader-visible flag, distance to the evader / arena_size].
+  ``evader_visibility="local"`` zeroes the vector and the flag and caps the distance beyond
+  ``pursuer_sense_radius`` (20); ``"global"`` (the default) sets the flag to 1 everywhere.
+  ``distance_unit="world"`` keeps world units.
+* ``adj`` (N, N): the comm-radius graph of the pursuers (no self-loops).
+* ``flat_vec`` (N, 2k + 3, 2): [pos, vel, the k nearest neighbours' relative positions, their
+  relative velocities, vector to the evader]; ``flat_scalar`` (N, 2 + k): [h, valid flags].
+* ``state_vec`` (2N + 1, 2): every pursuer position, every velocity, the evader position;
+  ``state_scalar`` (2N,): every pursuer's ``h``.
+
+Action
+------
+The shared world model's (norm-squashed acceleration).
+
+Reward
+------
+:func:`pursuit_reward`, with d_i = |e - x_i| after both moves (minimum-image on the torus) and
+captured = [min_i d_i < capture_radius]. ``reward="distance"`` (the default)::
+
+    r = -mean_i d_i / arena_size + capture_reward * captured     # capture_reward = 10
+        - surround_coef * |mean_i unit(x_i - e)|                 # optional, 0 by default
+        - cell_coef * cell_area / arena_area                     # optional, 0 by default
+
+with cell_area the evader's Voronoi cell measured along ``cell_rays`` rays
+(:func:`evader_cell`) and arena_area pi s^2 (disk) or 4 s^2 (square, torus), s = arena_size.
+``reward="nearest"`` (the original): r = -min(min_i d_i, R) / R with R the evader sensing radius
+(``reward_norm="sense"``) or the arena diameter (``"global"``). Each pursuer's share
+(:func:`pursuit_agent_reward`): ``distance``, its own -d_i / (N arena_size) plus 1/N of the
+capture, surround and cell terms; ``nearest``, r / N.
+
+Start
+-----
+Pursuers and evader uniform in the arena, velocities zero (as the original, the evader may start
+close to a pursuer).
+
+Termination
+-----------
+Capture, min_i d_i < ``capture_radius`` (1), on the step it happens; otherwise the time limit.
+
+Choices made where the paper is silent
+--------------------------------------
+Where the original environment and the paper are silent:
 
 * Voronoi escape as fixed-shape algebra (no Voronoi library): the evader's edge with its closest
   pursuer p lies on the perpendicular bisector of e and p, parametrised m + t eta_v (m the
@@ -32,12 +74,13 @@ Choices made where the original environment and the paper are silent:
   pursuer has captured the evader anyway). Ties in the candidate ranking go to the lower index.
 * With local visibility the distance is capped like the original's normalised (1, 0, 0)
   "unseen" reading, so it leaks nothing.
-* Initial state: pursuers and evader uniform in the arena, velocities zero (as the original, the
-  evader may start close to a pursuer).
+* The cell term is shared equally, not split by the edges each pursuer bounds (with that split
+  a pursuer backed off until the wall bounded the cell; docs/tasks.md).
 * The global state holds every pursuer position and velocity, the evader position (vectors) and
   every pursuer's ``h`` (scalars). Metrics per step: ``captures`` (1 on the capturing step),
   ``d_min`` (= nearest pursuer-to-evader distance), ``d_max`` (farthest), ``d_mean`` (mean): the
-  behaviour metric of paper Table 3 averages these over an episode.
+  behaviour metric of paper Table 3 averages these over an episode; ``cell_area`` (the evader's
+  cell / the arena's area, measured whatever ``cell_coef``).
 """
 from __future__ import annotations
 
@@ -311,6 +354,10 @@ class Pursuit(SwarmEnv):
                             evader_vel=jnp.zeros_like(evader), t=jnp.zeros((), jnp.int32))
 
     def _step_world(self, world: PursuitWorld, action: jax.Array):
+        # Reward (module docstring, "Reward"; pursuit_reward), d_i = |e - x_i| after both moves:
+        #   "distance": r = -mean_i d_i / arena_size + capture_reward * [min_i d_i < capture_radius]
+        #                   - surround_coef * |mean_i unit(x_i - e)| - cell_coef * cell / arena_area
+        #   "nearest":  r = -min(min_i d_i, R) / R
         c = self.config
         direction = evader_direction(world.evader, world.pos, c.evader_sense_radius, c.arena,
                                      c.arena_size, c.max_candidates)

@@ -1,11 +1,56 @@
 """Rendezvous (Hüttenrauch et al., JMLR 2019): N agents gather without a given meeting point.
 
-Rules (docs/tasks.md, "Rendezvous"): the shared reward is minus the mean over unordered pairs of
-min(d_ij, R) / R, R = comm radius, minus ``action_penalty`` (0.001) times the mean squared action
-component; no early termination. Works in n = 2 and n = 3 on the disk and square arenas.
+Rules and constants: docs/tasks.md, "Rendezvous" (and "Shared world model" for the dynamics, the
+arena and the graph). Works in n = 2 and n = 3 on the disk and square arenas.
 
-Choices made where the spec and paper are silent:
+Description
+-----------
+N agents with the shared holonomic dynamics gather anywhere in the arena; nothing marks a
+meeting point, so the only cue is where the others are.
 
+Observation
+-----------
+k = min(N - 1, ``max_neighbours``) table rows; "neighbour" means linked in ``adj``.
+
+* ``x`` (N, n, 2): [own position, own velocity].
+* ``h`` (N, 2): [own speed |v_i|, fraction of the other N - 1 agents that are neighbours].
+* ``adj`` (N, N): the comm-radius graph, |x_i - x_j| < ``comm_radius`` (40), no self-loops;
+  ``comm_global`` links every pair.
+* ``flat_vec`` (N, 2 + 2k, n): [own position, own velocity, the k nearest neighbours' relative
+  positions, their relative velocities] (neighbour minus own, zero rows where fewer are in range);
+  ``flat_scalar`` (N, 2 + k): [h, the k rows' valid flags].
+* ``state_vec`` (2N, n): every position, then every velocity; ``state_scalar`` (2N,): every
+  agent's ``h``.
+
+Action
+------
+The shared world model's: u_i in R^n per agent, squashed by norm to u_i / max(1, |u_i|)
+(:func:`geometry.squash_action`), then integrated as acceleration.
+
+Reward
+------
+The shared team reward, with d_ij the distances after the move, R = ``comm_radius``,
+P = N (N - 1) / 2 unordered pairs and u_i the applied (squashed) action::
+
+    r = -(1 / P) * sum_{i<j} min(d_ij, R) / R
+        - action_penalty * sum_i |u_i|^2 / (N n)           # action_penalty = 0.001
+
+i.e. minus the mean over unordered pairs of min(d_ij, R) / R, minus ``action_penalty`` times
+the mean squared action component. Agent i's share (``info["agent_reward"]``, the shares sum
+to r) is half of its pairs' terms and its own action penalty:
+r_i = -(1 / (2P)) sum_{j != i} min(d_ij, R) / R - action_penalty |u_i|^2 / (N n).
+
+Start
+-----
+Positions uniform in the arena, velocities zero.
+
+Termination
+-----------
+None: no early termination; episodes end at the time limit only (``TrainingWrapper``'s
+``episode_length``).
+
+Choices made where the paper is silent
+--------------------------------------
 * The action penalty uses the *applied* action, i.e. after norm squashing, as the original
   penalised its clipped action; the penalty is thus invariant and bounded by ``action_penalty/n``.
 * The comm-radius graph (or the ``comm_global`` graph) also decides which neighbours count in
@@ -15,11 +60,10 @@ Choices made where the spec and paper are silent:
 * Metrics are per-step: ``pairwise_distance_sum`` (the behaviour metric of paper Table 3, read at
   steps 50/100/200 by the evaluation), ``mean_pairwise_distance``, ``max_pairwise_distance``,
   ``mean_neighbour_fraction`` and ``mean_speed``.
-
-Speed (profiled with XLA cost analysis on CPU): the dynamics run on per-axis component arrays
-(see :func:`geometry.integrate`); the neighbour table is found by comparison ranks up to
-N = 32 and by ``lax.top_k`` above (:func:`geometry.nearest_neighbours`); the reward's and
-metrics' sums are dots with ones (:func:`geometry.total`, whole step 1.15x).
+* Speed (profiled with XLA cost analysis on CPU): the dynamics run on per-axis component arrays
+  (see :func:`geometry.integrate`); the neighbour table is found by comparison ranks up to
+  N = 32 and by ``lax.top_k`` above (:func:`geometry.nearest_neighbours`); the reward's and
+  metrics' sums are dots with ones (:func:`geometry.total`, whole step 1.15x).
 """
 from __future__ import annotations
 
@@ -71,6 +115,11 @@ class Rendezvous(SwarmEnv):
         return RendezvousWorld(pos=pos, vel=jnp.zeros_like(pos), t=jnp.zeros((), jnp.int32))
 
     def _step_world(self, world: RendezvousWorld, action: jax.Array):
+        # Reward (module docstring, "Reward"), d_ij after the move, R = comm_radius, u applied:
+        #   r   = -mean_{i<j} min(d_ij, R) / R - action_penalty * mean(u ** 2)
+        #   r_i = -sum_{j != i} min(d_ij, R) / R / (2 P) - action_penalty * |u_i|^2 / (N n)
+        # with P = N (N - 1) / 2; ``capped`` below is symmetric with a zero diagonal, so half its
+        # total is the sum over unordered pairs.
         c = self.config
         pos, vel = geo.integrate(world.pos, world.vel, action, arena=c.arena, size=c.arena_size,
                                  dt=c.dt, substeps=c.substeps, damping=c.damping, accel=c.accel,
