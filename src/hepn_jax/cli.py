@@ -27,6 +27,10 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def _optional_float(text: str):
+    return None if text.strip().lower() in ("none", "null") else float(text)
+
+
 def _add_dataclass(parser, cls, skip=()):
     group = parser.add_argument_group(cls.__name__)
     for f in dataclasses.fields(cls):
@@ -45,6 +49,9 @@ def _add_dataclass(parser, cls, skip=()):
                                help=f"{doc} (default: the task's budget, config.TASK_STEPS)")
         elif isinstance(default, tuple):
             group.add_argument(_flag(f.name), type=int, nargs="+", default=list(default), help=doc)
+        elif default is None:                      # an optional number: "none" leaves it unset
+            group.add_argument(_flag(f.name), type=_optional_float, default=None,
+                               metavar="NUMBER|none", help=doc)
         else:
             group.add_argument(_flag(f.name), type=type(default), default=default, help=doc)
 
