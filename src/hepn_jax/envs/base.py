@@ -20,8 +20,7 @@ from hepn_jax.envs.geometry import ARENAS, NEIGHBOUR_SEARCHES, materialize
 from hepn_jax.errors import ConfigError, fail
 
 
-def _fail(field: str, value, allowed: str):
-    fail(field, value, allowed)
+_fail = fail                      # modules and tests import it under this name
 
 
 @dataclasses.dataclass(frozen=True)

@@ -34,8 +34,7 @@ METHODS = ("hepn", "epn", "hpn", "gpn", "mlp", "esp", "graphsage", "gcs")
 _ACTIVATIONS = ("relu", "tanh", "silu")
 
 
-def _fail(field: str, value, allowed: str):
-    fail(field, value, allowed)
+_fail = fail                      # modules and tests import it under this name
 
 
 def _int(lo: int) -> Callable:

@@ -36,8 +36,7 @@ GROUP_KINDS = ("c4", "d4", "random")
 OLD_LOG_PROBS = ("behaviour", "recomputed")   # ESPPolicy.old_log_prob choices
 
 
-def _fail(field: str, value, allowed: str):
-    fail(field, value, allowed)
+_fail = fail                      # modules and tests import it under this name
 
 
 def _planar(mats2: jax.Array, dim: int) -> jax.Array:

@@ -41,8 +41,7 @@ from hepn_jax.nets.partition import edge_weights, partition_loss_from_weights
 from hepn_jax.errors import fail
 
 
-def _fail(field: str, value, allowed: str):
-    fail(field, value, allowed)
+_fail = fail                      # modules and tests import it under this name
 
 
 def _check_int(cfg, name: str, lo: int) -> None:

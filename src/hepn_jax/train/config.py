@@ -31,8 +31,7 @@ HIERARCHICAL = ("hepn", "hpn")          # methods with K clusters (K < N)
 CLUSTER_KEYS = ("num_clusters",)        # the net-config name(s) of K
 
 
-def _fail(field: str, value, allowed: str):
-    fail(field, value, allowed)
+_fail = fail                      # modules and tests import it under this name
 
 
 def _is_int(v) -> bool:

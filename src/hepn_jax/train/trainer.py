@@ -28,7 +28,7 @@ from flax import struct
 from hepn_jax.train import ppo
 from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.evaluation import evaluate_policy
-from hepn_jax.train.views import make_views
+from hepn_jax.train.views import _vmap_b, make_views
 
 
 @struct.dataclass
@@ -74,10 +74,6 @@ def build_policy(config: TrainConfig):
 def build_critic(config: TrainConfig):
     from hepn_jax import nets
     return nets.make_critic(**{"per_agent": config.credit == "agent", **config.critic})
-
-
-def _vmap_b(f, in_axes):
-    return jax.vmap(f, in_axes=in_axes)
 
 
 @dataclasses.dataclass(frozen=True)
