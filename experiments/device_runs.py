@@ -28,7 +28,7 @@ What it does, in order:
 4. ``runs.tar.gz``: every run folder without its checkpoints (metrics, evaluation, config,
    timing with the device's name, exported actors) plus ``log.txt``. Unpack its run folders into
    ``experiments/results/runs/``: they are the ``fullbudget`` study's runs (same run ids; the
-   CPU queue trains them last), and ``reproduce.py fullbudget --report-only`` tabulates them.
+   CPU queue trains them last), and ``reproduce.py report`` tabulates them.
 
 ``--scale tiny`` runs the same steps with tiny budgets on any machine (the CPU check of this
 script).
@@ -132,8 +132,7 @@ def main(argv=None) -> int:
         runs_dir = os.path.join(root, "runs")
         for name in sorted(os.listdir(runs_dir)) if os.path.isdir(runs_dir) else []:
             tar.add(os.path.join(runs_dir, name), arcname=name,
-                    filter=lambda ti: None if "/checkpoints" in ti.name or ti.name.endswith(
-                        execute.LOCK) else ti)
+                    filter=lambda ti: None if "/checkpoints" in ti.name else ti)
     print(f"done in {time.time() - t0:.0f}s; results in {a.out}", flush=True)
     return 0
 

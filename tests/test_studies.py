@@ -1,7 +1,6 @@
-"""The study infrastructure of experiments/ without training: plans, measures, locks, reports."""
+"""The old-setup studies of experiments/: the plan, the measures, resuming, parking, the report."""
 import json
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -9,7 +8,7 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 
-from studies import analysis, execute, machine, pipeline, plan, report, results_md, stability  # noqa: E402
+from studies import evaluate, execute, plan, report  # noqa: E402
 
 
 def test_every_method_of_a_study_gets_the_same_budget_seeds_and_hparams():
@@ -67,7 +66,6 @@ def test_variants_differ_from_the_main_hepn_run_only_in_their_net_settings():
             assert {**cfg, "net": None} == {**ref, "net": None}
             assert [h.to_dict() for _, h in spec.members()] == \
                 [h.to_dict() for s, h in main.members() if s in spec.seeds]
-            assert execute.spec_from_json(execute.spec_to_json(spec)) == spec   # worker hand-off
 
 
 def test_a_study_command_defaults_to_the_tasks_the_study_covers():
@@ -78,7 +76,7 @@ def test_a_study_command_defaults_to_the_tasks_the_study_covers():
     spec.loader.exec_module(reproduce)
     assert reproduce.parse(["variants", "--report-only"]).tasks == ["rendezvous"]
     assert reproduce.parse(["fullbudget"]).tasks == ["pursuit", "collection"]
-    for study in ("all", "main", "agents", "results", "park"):
+    for study in ("all", "main", "agents", "report", "results", "park"):
         assert reproduce.parse([study]).tasks == list(plan.TASKS)
     assert reproduce.parse(["variants", "--tasks", "pursuit"]).tasks == ["pursuit"]
 
@@ -88,18 +86,17 @@ def test_runs_are_shared_between_studies():
     abl = {m: s.run_id for m, s in plan.runs_for("ablation", ["rendezvous"])}
     assert abl["hepn"] == main["hepn"]
     assert abl["gpn"] == main["graphsage"]            # the paper's GPN row is GraphSAGE
-    queue = pipeline.items(pipeline.stages_for("all", plan.TASKS), "paper")
-    ids = [it.name for it in queue if it.kind == "train"]
+    queue = plan.queue()
+    ids = [spec.run_id for _, spec in queue]
     assert len(ids) == len(set(ids))                  # each run trained once
     assert ids[:5] == [main[m] for m in plan.MAIN_METHODS]   # Rendezvous main comes first
-    agents = [it for it in queue if it.kind == "train" and it.study == "agents"]
-    assert {it.spec.num_agents for it in agents[-15:]} == {30}  # the N = 30 runs come last
-    train = [it for it in queue if it.kind == "train"]
-    pos = {(it.study, it.task, it.spec.num_agents): i for i, it in enumerate(train)}
+    agents = [spec for study, spec in queue if study == "agents"]
+    assert {spec.num_agents for spec in agents[-15:]} == {30}  # the N = 30 runs come last
+    pos = {(study, spec.task, spec.num_agents): i for i, (study, spec) in enumerate(queue)}
     # agent counts 5-20 before the Pursuit/Collection sweeps, N = 30 after the other studies
     assert pos[("agents", "collection", 20)] < pos[("sensitivity", "pursuit", 10)]
     assert pos[("sensitivity", "collection", 10)] < min(
-        i for i, it in enumerate(train) if it.study == "agents" and it.spec.num_agents == 30)
+        i for i, (study, spec) in enumerate(queue) if study == "agents" and spec.num_agents == 30)
     assert pos[("sensitivity", "rendezvous", 10)] < pos[("agents", "rendezvous", 5)]
     assert len(agents) == len(plan.AGENT_COUNTS[:-1]) * 15 + 15 * 3   # N = 30 split by seed
 
@@ -115,11 +112,11 @@ def test_sweep_members_are_coefficient_major_in_one_run():
 def test_converged_and_checkpoint_measures():
     y = np.array([np.nan, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0])
     x = np.arange(len(y)) * 100.0
-    assert analysis.converged(y, total_updates=20) == pytest.approx(9.5)   # last 10% = 2 updates
-    assert analysis.at_steps(x, y, 450) == pytest.approx(np.mean([0, 1, 2, 3]))
-    assert np.isnan(analysis.at_steps(x, y, -1))
-    assert np.isnan(analysis.at_steps(x, y, 1200))    # not reached yet: no early value
-    s = analysis.smooth(np.array([1.0, 3.0, np.nan, 5.0]), k=2)
+    assert report.converged(y, total_updates=20) == pytest.approx(9.5)   # last 10% = 2 updates
+    assert report.at_steps(x, y, 450) == pytest.approx(np.mean([0, 1, 2, 3]))
+    assert np.isnan(report.at_steps(x, y, -1))
+    assert np.isnan(report.at_steps(x, y, 1200))    # not reached yet: no early value
+    s = report.smooth(np.array([1.0, 3.0, np.nan, 5.0]), k=2)
     assert s.tolist() == [1.0, 2.0, 3.0, 5.0]
 
 
@@ -140,13 +137,13 @@ def test_a_cell_of_one_seed_runs_says_how_many_seeds_are_done():
 def test_tail_ratio_sums_the_converged_window_against_brute_force():
     rng = np.random.default_rng(0)
     num, den = rng.integers(0, 5, 40).astype(float), rng.integers(1, 20, 40).astype(float)
-    k = int(np.ceil(analysis.FINAL_FRACTION * 95))
-    assert analysis.tail_ratio(num, den, 95) == pytest.approx(num[-k:].sum() / den[-k:].sum())
+    k = int(np.ceil(report.FINAL_FRACTION * 95))
+    assert report.tail_ratio(num, den, 95) == pytest.approx(num[-k:].sum() / den[-k:].sum())
     den[-k:] = 0.0
-    assert np.isnan(analysis.tail_ratio(num, den, 95))        # no finished episode: no rate
+    assert np.isnan(report.tail_ratio(num, den, 95))        # no finished episode: no rate
     num[-1] = np.nan
     den[-1] = 2.0
-    assert np.isnan(analysis.tail_ratio(num, den, 95))        # NaN rows are skipped
+    assert np.isnan(report.tail_ratio(num, den, 95))        # NaN rows are skipped
 
 
 def test_a_cell_of_one_seed_runs_averages_the_done_seeds_only():
@@ -160,61 +157,32 @@ def test_a_cell_of_one_seed_runs_averages_the_done_seeds_only():
     assert [m["converged"] for m in report.merged_members([half, new]).values()] == [-50.0]
 
 
-def test_lock_is_exclusive_and_stale_locks_are_taken_over(tmp_path):
-    d = str(tmp_path / "run")
-    assert execute.acquire(d)
-    child = subprocess.run([sys.executable, "-c", f"import sys; sys.path.insert(0, "
-                            f"{os.path.join(os.path.dirname(__file__), '..', 'experiments')!r});"
-                            f"from studies import execute; print(execute.acquire({d!r}))"],
-                           capture_output=True, text=True, check=True)
-    assert child.stdout.strip() == "False"            # held by this live process
-    execute.release(d)
-    with open(os.path.join(d, execute.LOCK), "w") as f:
-        f.write("999999999")                          # no such process
-    assert execute.acquire(d)
-    execute.release(d)
-    assert not os.path.exists(os.path.join(d, execute.LOCK))
-
-
-def test_runs_of_many_members_train_one_at_a_time_across_workers(tmp_path):
-    """Two 18-member sweeps do not fit in memory together: while another live process holds the
-    large-run lock, a sweep is 'busy' (its worker moves on, nothing is spawned); the main study's
-    3-member runs never take that lock."""
-    sweeps = [sp for _, sp in plan.runs_for("sensitivity", ("rendezvous",))]
-    assert sweeps and all(len(sp.members()) >= execute.BIG_MEMBERS for sp in sweeps)
-    assert all(len(sp.members()) < execute.BIG_MEMBERS for _, sp in plan.runs_for("main"))
-    big = tmp_path / "runs" / execute.BIG_LOCK_DIR
-    big.mkdir(parents=True)
-    (big / execute.LOCK).write_text("1")                  # pid 1: alive, not this process
-    assert execute.train_isolated(sweeps[0], str(tmp_path)) == "busy"
-    assert not os.path.exists(sweeps[0].directory(str(tmp_path)))
-    (big / execute.LOCK).write_text("999999999")          # its process is gone: taken over
-    assert execute.acquire(str(big)) and execute.acquire(str(big))
-    execute.release(str(big))
-
-
-def test_status_and_results_md_of_an_empty_store(tmp_path):
+def test_status_and_report_of_an_empty_store(tmp_path):
     spec = plan.runs_for("main", ["rendezvous"])[0][1]
     assert execute.status(spec, str(tmp_path))["state"] == "new"
     os.makedirs(spec.directory(str(tmp_path)))
     with open(os.path.join(spec.directory(str(tmp_path)), execute.FAILED), "w") as f:
         json.dump({"reason": "stalled"}, f)
     assert execute.status(spec, str(tmp_path))["state"] == "failed"
-    path = results_md.write(str(tmp_path), str(tmp_path / "RESULTS.md"))
+    path = str(tmp_path / "RESULTS.md")
+    with open(path, "w") as f:
+        f.write("# Another part\n\nkept as it is\n\n" + report.HEADING + "\n\nold text\n")
+    report.write(str(tmp_path), path)
     text = open(path).read()
-    assert "0 of" in text and "Not run yet" in text and "not measured" in text
-    spec2 = execute.spec_from_json(execute.spec_to_json(spec))
-    assert spec2 == spec
+    assert text.startswith("# Another part\n\nkept as it is\n\n" + report.HEADING)
+    assert "old text" not in text and text.count(report.HEADING) == 1
+    assert f"0 of {len(plan.queue())} training runs finished" in text and "FAILED" in text
+    assert "| HEPN | FAILED |" in open(tmp_path / "main" / "table.md").read()
 
 
 def test_results_md_shows_a_study_table_and_its_companion(tmp_path):
     agents = tmp_path / "agents"
     agents.mkdir()
     (agents / "table2.md").write_text("# Table 2 title\n\n| a |\n|---|\n| t2-body |\n")
-    text = open(results_md.write(str(tmp_path), str(tmp_path / "RESULTS.md"))).read()
-    assert "t2-body" in text and "Table 2 title" not in text
+    text = open(report.results_md(str(tmp_path), str(tmp_path / "RESULTS.md"))).read()
+    assert "t2-body" in text and "Table 2 title" not in text and "Not run yet" in text
     (agents / "captures_pursuit.md").write_text("# Pursuit captures\n\n| b |\n|---|\n| cap-body |\n")
-    text = open(results_md.write(str(tmp_path), str(tmp_path / "RESULTS.md"))).read()
+    text = open(report.results_md(str(tmp_path), str(tmp_path / "RESULTS.md"))).read()
     assert text.index("t2-body") < text.index("**Pursuit captures**") < text.index("cap-body")
 
 
@@ -227,15 +195,14 @@ def test_stability_counts_spiking_updates_per_member(tmp_path):
             for u, kl in enumerate(values):
                 f.write(json.dumps({"member": member, "seed": member, "update": u + 1,
                                     "env_steps": 3200 * (u + 1), "approx_kl": kl}) + "\n")
-    rows = stability.run_stability(spec, str(tmp_path))
+    rows = report.stability(str(tmp_path), plan.TASKS, "paper").to_dict("records")
     assert [(r["seed"], r["updates"], r["spikes"]) for r in rows] == [(0, 4, 2), (1, 3, 0)]
     assert rows[0]["max_kl"] == 1e5 and rows[1]["max_kl"] == 0.9
-    text = open(stability.write(str(tmp_path))).read()
+    text = open(tmp_path / "stability" / "table.md").read()
     assert f"`{spec.run_id}` | 7 | 2 / 0 | 1e+05" in text
 
 
 def test_cached_evaluation_is_redone_when_the_run_was_retrained(tmp_path):
-    from studies import evalreport
     run = tmp_path / "run"
     (run / "actors" / "seed0").mkdir(parents=True)
     (run / "actors" / "seed0" / "actor.msgpack").write_bytes(b"first policy")
@@ -246,19 +213,21 @@ def test_cached_evaluation_is_redone_when_the_run_was_retrained(tmp_path):
         return [{"seed": 0, "eval_return": -float(len(calls))}]
 
     cache = str(tmp_path / "evals" / "run.json")
-    rows, _, new = evalreport._cached(cache, compute, evalreport.actors_fingerprint(str(run)))
+    rows, _, new = evaluate.cached(cache, compute, evaluate.actors_fingerprint(str(run)))
     assert new and rows[0]["eval_return"] == -1.0
-    rows, _, new = evalreport._cached(cache, compute, evalreport.actors_fingerprint(str(run)))
+    rows, _, new = evaluate.cached(cache, compute, evaluate.actors_fingerprint(str(run)))
     assert not new and rows[0]["eval_return"] == -1.0 and len(calls) == 1
     (run / "actors" / "seed0" / "actor.msgpack").write_bytes(b"retrained policy")
-    rows, _, new = evalreport._cached(cache, compute, evalreport.actors_fingerprint(str(run)))
+    rows, _, new = evaluate.cached(cache, compute, evaluate.actors_fingerprint(str(run)))
     assert new and rows[0]["eval_return"] == -2.0
+    assert evaluate.actors_fingerprint(str(tmp_path / "pruned")) is None    # actors not kept:
+    rows, _, new = evaluate.cached(cache, compute, None)                   # the cache as it is
+    assert not new and rows[0]["eval_return"] == -2.0
 
 
 def _fake_done_run(spec, root, evals: dict):
     """A finished run (summary + one exported actor) with its evaluations already cached:
     ``evals`` = {cache path: rows}."""
-    from studies import evalreport
     d = spec.directory(root)
     os.makedirs(os.path.join(d, "actors", "seed0"))
     with open(os.path.join(d, "actors", "seed0", "actor.msgpack"), "wb") as f:
@@ -270,11 +239,10 @@ def _fake_done_run(spec, root, evals: dict):
         os.makedirs(os.path.dirname(path), exist_ok=True)
         with open(path, "w") as f:
             json.dump({"rows": rows, "wall_s": 1.0,
-                       "fingerprint": evalreport.actors_fingerprint(d)}, f)
+                       "fingerprint": evaluate.actors_fingerprint(d)}, f)
 
 
 def test_pursuit_capture_share_of_the_evaluations_is_tabled(tmp_path):
-    from studies import evalreport
     root = str(tmp_path)
     share = {"hepn": (0.25, 0.0625), "graphsage": (0.0, 0.5)}   # per seed, per method
 
@@ -291,7 +259,7 @@ def test_pursuit_capture_share_of_the_evaluations_is_tabled(tmp_path):
             evals.update({os.path.join(root, "transfer", "evals", f"{spec.run_id}-N{n}.json"):
                           rows(m, n) for n in plan.transfer_counts("paper")})
         _fake_done_run(spec, root, evals)
-    assert evalreport.behaviour(root, ["pursuit"], "paper") == 4.0   # cached, nothing evaluated
+    assert report.behaviour(root, ["pursuit"], "paper") == 4.0   # cached, nothing evaluated
     text = open(tmp_path / "behaviour" / "captures_pursuit.md").read()
     assert "| HEPN | 15.6 ± 9.4 (n=2) | 25.0, 6.2 |" in text
     assert "| GraphSAGE | 25.0 ± 25.0 (n=2) | 0.0, 50.0 |" in text
@@ -299,7 +267,7 @@ def test_pursuit_capture_share_of_the_evaluations_is_tabled(tmp_path):
     with open(tmp_path / "behaviour" / "table3.csv") as f:
         head, first = f.readline().strip().split(","), f.readline().strip().split(",")
     assert float(first[head.index("captured")]) == 0.25
-    evalreport.transfer(root, ["pursuit"], "paper")
+    report.transfer(root, ["pursuit"], "paper")
     text = open(tmp_path / "transfer" / "transfer.md").read().split("capture within")[1]
     assert "| HEPN | 7.8 ± 4.7 (n=2) | 15.6 ± 9.4 (n=2) | 31.2 ± 18.8 (n=2) |" in text
 
@@ -318,8 +286,7 @@ def test_a_killed_training_session_keeps_its_timing_and_resumes(tmp_path):
     with open(os.path.join(d, "timing.json")) as f:
         first = json.load(f)["sessions"]
     assert len(first) == 1 and first[0]["from_update"] == 0 and first[0]["to_update"] == 2
-    assert first[0]["wall_s"] > 0 and first[0]["src_sha256"]
-    assert f"({machine.cpu_model()})" in first[0]["device"]     # the VM can change between runs
+    assert first[0]["wall_s"] > 0 and "commit" in first[0] and first[0]["device"]
     assert execute.status(spec, str(tmp_path))["state"] == "partial"
     assert execute.train(spec, str(tmp_path), block_chunks=1) == "done"
     with open(os.path.join(d, "timing.json")) as f:
@@ -386,9 +353,7 @@ def test_fullbudget_runs_are_the_main_runs_at_the_paper_budget_queued_last():
                 {**main[m].config().to_dict(), "total_steps": 0}
             assert [h.to_dict() for _, h in spec.members()] == \
                 [h.to_dict() for _, h in main[m].members()]
-    queue = [it for it in pipeline.items(pipeline.stages_for("all", plan.TASKS), "paper")
-             if it.kind == "train"]
-    studies = [it.study for it in queue]
+    studies = [study for study, _ in plan.queue()]
     assert studies[-4:] == ["fullbudget"] * 4 and "fullbudget" not in studies[:-4]
 
 
@@ -409,34 +374,3 @@ def test_device_script_plans_the_paper_budgets_and_rejects_bad_runs():
     assert {(s.task, s.method): s.run_id for s in specs} == full
     with pytest.raises(SystemExit, match="pursuit:bogus"):
         device_runs.parse_runs("pursuit:bogus", plan.TASKS, ("hepn",))
-
-
-def test_plan_prefers_the_rates_measured_on_this_cpu(tmp_path):
-    """The VM can change between runs: a run that has not trained takes the median rate of its
-    method's runs measured on the CPU it will run on, over the runs of other CPUs; scaled to N."""
-    root = str(tmp_path)
-    hepn = {sp.task: sp for _, sp in plan.runs_for("main") if sp.method == "hepn"}
-    for task, cpu, rate in (("rendezvous", "CPU A", 1000.0), ("pursuit", "CPU B", 400.0),
-                            ("collection", "CPU B", 500.0)):
-        os.makedirs(hepn[task].directory(root))
-        with open(os.path.join(hepn[task].directory(root), "timing.json"), "w") as f:
-            json.dump({"sessions": [{"device": f"cpu:cpu x1 on vm ({cpu}), 2 cores",
-                                     "wall_s": 60.0, "member_env_steps_per_s": rate}]}, f)
-    runs = {r["run"]: r for r in results_md.plan_rows(root, cpu="CPU A")}
-    n20 = next(sp for _, sp in plan.runs_for("agents") if sp.method == "hepn" and sp.num_agents == 20)
-    assert runs[hepn["pursuit"].run_id]["rate"] == 400.0                  # its own rate first
-    assert runs[n20.run_id]["rate_source"] == "method's runs, this CPU"
-    assert runs[n20.run_id]["rate"] == pytest.approx(1000.0 * 0.5 ** 1.75)
-    other = {r["run"]: r for r in results_md.plan_rows(root, cpu="CPU C")}
-    assert other[n20.run_id]["rate_source"] == "method's runs"
-    assert other[n20.run_id]["rate"] == pytest.approx(500.0 * 0.5 ** 1.75)  # median of 3
-    # runs at the nearest N win: the N-scaling is too rough to carry N = 30 rates back to N = 10
-    n30 = next(sp for _, sp in plan.runs_for("agents") if sp.method == "hepn" and sp.num_agents == 30)
-    os.makedirs(n30.directory(root))
-    with open(os.path.join(n30.directory(root), "timing.json"), "w") as f:
-        json.dump({"sessions": [{"device": "cpu:cpu x1 on vm (CPU A), 2 cores", "wall_s": 60.0,
-                                 "member_env_steps_per_s": 200.0}]}, f)
-    runs = {r["run"]: r for r in results_md.plan_rows(root, cpu="CPU A")}
-    full = next(sp for _, sp in plan.runs_for("fullbudget") if sp.method == "hepn")
-    assert runs[full.run_id]["rate"] == 1000.0                             # N = 10, unscaled
-    assert runs[n20.run_id]["rate"] == pytest.approx(200.0 * 1.5 ** 1.75)  # N = 30 is nearer 20

@@ -1,11 +1,9 @@
-"""The paper's studies (Section 5) and the transfer study, built on the hepn_jax trainer.
+"""The old-setup studies (paper Section 5 and beyond), built on the hepn_jax trainer.
 
-* :mod:`studies.plan`: budgets, seeds, the shared schedule; one ``RunSpec`` per Runner folder.
-* :mod:`studies.execute`: train a RunSpec (skip finished, resume interrupted, lock, time, export).
-* :mod:`studies.pipeline`: the priority queue of runs and evaluations that workers share.
-* :mod:`studies.analysis`: converged/early returns, curves, CSV/markdown, bar and line charts.
-* :mod:`studies.report`: main (Fig. 3), ablation (Table 1), sensitivity (Fig. 5), agents (Table 2).
-* :mod:`studies.evaluate`, :mod:`studies.evalreport`: behaviour (Table 3), transfer, episode GIFs.
+* :mod:`studies.plan`: every study's runs, budgets and seeds, as data; one ``RunSpec`` per run.
+* :mod:`studies.execute`: train the runs (skip finished, resume interrupted, park checkpoints).
+* :mod:`studies.evaluate`: deterministic evaluation of exported actors and reference policies.
+* :mod:`studies.report`: every table and figure, and the old-setup part of RESULTS.md.
 * :mod:`studies.paper`: the paper's published numbers, for side-by-side tables.
 
 Entry point: ``experiments/reproduce.py`` (``make reproduce STUDY=...``).

@@ -1,30 +1,20 @@
-"""What every study trains: budgets, seeds, the shared schedule, and one :class:`RunSpec` per run.
+"""The old-setup studies as data: what each trains, at which budget and seeds, in which order.
 
-A run is one :class:`hepn_jax.train.runner.Runner` folder: one task, one method, one N, all its
-seeds (and, for the sensitivity sweep, all its partition coefficients) vmapped as members of one
-compiled program. Runs live in a store shared by the studies (``results/runs/<run id>``), so a run
-that two studies need (HEPN at N = 10 is in the main comparison, the ablation, the behaviour and the
-transfer studies) is trained once; GPN is GraphSAGE, as in the paper ("We use the results of
-GraphSAGE here"), so the ablation reuses the GraphSAGE run of the main comparison.
+A run is one :class:`hepn_jax.train.runner.Runner` folder (``results/runs/<run id>``): one task,
+one method, one N, all its seeds (and, for the sensitivity sweep, all its partition coefficients,
+coefficient-major) vmapped as members of one compiled program. A run that several studies need is
+one folder: HEPN at N = 10 is in main, ablation, behaviour and transfer; the paper's GPN row is
+the GraphSAGE run ("We use the results of GraphSAGE here"). Behaviour and transfer train nothing
+of their own: they evaluate the main runs.
 
-Choices made where the paper is silent (recorded in every study's ``protocol.md``):
-
-* Every method gets the trainer's defaults (``TrainConfig``/``HParams``: the on-policy MAPPO
-  reference, 16 envs x 200 steps per update, 10 epochs, 1 minibatch, lr 7e-4) and every network
-  its defaults: nothing is tuned for any method. One exception, for consistency only: HEPN and EPN
-  keep edge width 32 (``STUDY_NET``), the library default when the studies started (it became 16
-  after the ``variants`` study). The HParams are identical for all methods; the
-  partition-loss coefficient is fixed a priori at 0.05 (the paper reports that early reward
-  drops above 0.05; it has no effect on methods without a partition).
-* Budgets: Rendezvous 400k env steps (the paper's 390k convergence checkpoint), 5 seeds;
-  Pursuit and Collection 600k env steps (twice the paper's 300k early checkpoint), 3 seeds.
-  Sensitivity: 3 seeds per coefficient, early checkpoint at the paper's 150k / 300k. Agent count
-  ("at budgets that fit"): 3 seeds, half the main budgets (Rendezvous 200k, Pursuit and
-  Collection 300k, the paper's early checkpoint), because at the main budgets the study alone
-  would need ~51 h on the 2 cores (N = 30 HEPN trains at ~110 member-env-steps/s); its "converged"
-  return is the return at that budget. ``fullbudget`` (beyond these budgets, queued last): HEPN and
-  the MLP on Pursuit and Collection at the paper's 2.1M, seeds 0-2. The ``tiny`` scale shrinks
-  everything for smoke tests.
+Choices made where the paper is silent (each study's ``protocol.md`` has the exact configs):
+every method of a study gets the same budget, seeds, schedule and hyper-parameters (the MAPPO
+reference schedule, nothing tuned; partition-loss coefficient fixed a priori at 0.05, no effect
+on methods without a partition) and its network defaults of that time, except that HEPN and EPN
+keep edge width 32 (``STUDY_NET``). Budgets are in ``BUDGETS``: Rendezvous 400k env steps (the
+paper's 390k convergence checkpoint) on 5 seeds, Pursuit and Collection 600k on 3; the agent-count
+study half of that; ``fullbudget`` the main runs of HEPN and the MLP at the paper's 2.1M. Runs at
+N >= 30 train one seed per program (memory). The ``tiny`` scale shrinks everything for smoke tests.
 """
 from __future__ import annotations
 
@@ -37,33 +27,58 @@ from hepn_jax.train.config import REFERENCE_SCHEDULE, HParams, TrainConfig
 
 MAIN_METHODS = ("hepn", "mlp", "esp", "graphsage", "gcs")
 ABLATION_METHODS = ("hepn", "epn", "hpn", "gpn")
+TRANSFER_METHODS = ("hepn", "graphsage")
+FULLBUDGET_METHODS = ("hepn", "mlp")
+FULLBUDGET_TASKS = ("pursuit", "collection")     # Rendezvous's main runs have the paper's budget
 COEFS = (0.0, 0.01, 0.05, 0.1, 0.5, 1.0)
 AGENT_COUNTS = (5, 15, 20, 30)
-LAST_AGENT_COUNTS = (30,)      # queued after every other paper-study run (pipeline.items)
-TRANSFER_METHODS = ("hepn", "graphsage")
 TRANSFER_COUNTS = (5, 10, 20, 30, 50)
 PARTITION_COEF = 0.05
-# Network settings every study pins: the library's HEPN/EPN edge width became 16
-# after the variants study; the studies keep the 32 that all their finished runs trained with.
+ALIASES = {"gpn": "graphsage"}
 STUDY_NET = {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}}
+# HEPN variants (beyond the paper): name -> HEPN net overrides, on the main budget, seeds 0-2
+VARIANTS = {"edge16": (("edge_width", 16),),
+            "paper_egn": (("aggregation", "sum"), ("coord_gate", "none"))}
+SPLIT_SEEDS_FROM_N = 30    # 3 vmapped seeds of N = 30 EGN edge tensors need ~20 GB
 SCALES = ("paper", "tiny")
-# Beyond the paper: HEPN variants, each on seeds 0-2 with the main study's budget and schedule,
-# compared with the same seeds of the main HEPN run. name: HEPN net overrides
-VARIANTS = {
-    "edge16": (("edge_width", 16),),                          # narrower edge MLP: faster
-    "paper_egn": (("aggregation", "sum"), ("coord_gate", "none")),   # the paper's EGN form
-}
-VARIANT_SEEDS = (0, 1, 2)
-# Beyond the CPU budgets above: HEPN and the MLP at the paper's full budget on the two tasks
-# where the main study stops at 600k (Rendezvous's main runs already have it). Queued last; the
-# device script (experiments/device_runs.py) trains the same runs, under the same run ids.
-FULLBUDGET_METHODS = ("hepn", "mlp")
-FULLBUDGET_TASKS = ("pursuit", "collection")
-ALIASES = {"gpn": "graphsage"}          # the paper's GPN row is its GraphSAGE run
-
-# the paper's early / convergence checkpoints (Sec. 5.3), env steps
 PAPER_CHECKPOINTS = {"rendezvous": (150_000, 390_000), "pursuit": (300_000, 2_100_000),
-                     "collection": (300_000, 2_100_000)}
+                     "collection": (300_000, 2_100_000)}       # early / convergence, Sec. 5.3
+
+_R5, _S3 = (0, 1, 2, 3, 4), (0, 1, 2)
+BUDGETS = {   # budget name -> task -> (env steps per seed, seeds)
+    "main": {"rendezvous": (400_000, _R5), "pursuit": (600_000, _S3), "collection": (600_000, _S3)},
+    "three": {"rendezvous": (400_000, _S3), "pursuit": (600_000, _S3), "collection": (600_000, _S3)},
+    "half": {"rendezvous": (200_000, _S3), "pursuit": (300_000, _S3), "collection": (300_000, _S3)},
+    "paper": {"rendezvous": (400_000, _S3), "pursuit": (2_100_000, _S3),
+              "collection": (2_100_000, _S3)},
+}
+# study -> what it trains: methods x N (x coefficients | variants) under one budget, on `on`
+# tasks (default: every task); `tasks` = the tasks its command covers by default
+STUDIES = {
+    "main": dict(methods=MAIN_METHODS, counts=(10,), budget="main"),
+    "ablation": dict(methods=ABLATION_METHODS, counts=(10,), budget="main"),
+    "sensitivity": dict(methods=("hepn",), counts=(10,), budget="three", coefs=COEFS),
+    "agents": dict(methods=MAIN_METHODS, counts=AGENT_COUNTS, budget="half"),
+    "behaviour": dict(methods=MAIN_METHODS, counts=(10,), budget="main"),
+    "transfer": dict(methods=TRANSFER_METHODS, counts=(10,), budget="main"),
+    "variants": dict(methods=("hepn",), counts=(10,), budget="three", variants=tuple(VARIANTS),
+                     tasks=("rendezvous",)),
+    "fullbudget": dict(methods=FULLBUDGET_METHODS, counts=(10,), budget="paper",
+                       on=FULLBUDGET_TASKS, tasks=FULLBUDGET_TASKS),
+}
+# the whole queue: (study, task, N or None for all of its N); N = 30 after every other study
+ORDER = [("main", "rendezvous", None), ("ablation", "rendezvous", None),
+         ("main", "pursuit", None), ("main", "collection", None),
+         ("ablation", "pursuit", None), ("ablation", "collection", None),
+         ("variants", "rendezvous", None), ("sensitivity", "rendezvous", None),
+         *[("agents", t, n) for n in AGENT_COUNTS[:-1] for t in TASKS],
+         ("sensitivity", "pursuit", None), ("sensitivity", "collection", None),
+         *[("agents", t, AGENT_COUNTS[-1]) for t in TASKS],
+         ("fullbudget", "pursuit", None), ("fullbudget", "collection", None)]
+
+# The old setup's network inputs, kept so their runs resume and re-evaluate as trained
+OLD_NET = dict(LEGACY_DEFAULTS[2]["*"])
+OLD_X_SCALE = {"hepn": 0.02, "epn": 0.02, "hpn": 0.02}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,35 +88,22 @@ class Budget:
     early_steps: int          # the sensitivity study's early checkpoint
 
 
+def _check(study: str, task: str, scale: str) -> None:
+    for name, value, allowed in (("study", study, STUDIES), ("task", task, TASKS),
+                                 ("scale", scale, SCALES)):
+        if value not in allowed:
+            raise ValueError(f"invalid config: {name}={value!r}; allowed: {' | '.join(allowed)}")
+
+
 def budget(study: str, task: str, scale: str = "paper") -> Budget:
     """The env-step budget and seeds of ``study`` on ``task`` at ``scale``."""
-    if scale not in SCALES:
-        raise ValueError(f"invalid config: scale={scale!r}; allowed: {' | '.join(SCALES)}")
-    if task not in TASKS:
-        raise ValueError(f"invalid config: task={task!r}; allowed: {' | '.join(TASKS)}")
+    _check(study, task, scale)
     if scale == "tiny":
-        return Budget(total_steps=160, seeds=(0, 1), early_steps=80)
-    rendezvous = task == "rendezvous"
-    steps = 400_000 if rendezvous else 600_000
-    early = PAPER_CHECKPOINTS[task][0]
-    if study in ("main", "ablation", "behaviour", "transfer"):
-        return Budget(steps, (0, 1, 2, 3, 4) if rendezvous else (0, 1, 2), early)
-    if study == "sensitivity":
-        return Budget(steps, (0, 1, 2), early)
-    if study == "agents":         # half the main budget: 15 methods x N cells must fit
-        return Budget(steps // 2, (0, 1, 2), early)
+        return Budget(160, (0, 1), 80)
+    steps, seeds = BUDGETS[STUDIES[study]["budget"]][task]
     if study == "variants":
-        return Budget(steps, VARIANT_SEEDS, early)
-    if study == "fullbudget":      # the paper's convergence checkpoint (Rendezvous: main's 400k)
-        return Budget(steps if rendezvous else PAPER_CHECKPOINTS[task][1], (0, 1, 2), early)
-    raise ValueError(f"invalid config: study={study!r}; allowed: a training study")
-
-
-# These studies ran before the library's learning defaults changed; they keep that setup (the
-# MAPPO reference schedule, the original task rules, the unbounded log-std, unscaled inputs but
-# HEPN/EPN/HPN's x_scale = 1 / arena_size), so their runs resume and re-evaluate as trained.
-OLD_NET = dict(LEGACY_DEFAULTS[2]["*"])
-OLD_X_SCALE = {"hepn": 0.02, "epn": 0.02, "hpn": 0.02}
+        seeds = _S3
+    return Budget(steps, seeds, PAPER_CHECKPOINTS[task][0])
 
 
 def base_config(task: str, method: str, num_agents: int, total_steps: int,
@@ -121,8 +123,8 @@ def base_config(task: str, method: str, num_agents: int, total_steps: int,
 
 
 def base_hparams(**overrides) -> HParams:
-    return HParams(partition_coef=PARTITION_COEF, **{**REFERENCE_SCHEDULE["hparams"], **overrides}
-                   ).validate()
+    return HParams(**{"partition_coef": PARTITION_COEF, **REFERENCE_SCHEDULE["hparams"],
+                      **overrides}).validate()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +138,7 @@ class RunSpec:
     total_steps: int
     scale: str = "paper"
     coefs: tuple = ()             # non-empty: a partition-coefficient sweep (coefficient-major)
-    variant: str = ""             # non-empty: a named variant (study 'variants')
+    variant: str = ""             # non-empty: a named HEPN variant
     net: tuple = ()               # ((field, value), ...) network overrides of the variant
 
     @property
@@ -160,70 +162,53 @@ class RunSpec:
     def members(self):
         """[(seed, HParams)]: seeds, or coefficient-major seeds x coefficients for a sweep."""
         if not self.coefs:
-            hp = base_hparams()
-            return [(s, hp) for s in self.seeds]
-        return [(s, dataclasses.replace(base_hparams(), partition_coef=float(c)).validate())
-                for c in self.coefs for s in self.seeds]
+            return [(s, base_hparams()) for s in self.seeds]
+        return [(s, base_hparams(partition_coef=float(c))) for c in self.coefs for s in self.seeds]
 
     def directory(self, root: str) -> str:
         return os.path.join(root, "runs", self.run_id)
 
 
-def _spec(study, task, method, n, scale, coefs=(), seeds=None, variant=""):
-    b = budget(study, task, scale)
-    return RunSpec(task=task, method=ALIASES.get(method, method), num_agents=n,
-                   seeds=tuple(seeds) if seeds is not None else b.seeds,
-                   total_steps=b.total_steps, scale=scale, coefs=tuple(coefs), variant=variant,
-                   net=VARIANTS[variant] if variant else ())
-
-
-# At N = 30 the EGN edge tensors (N x N per graph) of 3 vmapped seeds need ~20 GB in one
-# program (measured 3.8 GB for 5 seeds at N = 10); such runs train one seed per program.
-SPLIT_SEEDS_FROM_N = 30
-
-
-def _n(n: int, scale: str) -> int:
+def n_at(n: int, scale: str) -> int:
     """Tiny scale keeps N small (compile and run time) but distinct per count."""
     return n if scale == "paper" else {5: 4, 10: 5, 15: 6, 20: 7, 30: 8, 50: 9}.get(n, n)
 
 
-def runs_for(study: str, tasks=TASKS, scale: str = "paper") -> list[tuple[str, RunSpec]]:
-    """[(row label, RunSpec)] the training part of ``study`` needs, in run order."""
+def runs_for(study: str, tasks=TASKS, scale: str = "paper", counts=None) -> list[tuple[str, RunSpec]]:
+    """[(row label, RunSpec)] of ``study`` on ``tasks``, every task at one N before the next."""
+    if study not in STUDIES:
+        _check(study, TASKS[0], scale)
+    s = STUDIES[study]
     out = []
-    for task in tasks:
-        if study == "main":
-            out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in MAIN_METHODS]
-        elif study == "ablation":
-            out += [(m, _spec("ablation", task, m, _n(10, scale), scale)) for m in ABLATION_METHODS]
-        elif study == "sensitivity":
-            out.append(("hepn", _spec("sensitivity", task, "hepn", _n(10, scale), scale, COEFS)))
-        elif study == "agents":
-            pass
-        elif study == "variants":
-            out += [(v, _spec("variants", task, "hepn", _n(10, scale), scale, variant=v))
-                    for v in VARIANTS]
-        elif study == "fullbudget":
-            if task in FULLBUDGET_TASKS:
-                out += [(m, _spec("fullbudget", task, m, _n(10, scale), scale))
-                        for m in FULLBUDGET_METHODS]
-        elif study in ("behaviour",):
-            out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in MAIN_METHODS]
-        elif study == "transfer":
-            out += [(m, _spec("main", task, m, _n(10, scale), scale)) for m in TRANSFER_METHODS]
-        else:
-            raise ValueError(f"invalid config: study={study!r}; allowed: main | ablation | "
-                             "sensitivity | agents | behaviour | transfer | variants | fullbudget")
-    if study == "agents":        # every task at one N before the next N: N = 30 runs come last
-        for n in AGENT_COUNTS:
-            for task in tasks:
-                for m in MAIN_METHODS:
-                    if n >= SPLIT_SEEDS_FROM_N:
-                        out += [(m, _spec("agents", task, m, _n(n, scale), scale, seeds=(s,)))
-                                for s in budget("agents", task, scale).seeds]
-                    else:
-                        out.append((m, _spec("agents", task, m, _n(n, scale), scale)))
+    for n in counts or s["counts"]:
+        for task in (t for t in tasks if t in s.get("on", TASKS)):
+            b = budget(study, task, scale)
+            for m in s["methods"]:
+                for variant in s.get("variants", ("",)):
+                    seeds = [(x,) for x in b.seeds] if n >= SPLIT_SEEDS_FROM_N else [b.seeds]
+                    out += [(variant or m, RunSpec(
+                        task, ALIASES.get(m, m), n_at(n, scale), sd, b.total_steps, scale,
+                        s.get("coefs", ()), variant, VARIANTS.get(variant, ()))) for sd in seeds]
+    return out
+
+
+def default_tasks(study: str) -> list[str]:
+    return list(STUDIES.get(study, {}).get("tasks", TASKS))
+
+
+def queue(study: str = "all", tasks=TASKS, scale: str = "paper") -> list[tuple[str, RunSpec]]:
+    """[(study, RunSpec)]: the distinct runs of ``study`` ('all': every study, ``ORDER``) on
+    ``tasks``, each once, where it is first needed."""
+    stages = ([(s, t, n) for s, t, n in ORDER if t in tasks] if study == "all"
+              else [(study, None, None)])
+    out, seen = [], set()
+    for s, task, n in stages:
+        for _, spec in runs_for(s, [task] if task else tasks, scale, (n,) if n else None):
+            if spec.run_id not in seen:
+                seen.add(spec.run_id)
+                out.append((s, spec))
     return out
 
 
 def transfer_counts(scale: str) -> tuple:
-    return tuple(_n(n, scale) for n in TRANSFER_COUNTS)
+    return tuple(n_at(n, scale) for n in TRANSFER_COUNTS)

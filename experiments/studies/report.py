@@ -1,49 +1,113 @@
-"""Tables, CSVs and figures of the training studies (main, ablation, sensitivity, agents).
+"""Every table and figure of the old-setup studies, and their part of ``RESULTS.md``.
 
-Each ``report_<study>(root, tasks, scale)`` reads whatever the run store holds right now (complete
-or partial runs) and rewrites ``<root>/<study>/``; it never trains. Behaviour and transfer, which
-evaluate policies, are in :mod:`studies.evalreport`.
+:func:`write` reads what the run store holds now (finished or partial runs, cached evaluations),
+rewrites ``<root>/<study>/`` for every study and splices the generated text into RESULTS.md below
+``HEADING``; everything above it is left as it is. It trains nothing; it evaluates (once, cached)
+the finished main runs that the behaviour and transfer studies have no cached evaluation of.
+
+Measures: training return at an update = the mean over the 16 envs of the return of the last
+finished 200-step episode; converged return of a seed = the mean training return over the last
+10% of its updates (the paper's "average convergence reward"); return at a checkpoint of S env
+steps = the mean over the 5 updates ending at the last update with env_steps <= S; final eval =
+the trainer's last deterministic (mean-action) ``eval_return``; curves = a per-seed 5-update
+moving average, then mean +- one std over seeds. Std is over seeds (ddof 0). Runs short of their
+budget are used as they are and flagged partial.
 """
 from __future__ import annotations
 
-import csv
 import json
+import math
 import os
 
 import numpy as np
+import pandas as pd
 
-from studies import analysis as an
+from studies import evaluate as ev
 from studies import execute, paper, plan
 
+HEADING = "# The old setup: the studies below"
+FINAL_FRACTION, SMOOTH, WINDOW = 0.1, 5, 5
+TRAINED = ("main", "ablation", "sensitivity", "agents", "variants", "fullbudget")
+NAMES, TASK = paper.METHOD_NAMES, paper.TASK_NAMES
 
-def _run_rows(spec, root):
-    d = spec.directory(root)
-    return (an.read_jsonl(os.path.join(d, "metrics.jsonl")),
-            an.read_jsonl(os.path.join(d, "eval.jsonl")))
+
+# ----- measures -----------------------------------------------------------------------------
+def _window(total_updates: int) -> int:
+    return max(1, int(math.ceil(FINAL_FRACTION * total_updates)))
 
 
-def run_summary(spec, root) -> dict:
-    """Per-member converged/AUC/final-eval numbers of one run, plus its status."""
-    rows, evals = _run_rows(spec, root)
-    st = execute.status(spec, root)
-    cfg = spec.config()
-    total_updates = cfg.num_updates
-    out = {"status": st, "members": {}}
-    series = an.member_series(rows)
-    ev = an.member_series(evals, "eval_return")
-    caps = an.member_series(rows, "env/captures")        # Pursuit only: captures per env step
-    episodes = an.member_series(rows, "episodes_done")
-    for m, (x, y, seed, coef) in series.items():
-        e = ev.get(m)
-        rate = (an.tail_ratio(caps[m][1] * cfg.batch_steps, episodes[m][1], total_updates)
-                if m in caps and m in episodes else float("nan"))
-        out["members"][m] = {
-            "seed": seed, "coef": coef, "env_steps": float(x[-1]) if x.size else 0.0,
-            "converged": an.converged(y, total_updates),
-            "auc": float(np.nanmean(y)) if np.isfinite(y).any() else float("nan"),
-            "final_eval": float(e[1][-1]) if e is not None and e[1].size else float("nan"),
-            "capture_rate": rate,
-            "x": x, "y": y}
+def converged(y: np.ndarray, total_updates: int) -> float:
+    """Mean over the last FINAL_FRACTION of the budget's updates (NaN-aware)."""
+    tail = y[-_window(total_updates):]
+    return float(np.mean(tail[np.isfinite(tail)])) if np.isfinite(tail).any() else float("nan")
+
+
+def tail_ratio(num: np.ndarray, den: np.ndarray, total_updates: int) -> float:
+    """sum(num) / sum(den) over the window of :func:`converged`; NaN when nothing counted."""
+    k = _window(total_updates)
+    n, d = num[-k:], den[-k:]
+    ok = np.isfinite(n) & np.isfinite(d)
+    return float(np.sum(n[ok]) / np.sum(d[ok])) if np.sum(d[ok]) > 0 else float("nan")
+
+
+def at_steps(x: np.ndarray, y: np.ndarray, steps: float) -> float:
+    """Mean of the WINDOW updates up to ``steps`` env steps; NaN until the run reaches it."""
+    idx = np.nonzero(x <= steps)[0]
+    if not idx.size or x[-1] < steps:
+        return float("nan")
+    w = y[max(0, idx[-1] - WINDOW + 1): idx[-1] + 1]
+    return float(np.mean(w[np.isfinite(w)])) if np.isfinite(w).any() else float("nan")
+
+
+def smooth(y: np.ndarray, k: int = SMOOTH) -> np.ndarray:
+    return pd.Series(y, dtype=float).rolling(k, min_periods=1).mean().to_numpy()
+
+
+def mean_std(values) -> tuple[float, float, int]:
+    v = pd.Series(values, dtype=float).dropna()
+    return (float(v.mean()), float(v.std(ddof=0)), len(v)) if len(v) else (np.nan, np.nan, 0)
+
+
+def fmt(mean: float, std: float | None = None, digits: int = 2) -> str:
+    if mean != mean:
+        return "n/a"
+    return f"{mean:.{digits}f}" if std is None or std != std else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def markdown(header: list, rows: list) -> str:
+    lines = ["| " + " | ".join(map(str, header)) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows]) + "\n"
+
+
+# ----- runs -> members ------------------------------------------------------------------------
+def _rows(run_dir: str, name: str) -> pd.DataFrame:
+    path = os.path.join(run_dir, name)
+    if os.path.exists(path + ".csv"):
+        return pd.read_csv(path + ".csv")
+    if os.path.exists(path + ".jsonl") and os.path.getsize(path + ".jsonl"):
+        return pd.read_json(path + ".jsonl", lines=True)
+    return pd.DataFrame(columns=["member", "update", "env_steps", "seed"])
+
+
+def run_summary(spec, root: str) -> dict:
+    """{'status': execute.status, 'members': {member: seed, coef, converged, auc, final_eval,
+    capture_rate, env_steps, x, y}} of one run folder."""
+    d, cfg = spec.directory(root), spec.config()
+    rows, evals = _rows(d, "metrics"), _rows(d, "eval")
+    out = {"status": execute.status(spec, root), "members": {}}
+    for m, g in rows.sort_values("update").groupby("member"):
+        x, y = g["env_steps"].to_numpy(float), g["episode_return"].to_numpy(float)
+        e = evals[evals["member"] == m].sort_values("update")["eval_return"] \
+            if "eval_return" in evals else pd.Series(dtype=float)
+        rate = (tail_ratio(g["env/captures"].to_numpy(float) * cfg.batch_steps,
+                           g["episodes_done"].to_numpy(float), cfg.num_updates)
+                if "env/captures" in g and "episodes_done" in g else float("nan"))
+        coef = g["partition_coef"].iloc[0] if "partition_coef" in g else None
+        out["members"][m] = {"seed": int(g["seed"].iloc[0]), "coef": coef, "x": x, "y": y,
+                             "env_steps": float(x[-1]), "converged": converged(y, cfg.num_updates),
+                             "auc": float(np.nanmean(y)) if np.isfinite(y).any() else np.nan,
+                             "final_eval": float(e.iloc[-1]) if len(e) else np.nan,
+                             "capture_rate": rate}
     return out
 
 
@@ -74,411 +138,558 @@ def merge_status(states: list[dict]) -> dict:
 
 
 def merged_members(runs: list[tuple[dict, dict]]) -> dict:
-    """Members of a cell that merges one-seed runs, given as (status, members) pairs.
-
-    Once any seed is done, the cell averages the done seeds only: a run stopped half-way has a
-    lower return than a converged one, and mixing the two would move the mean with the queue.
-    Until then it shows the progress of the unfinished runs.
-    """
+    """Members of a cell of (status, members) runs: once any is done, the done ones only (a run
+    stopped half-way would move the mean with the queue); until then every run's progress."""
     done = [mems for st, mems in runs if st["state"] == "done"]
     chosen = done if done else [mems for _, mems in runs]
     return {i: m for i, m in enumerate(m for mems in chosen for m in mems.values())}
 
 
-def _group_cell(runs: list[tuple[dict, dict]], key: str = "converged", scale: float = 1.0):
-    """:func:`_cell` of a cell merged from (status, members) pairs of one-seed runs."""
-    members = {i: {key: scale * m[key]} for i, m in merged_members(runs).items()}
-    return _cell({"members": members, "status": merge_status([st for st, _ in runs])}, key)
+def group(summaries: list[dict]) -> dict:
+    """One summary of several runs (a cell merged from one-seed runs)."""
+    if len(summaries) == 1:
+        return summaries[0]
+    return {"status": merge_status([s["status"] for s in summaries]),
+            "members": merged_members([(s["status"], s["members"]) for s in summaries])}
 
 
-def _cell(summary: dict, key: str = "converged", digits: int = 1) -> tuple[str, float, float, int]:
-    vals = [m[key] for m in summary["members"].values()]
-    mean, std, n = an.mean_std(vals)
+def _cell(summary: dict, key: str = "converged", digits: int = 1, scale: float = 1.0):
+    """(text, mean, std, n) of ``key`` over the members, flagged with the run's status."""
+    mean, std, n = mean_std([scale * m[key] for m in summary["members"].values()])
     if n == 0:
         return ("FAILED" if summary["status"]["state"] == "failed" else "not run"), mean, std, 0
-    return f"{an.fmt(mean, std, digits)} (n={n}){_flag(summary['status'])}", mean, std, n
+    return f"{fmt(mean, std, digits)} (n={n}){_flag(summary['status'])}", mean, std, n
 
 
-def _curves(summaries: dict, key: str = "y", label_by_coef: bool = False) -> dict:
-    curves = {}
+def member_frame(cells: dict, names=("task", "method")) -> pd.DataFrame:
+    """One row per member of {key tuple: summary}; the key's parts become the ``names`` columns."""
+    return pd.DataFrame([{**dict(zip(names, k)), **{c: v for c, v in m.items() if c not in "xy"},
+                          "state": s["status"]["state"]}
+                         for k, s in cells.items() for m in s["members"].values()])
+
+
+# ----- figures --------------------------------------------------------------------------------
+def _curves(summaries: dict, by_coef: bool = False) -> dict:
+    out = {}
     for label, s in summaries.items():
         for m in s["members"].values():
-            name = f"beta={m['coef']:g}" if label_by_coef else label
-            y = an.smooth(m[key]) if key == "y" else m[key]
-            curves.setdefault(name, {})[m["seed"]] = (m["x"], y)
-    return curves
+            out.setdefault(f"beta={m['coef']:g}" if by_coef else label, {})[m["seed"]] = \
+                (m["x"], smooth(m["y"]))
+    return out
 
 
-def _plot(curves, path, title, ylabel="training return (5-update moving average)",
-          references=None):
+def _plot(curves, path, title, ylabel="training return (5-update moving average)", refs=None):
     from hepn_jax.train import plots
     if curves:
-        plots.plot_curves(curves, path, title=title, ylabel=ylabel, references=references)
+        plots.plot_curves(curves, path, title=title, ylabel=ylabel, references=refs)
 
 
-def reference_returns(root, task) -> dict:
-    """{label: eval return} of the references study's policies on ``task`` (empty if not run)."""
+def _chart(path, means: pd.DataFrame, stds: pd.DataFrame, title, ylabel, kind="bar"):
+    """Grouped bars (or lines) of ``means`` (index = x, columns = series) with std error bars."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from hepn_jax.train.plots import save_figure
+    if means.isna().all().all():
+        return
+    fig, ax = plt.subplots(figsize=(max(4.8, 0.5 * means.size), 3.6), dpi=120)
+    means.plot(kind=kind, yerr=stds.fillna(0.0), ax=ax, capsize=2, rot=0,
+               **({"marker": "o"} if kind == "line" else {}))
+    save_figure(fig, ax, path, title=title, xlabel=means.index.name, ylabel=ylabel,
+                grid_axis="y", legend_size=7)
+
+
+def _refs(root, task) -> dict:
     path = os.path.join(root, "references", "references.csv")
     if not os.path.exists(path):
         return {}
-    with open(path) as f:
-        return {f"{r['policy']} policy (references)": float(r["eval_return"])
-                for r in csv.DictReader(f) if r["task"] == task}
+    df = pd.read_csv(path)
+    return {f"{r.policy} policy (references)": r.eval_return
+            for r in df[df.task == task].itertuples()}
 
 
-def _curve_rows(task, label, spec, summary, rows_eval):
-    out = []
-    for m in summary["members"].values():
-        for x, y in zip(m["x"], m["y"]):
-            out.append({"task": task, "method": label, "num_agents": spec.num_agents,
-                        "seed": m["seed"], "partition_coef": m["coef"], "env_steps": int(x),
-                        "episode_return": y})
-    return out
+def _write(base: str, name: str, title: str, intro: str, body: str) -> None:
+    os.makedirs(base, exist_ok=True)
+    with open(os.path.join(base, name), "w") as f:
+        f.write(f"# {title}\n\n" + (f"{intro}\n\n" if intro else "") + body)
 
 
-def write_protocol(study: str, root: str, tasks, scale: str) -> str:
-    """protocol.md: budget, seeds, schedule and hyper-parameters shared by every method."""
-    lines = [f"# Protocol of study `{study}` (scale `{scale}`)\n",
-             "Every method of this study gets the identical TrainConfig schedule and HParams "
-             "below (only `method`, `num_agents` and `net` differ: `net` is shown for the "
-             "first method listed, and the others keep their defaults except where "
-             "`plan.STUDY_NET` pins a setting); no method was tuned.\n"]
-    seen = set()
-    for _label, spec in plan.runs_for(study, tasks, scale):
+def _csv(base: str, name: str, df: pd.DataFrame) -> None:
+    os.makedirs(base, exist_ok=True)
+    df.to_csv(os.path.join(base, name), index=False)
+
+
+# ----- the studies ----------------------------------------------------------------------------
+def report_training(root: str, tasks, scale: str) -> None:
+    """main (Fig. 3), ablation (Table 1), sensitivity (Fig. 5), agents (Table 2), variants and
+    fullbudget, from one summary per run."""
+    runs = {s.run_id: run_summary(s, root) for _, s in plan.queue("all", tasks, scale)}
+
+    def cells(study, key=lambda label, s: (s.task, label)):
+        out = {}
+        for label, s in plan.runs_for(study, tasks, scale):
+            out.setdefault(key(label, s), []).append(runs[s.run_id])
+        return {k: group(v) for k, v in out.items()}
+
+    main = cells("main")
+    base = os.path.join(root, "main")
+    rows = [[NAMES[m]] + [_cell(main[t, m])[0] for t in tasks] +
+            [_cell(main[t, m], "auc")[0] for t in tasks] for m in plan.MAIN_METHODS]
+    _write(base, "table.md", "Main comparison (paper Fig. 3), N = 10", "converged = mean "
+           "training return over the last 10% of updates; mean over run = area under the "
+           "learning curve divided by its length (higher = faster). Mean ± std over seeds.",
+           markdown(["method"] + [f"{TASK[t]} converged" for t in tasks] +
+                    [f"{TASK[t]} mean over run" for t in tasks], rows))
+    _csv(base, "final_returns.csv", member_frame(main))
+    for t in tasks:
+        at = {NAMES[m]: main[t, m] for m in plan.MAIN_METHODS}
+        _plot(_curves(at), os.path.join(base, f"fig3_{t}.png"), f"{TASK[t]}, N = 10 (Fig. 3)")
+        evals = {}
+        for m, s in plan.runs_for("main", [t], scale):
+            df = _rows(s.directory(root), "eval")
+            for seed, g in (df.groupby("seed") if "eval_return" in df else []):
+                evals.setdefault(NAMES[m], {})[seed] = (g.env_steps.to_numpy(float),
+                                                       g.eval_return.to_numpy(float))
+        _plot(evals, os.path.join(base, f"fig3_{t}_eval.png"),
+              f"{TASK[t]}: deterministic evaluation", "eval return (mean action)", _refs(root, t))
+
+    abl, base = cells("ablation"), os.path.join(root, "ablation")
+    rows = [[NAMES[m]] + [f"{_cell(abl[t, m])[0]} / paper "
+                          f"{paper.TABLE1[m][paper.TASK_INDEX[t]]}" for t in tasks]
+            for m in plan.ABLATION_METHODS]
+    _write(base, "table1.md", "Ablation (paper Table 1): converged return, ours / paper",
+           "GPN is the GraphSAGE run of the main study (as in the paper).",
+           markdown(["model"] + [TASK[t] for t in tasks], rows))
+    _csv(base, "table1.csv", member_frame(abl))
+    for t in tasks:
+        stats = [(NAMES[m], *_cell(abl[t, m])[1:3]) for m in plan.ABLATION_METHODS]
+        df = pd.DataFrame(stats, columns=["model", "mean", "std"]).set_index("model")
+        _chart(os.path.join(base, f"table1_{t}.png"), df[["mean"]].T.rename(index={"mean": TASK[t]}),
+               df[["std"]].T.rename(index={"std": TASK[t]}), f"Ablation: {TASK[t]}",
+               "converged return")
+
+    base, table, frames = os.path.join(root, "sensitivity"), [], []
+    for _, spec in plan.runs_for("sensitivity", tasks, scale):
+        s, early = runs[spec.run_id], plan.budget("sensitivity", spec.task, scale).early_steps
+        df = pd.DataFrame([{"task": spec.task, "partition_coef": m["coef"], "seed": m["seed"],
+                            "early_steps": early, "early_return": at_steps(m["x"], m["y"], early),
+                            "final_steps": int(m["env_steps"]), "converged_return": m["converged"],
+                            "state": s["status"]["state"]} for m in s["members"].values()],
+                          columns=["task", "partition_coef", "seed", "early_steps",
+                                   "early_return", "final_steps", "converged_return", "state"])
+        frames.append(df)
+        by = df.groupby("partition_coef")
+        stats = pd.DataFrame({f"early ({early / 1000:.0f}k)": by.early_return.mean(),
+                              f"final ({spec.total_steps / 1000:.0f}k)": by.converged_return.mean()})
+        spread = pd.DataFrame({c: g.std(ddof=0) for c, g in
+                               zip(stats.columns, (by.early_return, by.converged_return))})
+        stats.index = spread.index = pd.Index([f"{c:g}" for c in stats.index],
+                                              name="partition-loss coefficient")
+        _chart(os.path.join(base, f"fig5_{spec.task}.png"), stats, spread,
+               f"{TASK[spec.task]}: partition-loss coefficient (Fig. 5)", "training return", "line")
+        _plot(_curves({"hepn": s}, by_coef=True), os.path.join(base, f"curves_{spec.task}.png"),
+              f"{TASK[spec.task]}: HEPN sweep")
+        done = s["status"]["env_steps"]
+        for c in spec.coefs:
+            g = df[df.partition_coef == c]
+            e = (fmt(*mean_std(g.early_return)[:2], 1) if done >= early
+                 else f"not reached yet ({done / 1000:.0f}k)")
+            table.append([TASK[spec.task], f"{c:g}", e,
+                          fmt(*mean_std(g.converged_return)[:2], 1) + _flag(s["status"])])
+    _csv(base, "sensitivity.csv", pd.concat(frames) if frames else pd.DataFrame())
+    _write(base, "fig5.md", "Partition-loss sensitivity (paper Fig. 5)", "One vmapped HEPN "
+           "sweep per task (coefficients x seeds in one program). Early = mean training return "
+           "over the 5 updates up to the early checkpoint; final = converged return.",
+           markdown(["task", "coefficient", "early", "final"], table))
+
+    agents = cells("agents", lambda label, s: (s.task, s.num_agents, label))
+    base, counts = os.path.join(root, "agents"), sorted({k[1] for k in agents})
+    rows, caps = [], []
+    for t in tasks:
+        means, stds = {}, {}
+        for n, paper_n in zip(counts, plan.AGENT_COUNTS):
+            ref = paper.TABLE2[(t, paper_n)]
+            got = [_cell(agents[t, n, m]) for m in plan.MAIN_METHODS]
+            rows.append([TASK[t], n] + [f"{g[0]} / paper {r}" for g, r in zip(got, ref)])
+            means[f"N={n}"], stds[f"N={n}"] = [g[1] for g in got], [g[2] for g in got]
+            if t == "pursuit":
+                caps.append([n] + [_cell(agents[t, n, m], "capture_rate", scale=100.0)[0]
+                                   for m in plan.MAIN_METHODS])
+        names = [NAMES[m] for m in plan.MAIN_METHODS]
+        _chart(os.path.join(base, f"table2_{t}.png"), pd.DataFrame(means, index=names).T,
+               pd.DataFrame(stds, index=names).T,
+               f"{TASK[t]}: number of agents (Table 2)", "converged return")
+    _write(base, "table2.md", "Number of agents (paper Table 2): converged return, ours / paper",
+           "", markdown(["task", "N"] + [NAMES[m] for m in plan.MAIN_METHODS], rows))
+    _csv(base, "table2.csv", member_frame(agents, ("task", "num_agents", "method")))
+    if caps:
+        _write(base, "captures_pursuit.md", "Pursuit: % of finished episodes that end in a "
+               "capture (last 10% of updates)", "Training episodes of the agent-count runs; mean "
+               "± std over seeds. The paper reports no capture rate.",
+               markdown(["N"] + [NAMES[m] for m in plan.MAIN_METHODS], caps))
+
+    base, rows, curves = os.path.join(root, "variants"), [], {}
+    for t in [t for t in tasks if t in plan.default_tasks("variants")]:
+        hepn = main[t, "hepn"]
+        seeds = set(plan.budget("variants", t, scale).seeds)
+        ref = {**hepn, "members": {k: m for k, m in hepn["members"].items() if m["seed"] in seeds}}
+        at = {"HEPN (main run)": (ref, "defaults")}
+        for name, spec in plan.runs_for("variants", [t], scale):
+            at[f"HEPN {name}"] = (runs[spec.run_id], ", ".join(f"{k}={v}" for k, v in spec.net))
+        rows += [[TASK[t], label, net, _cell(s)[0], _cell(s, "auc")[0], _cell(s, "final_eval")[0]]
+                 for label, (s, net) in at.items()]
+        _plot(_curves({k: s for k, (s, _) in at.items()}), os.path.join(base, f"curves_{t}.png"),
+              f"{TASK[t]}: HEPN variants (seeds {sorted(seeds)})")
+        curves.update({(t, k): s for k, (s, _) in at.items()})
+    _csv(base, "variants.csv", member_frame(curves, ("task", "variant")))
+    _write(base, "table.md", "HEPN variants (beyond the paper)", "Each variant changes only the "
+           "network settings shown, with the main study's budget, schedule and hyper-parameters, "
+           "on the seeds listed; 'HEPN (main run)' is the same seeds of the main comparison's "
+           "HEPN run.", markdown(["task", "variant", "net overrides", "converged",
+                                  "mean over run", "final eval"], rows))
+
+    full, base, rows = cells("fullbudget"), os.path.join(root, "fullbudget"), []
+    for t in [t for t in tasks if t in plan.FULLBUDGET_TASKS]:
+        at = {}
+        for m in plan.FULLBUDGET_METHODS:
+            f, short = full[t, m], main[t, m]
+            spec = dict(plan.runs_for("fullbudget", [t], scale))[m]
+            timing = execute._read(os.path.join(spec.directory(root), "timing.json"),
+                                   {"sessions": []})["sessions"]
+            value = paper.TABLE1.get(m)
+            rows.append([TASK[t], NAMES[m], _cell(f)[0], _cell(f, "final_eval")[0],
+                         _cell(short)[0], _cell(short, "final_eval")[0],
+                         f"{value[paper.TASK_INDEX[t]]:g}" if value else "Fig. 3 only",
+                         ", ".join(sorted({s.get("device", "?") for s in timing})) or "not run"])
+            at[f"{NAMES[m]}, {spec.total_steps / 1e6:.1f}M"], at[f"{NAMES[m]}, main run"] = f, short
+        _plot(_curves(at), os.path.join(base, f"curves_{t}.png"),
+              f"{TASK[t]}, N = 10: the paper's full budget")
+    _csv(base, "fullbudget.csv", member_frame(full))
+    _write(base, "table.md", "The paper's full budget (beyond the studies' CPU budgets)", "HEPN "
+           "and the MLP trained to the paper's 2.1M env steps with the main study's schedule, "
+           "hyper-parameters, network settings and seeds; the main runs (600k) of the same methods "
+           "beside them. final eval = deterministic evaluation at the last checkpoint; device = "
+           "where each run trained.", markdown(["task", "method", "converged (full)",
+                                                "final eval (full)", "converged (main, 600k)",
+                                                "final eval (main, 600k)",
+                                                "paper (Table 1, converged)", "device"], rows))
+
+
+def _columns(task: str, scale: str) -> list[tuple[str, str]]:
+    cols = ev.BEHAVIOUR_COLUMNS[task]
+    if scale == "paper" or task == "pursuit":
+        return cols
+    return [(name, key.replace("@100", "@10").replace("@200", "@20").replace("@50", "@5"))
+            for name, key in cols]
+
+
+def evaluations(study: str, root: str, tasks, scale: str, counts=(None,)):
+    """(one row per member and N evaluated, {(task, method): why missing}, evaluation seconds)
+    of the main runs that ``study`` evaluates; each evaluation is cached in ``<study>/evals/``."""
+    length, steps, episodes = ev.protocol(scale)
+    rows, missing, spent = [], {}, 0.0
+    for m, spec in plan.runs_for(study, tasks, scale):
+        state, d = execute.status(spec, root)["state"], spec.directory(root)
+        fp = ev.actors_fingerprint(d)
+        for n in counts:
+            path = os.path.join(root, study, "evals", spec.run_id + (f"-N{n}.json" if n else ".json"))
+            if state != "done" or (fp is None and not os.path.exists(path)):
+                missing[spec.task, m] = "FAILED" if state == "failed" else "not run"
+                continue
+            got, dt, new = ev.cached(path, lambda n=n: ev.evaluate_run(d, n, episodes, length,
+                                                                       steps), fp)
+            if new:
+                execute.log(None, f"{study}: evaluated {spec.run_id} at N={n} in {dt:.0f}s")
+            spent += dt
+            rows += [{"task": spec.task, "method": m, "trained_n": spec.num_agents,
+                      "eval_n": r["num_agents"], "seed": r["seed"], "eval_return": r["eval_return"],
+                      **{name: r.get(key, np.nan) for name, key in _columns(spec.task, scale)},
+                      **({"captured": r.get(ev.CAPTURE_KEY, np.nan)} if spec.task == "pursuit"
+                         else {})} for r in got]
+    return pd.DataFrame(rows), missing, spent
+
+
+def _captures(g: pd.DataFrame) -> list[str]:
+    mean, std, n = mean_std(100.0 * g.captured)
+    return [f"{fmt(mean, std, 1)} (n={n})", ", ".join(fmt(p, digits=1) for p in 100.0 * g.captured)]
+
+
+def behaviour(root: str, tasks, scale: str) -> float:
+    """Table 3 and Pursuit's capture share; returns the seconds of every cached evaluation."""
+    base, (length, _, episodes) = os.path.join(root, "behaviour"), ev.protocol(scale)
+    df, missing, spent = evaluations("behaviour", root, tasks, scale)
+    _csv(base, "table3.csv", df.drop(columns=["trained_n", "eval_n"], errors="ignore"))
+    table, caps = [], []
+    for m in plan.MAIN_METHODS:
+        row = [NAMES[m]]
+        for t in tasks:
+            g = df[(df.task == t) & (df.method == m)] if len(df) else df
+            for i, (name, _) in enumerate(_columns(t, scale)):
+                ours = fmt(*mean_std(g[name])[:2], 1) if len(g) else missing.get((t, m), "not run")
+                row.append(f"{ours} / paper {paper.TABLE3[m][t][i]}")
+            if t == "pursuit":
+                caps.append([NAMES[m]] + (_captures(g) if len(g) else [missing[t, m], ""]))
+        table.append(row)
+    _write(base, "table3.md", "Behaviour analysis (paper Table 3), ours / paper", "Deterministic "
+           f"(mean-action) policies of the main study, {episodes} episodes of {length} steps per "
+           "seed, mean ± std over seeds. Rendezvous: sum of pairwise distances at the step; "
+           "Pursuit: time averages of the nearest / farthest / mean pursuer-to-evader distance; "
+           "Collection: mean agent-to-nearest-pool distance at the step.",
+           markdown(["model"] + [f"{TASK[t]} {n}" for t in tasks for n, _ in _columns(t, scale)],
+                    table))
+    if caps:
+        _write(base, "captures_pursuit.md", f"Pursuit: % of the {length}-step evaluation episodes "
+               f"that end in a capture", f"The episodes of Table 3 ({episodes} per seed, mean "
+               "action); mean ± std over seeds, then each seed. The paper reports no capture rate.",
+               markdown(["model", "captured", "per seed"], caps))
+    for t in tasks:
+        g = df[df.task == t] if len(df) else df
+        if len(g):
+            cols = [n for n, _ in _columns(t, scale)]
+            by = g.groupby("method", sort=False)[cols]
+            _chart(os.path.join(base, f"table3_{t}.png"), by.mean().rename(index=NAMES).T,
+                   by.std(ddof=0).rename(index=NAMES).T, f"{TASK[t]}: behaviour (Table 3)",
+                   "distance")
+    return spent
+
+
+def transfer(root: str, tasks, scale: str) -> float:
+    """HEPN and GraphSAGE trained at N = 10, evaluated zero-shot at every TRANSFER_COUNTS N."""
+    base, (length, _, episodes) = os.path.join(root, "transfer"), ev.protocol(scale)
+    counts = plan.transfer_counts(scale)
+    df, missing, spent = evaluations("transfer", root, tasks, scale, counts)
+    _csv(base, "transfer.csv", df)
+    table, caps = [], []
+    for t in tasks:
+        means, stds = {}, {}
+        for m in plan.TRANSFER_METHODS:
+            g = df[(df.task == t) & (df.method == m)] if len(df) else df
+            if not len(g):
+                table.append([TASK[t], NAMES[m]] + [missing.get((t, m), "not run")] * len(counts))
+                continue
+            by = g.groupby("eval_n").eval_return
+            means[NAMES[m]], stds[NAMES[m]] = by.mean(), by.std(ddof=0)
+            table.append([TASK[t], NAMES[m]] + [fmt(means[NAMES[m]][n], stds[NAMES[m]][n], 1)
+                                                for n in counts])
+            if t == "pursuit":
+                caps.append([NAMES[m]] + [_captures(g[g.eval_n == n])[0] for n in counts])
+        if means:
+            mean, std = pd.DataFrame(means), pd.DataFrame(stds)
+            mean.index.name = "agents at evaluation"
+            _chart(os.path.join(base, f"transfer_{t}.png"), mean, std, f"{TASK[t]}: trained at "
+                   f"N={counts[1]}, zero-shot", "eval return (200 steps, mean action)", "line")
+    extra = (f"\nPursuit: % of the same episodes that end in a capture within {length} steps, "
+             "mean ± std over seeds.\n\n" + markdown(["method"] + [f"N={n}" for n in counts], caps)
+             if caps else "")
+    _write(base, "transfer.md", "Zero-shot transfer across team size (beyond the paper)",
+           f"Policies trained at N = {counts[1]} (main study), evaluated deterministically at other "
+           f"N without retraining: return of the first 200 steps of {episodes} episodes per seed, "
+           "mean ± std over seeds.",
+           markdown(["task", "method"] + [f"N={n}" for n in counts], table) + extra)
+    return spent
+
+
+def episode_gifs(root: str, tasks, scale: str) -> None:
+    """One GIF of HEPN (seed 0, deterministic) per task, once its main run is finished."""
+    for t in tasks:
+        spec = dict(plan.runs_for("main", [t], scale))["hepn"]
+        path = os.path.join(root, "main", f"episode_{t}_hepn.gif")
+        if not os.path.exists(path) and execute.status(spec, root)["state"] == "done" \
+                and ev.actors_fingerprint(spec.directory(root)):
+            ev.render_episode(spec.directory(root), path, steps=ev.protocol(scale)[0])
+
+
+def references(root: str, tasks) -> None:
+    """No action and the scripted controllers under the evaluation protocol (a minute)."""
+    df = pd.DataFrame([ev.reference(t, p) for t in tasks for p in ("zero", "scripted")])
+    os.makedirs(os.path.join(root, "references"), exist_ok=True)
+    df.to_csv(os.path.join(root, "references", "references.csv"), index=False)
+
+
+def _references_md(root: str) -> None:
+    path = os.path.join(root, "references", "references.csv")
+    if not os.path.exists(path):
+        return
+    rows = []
+    for r in pd.read_csv(path).to_dict("records"):
+        cols = ", ".join(f"{n} {r[k]:.1f}" for n, k in ev.BEHAVIOUR_COLUMNS[r["task"]])
+        extra = f", captures {r[ev.CAPTURE_KEY]:.2f}" if r["task"] == "pursuit" else ""
+        rows.append([r["task"], r["policy"], f"{r['eval_return']:.1f}", cols + extra])
+    _write(os.path.dirname(path), "table.md", "Reference policies (N = 10, the behaviour study's "
+           "evaluation protocol)", markdown(["task", "policy", "eval return", "behaviour metrics"],
+                                            rows), "zero: no action (what an untrained MAPPO actor "
+           "does in a deterministic evaluation). scripted: `hepn_jax.envs.scripted` (Rendezvous PD "
+           "consensus on the visible neighbours; Pursuit chase when the evader is seen, else go to "
+           "the centre; Collection PD towards the nearest non-empty pool with a push away from "
+           "neighbours closer than 3). Pursuit: captures = fraction of episodes ended by a capture.\n")
+
+
+SPIKE = 1.0
+
+
+def stability(root: str, tasks, scale: str) -> pd.DataFrame:
+    """Per member of every run: updates, updates with PPO approximate KL > SPIKE, max and median
+    KL (healthy updates are ~0.001-0.01; such spikes found the faults in ``results/diverged/``)."""
+    rows = []
+    for _, spec in plan.queue("all", tasks, scale):
+        df = _rows(spec.directory(root), "metrics")
+        for _, g in (df.groupby("member") if "approx_kl" in df else []):
+            kl = g.approx_kl.dropna()
+            if len(kl):
+                rows.append({"run": spec.run_id, "seed": int(g.seed.iloc[0]), "updates": len(kl),
+                             "spikes": int((kl > SPIKE).sum()), "max_kl": kl.max(),
+                             "median_kl": kl.median()})
+    df = pd.DataFrame(rows, columns=["run", "seed", "updates", "spikes", "max_kl", "median_kl"])
+    _csv(os.path.join(root, "stability"), "stability.csv", df)
+    table = [[f"`{run}`", g.updates.sum(), " / ".join(map(str, g.spikes)), f"{g.max_kl.max():.3g}",
+              f"{g.median_kl.median():.2g}"] for run, g in df.groupby("run", sort=False)]
+    _write(os.path.join(root, "stability"), "table.md", f"PPO stability: updates with approximate "
+           f"KL > {SPIKE:g}", "Per run: member-updates, the count per member, the largest "
+           "approximate KL of any update and the median of the members' medians. Healthy updates "
+           "are ~0.001-0.01; see `results/diverged/` for the runs stopped because of such updates.",
+           markdown(["run", "member-updates", f"updates with KL > {SPIKE:g} per member",
+                     "max KL", "median KL"], table))
+    return df
+
+
+def write_protocol(study: str, root: str, tasks, scale: str) -> None:
+    """protocol.md: the exact config and hyper-parameters of every distinct run setting."""
+    seen, parts = set(), []
+    for _, spec in plan.runs_for(study, tasks, scale):
         key = (spec.task, spec.num_agents, spec.total_steps, spec.seeds, spec.coefs, spec.net)
-        if key in seen:
-            continue
-        seen.add(key)
-        cfg = spec.config().to_dict()
-        cfg.pop("method")
-        lines.append(f"## {spec.task}, N = {spec.num_agents}: {spec.total_steps:,} env steps, "
-                     f"seeds {list(spec.seeds)}" + (f", coefficients {list(spec.coefs)}"
-                                                    if spec.coefs else "")
-                     + (f", variant {spec.variant}" if spec.variant else ""))
-        lines.append("\n```json\n" + json.dumps({"config": cfg,
-                                                  "hparams": spec.members()[0][1].to_dict()},
-                                                 indent=1, sort_keys=True) + "\n```\n")
-    lines.append("Measures: " + an.__doc__.split("Definitions used by every study")[1]
-                 .split("Runs that")[0].strip() + "\n")
-    path = os.path.join(root, study, "protocol.md")
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "w") as f:
-        f.write("\n".join(lines))
+        if key not in seen:
+            seen.add(key)
+            cfg = {k: v for k, v in spec.config().to_dict().items() if k != "method"}
+            parts.append(f"## {spec.task}, N = {spec.num_agents}: {spec.total_steps:,} env steps, "
+                         f"seeds {list(spec.seeds)}" + (f", coefficients {list(spec.coefs)}"
+                                                        if spec.coefs else "")
+                         + (f", variant {spec.variant}" if spec.variant else "") + "\n\n```json\n"
+                         + json.dumps({"config": cfg, "hparams": spec.members()[0][1].to_dict()},
+                                      indent=1, sort_keys=True) + "\n```\n")
+    _write(os.path.join(root, study), "protocol.md", f"Protocol of study `{study}` (scale `{scale}`)",
+           "Every method of this study gets the identical schedule and hyper-parameters below (only "
+           "`method`, `num_agents` and `net` differ: `net` is the first method's; the others keep "
+           "their defaults except what `plan.STUDY_NET` pins); no method was tuned.",
+           "\n".join(parts))
+
+
+FILES = {   # study -> (its tables, its figures per task)
+    "main": (("table.md",), ("fig3_{t}.png", "fig3_{t}_eval.png", "episode_{t}_hepn.gif")),
+    "ablation": (("table1.md",), ("table1_{t}.png",)),
+    "sensitivity": (("fig5.md",), ("fig5_{t}.png", "curves_{t}.png")),
+    "agents": (("table2.md", "captures_pursuit.md"), ("table2_{t}.png",)),
+    "behaviour": (("table3.md", "captures_pursuit.md"), ("table3_{t}.png",)),
+    "transfer": (("transfer.md",), ("transfer_{t}.png",)),
+    "variants": (("table.md",), ("curves_{t}.png",)),
+    "fullbudget": (("table.md",), ("curves_{t}.png",)),
+    "references": (("table.md",), ()),
+    "stability": (("table.md",), ()),
+}
+BEYOND = "beyond the paper"
+REPRODUCE = f"""{HEADING}
+
+Every study from here on trained with the earlier defaults: the MAPPO reference schedule (16 envs \
+x 200 steps, 10 epochs, 1 minibatch, lr 7e-4, entropy 0.01, team credit, unbounded log-std), on \
+the original task rules (`envs.ORIGINAL_RULES`: Pursuit's capped nearest-pursuer reward and local \
+sighting, Collection's 0.01 distance shaping and fixed pool order). Under it no method did better \
+than standing still on Pursuit or Collection. The runs stay as they were trained and evaluated.
+
+## How to reproduce
+
+```
+make reproduce STUDY=main      # or ablation | sensitivity | agents | behaviour | transfer |
+                               # variants | fullbudget | references | all: train what is missing
+python experiments/reproduce.py all --plan     # every run of the queue and its state
+python experiments/reproduce.py report         # the tables, figures and this part of RESULTS.md
+python experiments/reproduce.py park           # unfinished runs' checkpoints into git
+```
+
+`experiments/studies/plan.py` lists every study's runs, budgets and seeds. Finished runs are \
+skipped, interrupted ones continue from their last checkpoint, evaluations are cached. Checkpoints \
+stay on the machine that trained (`checkpoints/` is git-ignored); `park` copies the latest one of \
+every unfinished run to its git-kept `parked/` folder, from which a fresh checkout resumes exactly. \
+`experiments/device_runs.py` trains the `fullbudget` runs on a GPU (its docstring has the command).
+
+## What the repository keeps of these runs
+
+Kept under `experiments/results/`: every run's `config.json`, `metrics.csv`, `eval.csv`, \
+`timing.json` and `summary.json`, the study tables, CSVs and figures, the cached evaluations \
+(`behaviour/evals/`, `transfer/evals/`, from which the report builds Table 3 and the transfer \
+table), one episode GIF per task, and the exported actors of the main and fullbudget runs (the \
+policies the evaluations and `experiments/probe_placement.py` load). Removed on 2026-12-21: the \
+exported actors of the ablation-only, sensitivity, agent-count and variant runs (35 MB; no table \
+needs them), the compute-plan inputs (`throughput/`, each study's `timing.*` and `log.txt`, the \
+queue logs) and every checkpoint of a finished run; only the unfinished \
+`collection-hepn-N10-2100k-s3` keeps its latest checkpoint under `parked/`. A removed actor comes \
+back by training its run again: move the run folder out of `experiments/results/runs/` and run \
+`make reproduce STUDY=<study> ARGS="--tasks <task>"` (same config, seeds and schedule).
+"""
+
+
+def _budget_md() -> str:
+    rows = []
+    for study in ("main", "ablation", "sensitivity", "agents", "variants", "fullbudget"):
+        for t in plan.STUDIES[study].get("on", plan.default_tasks(study)):
+            b = plan.budget(study, t)
+            rows.append([study, t, ", ".join(map(str, plan.STUDIES[study]["counts"])),
+                         f"{b.total_steps:,}" + (f"; early checkpoint {b.early_steps:,}"
+                                                 if study == "sensitivity" else ""),
+                         f"{len(b.seeds)} ({', '.join(map(str, b.seeds))})",
+                         f"~{plan.PAPER_CHECKPOINTS[t][1]:,}, 5"])
+    return (markdown(["study", "task", "N", "env steps per seed (ours)", "seeds (ours)",
+                      "paper: env steps, seeds"], rows) + "\nBehaviour and transfer evaluate the "
+            "main study's policies. Every method of a study has the same budget, seeds, schedule "
+            f"and hyper-parameters (partition-loss coefficient {plan.PARTITION_COEF} for all); "
+            "nothing was tuned. Each study folder's `protocol.md` holds the exact configs.\n")
+
+
+def _section(study: str, root: str, rel: str) -> str:
+    tables, figs = FILES[study]
+    out = [f"### {study}\n", f"Paper: {paper.CLAIMS.get(study, BEYOND)}\n"]
+    for i, name in enumerate(tables):
+        path = os.path.join(root, study, name)
+        if os.path.exists(path):
+            with open(path) as f:
+                title, body = f.read().split("\n", 1)
+            out.append((f"**{title.lstrip('# ')}**\n\n" if i else "") + body.strip() + "\n")
+        elif not i:
+            out.append("*Not run yet: no table.*\n")
+    shown = [f"![{n}]({rel}/{study}/{n})" for t in plan.TASKS for n in (p.format(t=t) for p in figs)
+             if os.path.exists(os.path.join(root, study, n))]
+    return "\n".join(out + ([" ".join(shown) + "\n"] if shown else []))
+
+
+def results_md(root: str, path: str) -> str:
+    """Splice the old-setup part (``HEADING`` to the end) into ``path``; above it stays as is."""
+    above = ""
+    if os.path.exists(path):
+        with open(path) as f:
+            above = f.read().split(HEADING, 1)[0]
+    specs = [s for _, s in plan.queue()]
+    done = sum(execute.status(s, root)["state"] == "done" for s in specs)
+    parts = [REPRODUCE, "## Budgets, seeds, protocol\n", _budget_md(),
+             "## Results per study (ours next to the paper)\n",
+             f"{done} of {len(specs)} training runs finished.\n"]
+    rel = os.path.relpath(root, os.path.dirname(os.path.abspath(path)))
+    parts += [_section(s, root, rel) for s in FILES]
+    parts.append("## Discussion: where we agree with the paper and where not\n")
+    disc = os.path.join(root, "discussion.md")
+    parts.append(open(disc).read() if os.path.exists(disc) else "*No discussion written yet.*\n")
+    with open(path + ".tmp", "w") as f:
+        f.write(above + "\n".join(parts))
+    os.replace(path + ".tmp", path)
     return path
 
 
-def write_timing(study: str, root: str, tasks, scale: str, extra: dict | None = None) -> dict:
-    """timing.json / timing.md: wall-clock of every run of the study (shared runs included)."""
-    rows, total = [], 0.0
-    for label, spec in plan.runs_for(study, tasks, scale):
-        d = spec.directory(root)
-        wall = execute.wall_seconds(d) if os.path.isdir(d) else 0.0
-        sessions = []
-        if os.path.exists(os.path.join(d, "timing.json")):
-            with open(os.path.join(d, "timing.json")) as f:
-                sessions = json.load(f)["sessions"]
-        rate = next((s["member_env_steps_per_s"] for s in reversed(sessions)
-                     if s.get("member_env_steps_per_s")), None)
-        st = execute.status(spec, root)
-        rows.append({"run": spec.run_id, "label": label, "state": st["state"],
-                     "env_steps": st["env_steps"], "target": st["target"], "wall_s": wall,
-                     "member_env_steps_per_s": rate,
-                     "device": sessions[-1]["device"] if sessions else ""})
-        total += wall
-    out = {"study": study, "train_wall_s": total, "runs": rows, **(extra or {})}
-    base = os.path.join(root, study)
-    os.makedirs(base, exist_ok=True)
-    with open(os.path.join(base, "timing.json"), "w") as f:
-        json.dump(out, f, indent=2)
-    md = an.markdown(["run", "state", "env steps", "wall (min)", "member-env-steps/s", "device"],
-                     [[r["run"], r["state"], f"{r['env_steps']:,}/{r['target']:,}",
-                       f"{r['wall_s'] / 60:.1f}",
-                       f"{r['member_env_steps_per_s']:,.0f}" if r["member_env_steps_per_s"] else "",
-                       r["device"]] for r in rows])
-    extra_lines = "".join(f"- {k}: {v}\n" for k, v in (extra or {}).items())
-    with open(os.path.join(base, "timing.md"), "w") as f:
-        f.write(f"# Wall-clock of study `{study}`\n\nTraining wall-clock summed over its runs: "
-                f"{total / 3600:.2f} h (runs shared with other studies are counted in each).\n"
-                f"{extra_lines}\n{md}")
-    return out
-
-
-def report_main(root, tasks, scale):
-    """Fig. 3: learning curves per task; converged return, AUC and final deterministic eval."""
-    base = os.path.join(root, "main")
-    curve_rows, final_rows, table = [], [], []
-    by_task = {}
-    for task in tasks:
-        specs = [(m, s) for m, s in plan.runs_for("main", [task], scale)]
-        sums = {paper.METHOD_NAMES[m]: run_summary(s, root) for m, s in specs}
-        by_task[task] = sums
-        for (m, s), summ in zip(specs, sums.values()):
-            curve_rows += _curve_rows(task, m, s, summ, None)
-            for mem in summ["members"].values():
-                final_rows.append({"task": task, "method": m, "seed": mem["seed"],
-                                   "env_steps": int(mem["env_steps"]),
-                                   "converged_return": mem["converged"],
-                                   "capture_rate": mem["capture_rate"],
-                                   "mean_return_over_run": mem["auc"],
-                                   "final_eval_return": mem["final_eval"],
-                                   "state": summ["status"]["state"]})
-        _plot(_curves(sums), os.path.join(base, f"fig3_{task}.png"),
-              f"{paper.TASK_NAMES[task]}, N = {specs[0][1].num_agents} (Fig. 3)")
-        ev_curves = {}
-        for name in sums:
-            rows, evals = _run_rows(dict(specs)[_key(name)], root)
-            for x, y, seed, _ in an.member_series(evals, "eval_return").values():
-                ev_curves.setdefault(name, {})[seed] = (x, y)
-        _plot(ev_curves, os.path.join(base, f"fig3_{task}_eval.png"),
-              f"{paper.TASK_NAMES[task]}: deterministic evaluation", "eval return (mean action)",
-              references=reference_returns(root, task))
-    an.write_csv(os.path.join(base, "curves.csv"), curve_rows)
-    an.write_csv(os.path.join(base, "final_returns.csv"), final_rows)
-    header = ["method"] + [f"{paper.TASK_NAMES[t]} converged" for t in tasks] + \
-             [f"{paper.TASK_NAMES[t]} mean over run" for t in tasks]
-    for m in plan.MAIN_METHODS:
-        name = paper.METHOD_NAMES[m]
-        table.append([name] + [_cell(by_task[t][name])[0] for t in tasks]
-                     + [_cell(by_task[t][name], "auc")[0] for t in tasks])
-    with open(os.path.join(base, "table.md"), "w") as f:
-        f.write("# Main comparison (paper Fig. 3), N = 10\n\nconverged = mean training return "
-                "over the last 10% of updates; mean over run = area under the learning curve "
-                "divided by its length (higher = faster). Mean ± std over seeds.\n\n")
-        f.write(an.markdown(header, table))
-    return by_task
-
-
-def _key(name):
-    return {v: k for k, v in paper.METHOD_NAMES.items()}[name]
-
-
-def report_ablation(root, tasks, scale):
-    """Table 1: converged return of HEPN, EPN, HPN, GPN (= GraphSAGE run) next to the paper."""
-    base = os.path.join(root, "ablation")
-    rows, csv_rows, bars = [], [], {}
-    for m in plan.ABLATION_METHODS:
-        cells = []
-        for task in tasks:
-            spec = dict(plan.runs_for("ablation", [task], scale))[m]
-            summ = run_summary(spec, root)
-            text, mean, std, n = _cell(summ)
-            cells.append(f"{text} / paper {paper.TABLE1[m][paper.TASK_INDEX[task]]}")
-            bars.setdefault(task, {})[paper.METHOD_NAMES[m]] = (mean, std)
-            for mem in summ["members"].values():
-                csv_rows.append({"task": task, "method": m, "run": spec.run_id,
-                                 "seed": mem["seed"], "converged_return": mem["converged"],
-                                 "env_steps": int(mem["env_steps"]),
-                                 "state": summ["status"]["state"]})
-        rows.append([paper.METHOD_NAMES[m]] + cells)
-    an.write_csv(os.path.join(base, "table1.csv"), csv_rows)
-    with open(os.path.join(base, "table1.md"), "w") as f:
-        f.write("# Ablation (paper Table 1): converged return, ours / paper\n\nGPN is the "
-                "GraphSAGE run of the main study (as in the paper).\n\n")
-        f.write(an.markdown(["model"] + [paper.TASK_NAMES[t] for t in tasks], rows))
-    for task, series in bars.items():
-        an.bar_chart(os.path.join(base, f"table1_{task}.png"), [paper.TASK_NAMES[task]],
-                     {k: [v] for k, v in series.items()}, f"Ablation: {paper.TASK_NAMES[task]}",
-                     "converged return")
-
-
-def report_sensitivity(root, tasks, scale):
-    """Fig. 5: return at the early checkpoint and at the end, per partition coefficient."""
-    base = os.path.join(root, "sensitivity")
-    csv_rows, table = [], []
-    for task in tasks:
-        spec = plan.runs_for("sensitivity", [task], scale)[0][1]
-        early = plan.budget("sensitivity", task, scale).early_steps
-        summ = run_summary(spec, root)
-        per = {c: {"early": [], "final": []} for c in spec.coefs}
-        for mem in summ["members"].values():
-            e = an.at_steps(mem["x"], mem["y"], early)
-            per[mem["coef"]]["early"].append(e)
-            per[mem["coef"]]["final"].append(mem["converged"])
-            csv_rows.append({"task": task, "partition_coef": mem["coef"], "seed": mem["seed"],
-                             "early_steps": early, "early_return": e,
-                             "final_steps": int(mem["env_steps"]),
-                             "converged_return": mem["converged"],
-                             "state": summ["status"]["state"]})
-        stats = {k: [an.mean_std(per[c][k])[:2] for c in spec.coefs] for k in ("early", "final")}
-        an.line_chart(os.path.join(base, f"fig5_{task}.png"), range(len(spec.coefs)),
-                      {f"early ({early / 1000:.0f}k)": stats["early"],
-                       f"final ({spec.total_steps / 1000:.0f}k)": stats["final"]},
-                      f"{paper.TASK_NAMES[task]}: partition-loss coefficient (Fig. 5)",
-                      "partition-loss coefficient", "training return",
-                      [f"{c:g}" for c in spec.coefs])
-        _plot(_curves({"hepn": summ}, label_by_coef=True),
-              os.path.join(base, f"curves_{task}.png"), f"{paper.TASK_NAMES[task]}: HEPN sweep")
-        done_steps = summ["status"]["env_steps"]
-        for i, c in enumerate(spec.coefs):
-            early_cell = (an.fmt(*stats["early"][i], 1) if done_steps >= early
-                          else f"not reached yet ({done_steps / 1000:.0f}k)")
-            table.append([paper.TASK_NAMES[task], f"{c:g}", early_cell,
-                          an.fmt(*stats["final"][i], 1) + _flag(summ["status"])])
-    an.write_csv(os.path.join(base, "sensitivity.csv"), csv_rows)
-    with open(os.path.join(base, "fig5.md"), "w") as f:
-        f.write("# Partition-loss sensitivity (paper Fig. 5)\n\nOne vmapped HEPN sweep per "
-                "task (coefficients x seeds in one program). Early = mean training return over "
-                "the 5 updates up to the early checkpoint; final = converged return.\n\n")
-        f.write(an.markdown(["task", "coefficient", "early", "final"], table))
-
-
-def report_agents(root, tasks, scale):
-    """Table 2: converged return of the five methods at N = 5, 15, 20, 30, next to the paper."""
-    base = os.path.join(root, "agents")
-    specs = plan.runs_for("agents", tasks, scale)
-    groups, csv_rows = {}, []
-    for m, spec in specs:          # N = 30 runs are one run per seed: merge them per cell
-        summ = run_summary(spec, root)
-        g = groups.setdefault((spec.task, spec.num_agents, m), [])
-        for mem in summ["members"].values():
-            csv_rows.append({"task": spec.task, "num_agents": spec.num_agents, "method": m,
-                             "run": spec.run_id, "seed": mem["seed"],
-                             "converged_return": mem["converged"],
-                             "capture_rate": mem["capture_rate"],
-                             "env_steps": int(mem["env_steps"]),
-                             "state": summ["status"]["state"]})
-        g.append((summ["status"], summ["members"]))
-    cells = {key: _group_cell(g) for key, g in groups.items()}
-    an.write_csv(os.path.join(base, "table2.csv"), csv_rows)
-    counts = sorted({s.num_agents for _, s in specs})
-    rows = []
-    for task in tasks:
-        for n, paper_n in zip(counts, plan.AGENT_COUNTS):
-            ours = [cells.get((task, n, m), ("not run",))[0] for m in plan.MAIN_METHODS]
-            ref = paper.TABLE2.get((task, paper_n))
-            rows.append([paper.TASK_NAMES[task], n] + [f"{o} / paper {r}" for o, r in
-                                                       zip(ours, ref)])
-        series = {paper.METHOD_NAMES[m]: [cells.get((task, n, m), (None, np.nan, np.nan))[1:3]
-                                          for n in counts] for m in plan.MAIN_METHODS}
-        an.bar_chart(os.path.join(base, f"table2_{task}.png"), [f"N={n}" for n in counts],
-                     series, f"{paper.TASK_NAMES[task]}: number of agents (Table 2)",
-                     "converged return")
-    with open(os.path.join(base, "table2.md"), "w") as f:
-        f.write("# Number of agents (paper Table 2): converged return, ours / paper\n\n")
-        f.write(an.markdown(["task", "N"] + [paper.METHOD_NAMES[m] for m in plan.MAIN_METHODS],
-                            rows))
-    if "pursuit" in tasks:
-        _write_captures(base, groups, counts)
-
-
-def _write_captures(base, groups, counts):
-    """Pursuit's captures per finished episode in the converged window, next to Table 2: the
-    return (nearest pursuer's capped distance) rises with N for everyone, captures do not."""
-    rows = []
-    for n in counts:
-        cells = []
-        for m in plan.MAIN_METHODS:
-            g = groups.get(("pursuit", n, m))
-            cells.append(_group_cell(g, "capture_rate", scale=100.0)[0] if g else "not run")
-        rows.append([n] + cells)
-    with open(os.path.join(base, "captures_pursuit.md"), "w") as f:
-        f.write("# Pursuit: % of finished episodes that end in a capture (last 10% of updates)\n\n"
-                "Training episodes of the agent-count runs; mean ± std over seeds. The paper "
-                "reports no capture rate.\n\n")
-        f.write(an.markdown(["N"] + [paper.METHOD_NAMES[m] for m in plan.MAIN_METHODS], rows))
-
-
-def _last_rate(spec, root):
-    """The member-env-steps/s of the run's latest training session (timing.json), or None."""
-    path = os.path.join(spec.directory(root), "timing.json")
-    if not os.path.exists(path):
-        return None
-    with open(path) as f:
-        sessions = json.load(f).get("sessions", [])
-    rates = [s.get("member_env_steps_per_s") for s in sessions if s.get("member_env_steps_per_s")]
-    return rates[-1] if rates else None
-
-
-def report_variants(root, tasks, scale):
-    """HEPN variants (plan.VARIANTS) against the same seeds of the main HEPN run."""
-    base = os.path.join(root, "variants")
-    rows, csv_rows = [], []
-    for task in tasks:
-        main_spec = dict(plan.runs_for("main", [task], scale))["hepn"]
-        seeds = set(plan.budget("variants", task, scale).seeds)
-        main = run_summary(main_spec, root)
-        main = {**main, "members": {k: m for k, m in main["members"].items()
-                                    if m["seed"] in seeds}}
-        sums = {"HEPN (main run)": (main, main_spec, "defaults")}
-        for name, spec in plan.runs_for("variants", [task], scale):
-            sums[f"HEPN {name}"] = (run_summary(spec, root), spec,
-                                    ", ".join(f"{k}={v}" for k, v in spec.net))
-        for label, (summ, spec, net) in sums.items():
-            rate = _last_rate(spec, root)
-            rows.append([paper.TASK_NAMES[task], label, net,
-                         _cell(summ)[0], _cell(summ, "auc")[0],
-                         _cell(summ, "final_eval")[0],
-                         f"{rate:,.0f}" if rate else "not measured"])
-            for mem in summ["members"].values():
-                csv_rows.append({"task": task, "variant": label, "net": net, "seed": mem["seed"],
-                                 "converged_return": mem["converged"],
-                                 "mean_return_over_run": mem["auc"],
-                                 "final_eval_return": mem["final_eval"],
-                                 "env_steps": int(mem["env_steps"])})
-        curves = {label: summ for label, (summ, _, _) in sums.items()}
-        _plot(_curves(curves), os.path.join(base, f"curves_{task}.png"),
-              f"{paper.TASK_NAMES[task]}: HEPN variants (seeds {sorted(seeds)})")
-    an.write_csv(os.path.join(base, "variants.csv"), csv_rows)
-    with open(os.path.join(base, "table.md"), "w") as f:
-        f.write("# HEPN variants (beyond the paper)\n\nEach variant changes only the network "
-                "settings shown, with the main study's budget, schedule and hyper-parameters, on "
-                "the seeds listed; 'HEPN (main run)' is the same seeds of the main comparison's "
-                "HEPN run. Training rate = member-env-steps/s of the run's last training process "
-                "(runs with different member counts and machine load: see "
-                "experiments/bench_train.py for controlled ratios).\n\n")
-        f.write(an.markdown(["task", "variant", "net overrides", "converged", "mean over run",
-                             "final eval", "training rate"], rows))
-
-
-def _devices(spec, root) -> str:
-    """The devices a run trained on (from its timing.json sessions), or '' before it trains."""
-    path = os.path.join(spec.directory(root), "timing.json")
-    if not os.path.exists(path):
-        return ""
-    with open(path) as f:
-        sessions = json.load(f).get("sessions", [])
-    return ", ".join(sorted({s.get("device", "?") for s in sessions}))
-
-
-def report_fullbudget(root, tasks, scale):
-    """HEPN and the MLP at the paper's full budget (Pursuit, Collection) next to the same
-    methods' main-study runs (600k, same seeds and schedule) and the paper's Table 1 HEPN value."""
-    base = os.path.join(root, "fullbudget")
-    rows, csv_rows = [], []
-    for task in tasks:
-        specs = plan.runs_for("fullbudget", [task], scale)
-        if not specs:
-            continue
-        main = dict(plan.runs_for("main", [task], scale))
-        curves = {}
-        for method, spec in specs:
-            full, short = run_summary(spec, root), run_summary(main[method], root)
-            paper_value = paper.TABLE1.get(method)
-            rows.append([paper.TASK_NAMES[task], paper.METHOD_NAMES[method],
-                         _cell(full)[0], _cell(full, "final_eval")[0],
-                         _cell(short)[0], _cell(short, "final_eval")[0],
-                         f"{paper_value[paper.TASK_INDEX[task]]:g}" if paper_value else "Fig. 3 only",
-                         _devices(spec, root) or "not run"])
-            curves[f"{paper.METHOD_NAMES[method]}, {spec.total_steps / 1e6:.1f}M"] = full
-            curves[f"{paper.METHOD_NAMES[method]}, main run"] = short
-            for mem in full["members"].values():
-                csv_rows.append({"task": task, "method": method, "seed": mem["seed"],
-                                 "env_steps": int(mem["env_steps"]),
-                                 "converged_return": mem["converged"],
-                                 "final_eval_return": mem["final_eval"],
-                                 "state": full["status"]["state"]})
-        _plot(_curves(curves), os.path.join(base, f"curves_{task}.png"),
-              f"{paper.TASK_NAMES[task]}, N = {specs[0][1].num_agents}: the paper's full budget")
-    an.write_csv(os.path.join(base, "fullbudget.csv"), csv_rows)
-    with open(os.path.join(base, "table.md"), "w") as f:
-        f.write("# The paper's full budget (beyond the studies' CPU budgets)\n\nHEPN and the MLP "
-                "trained to the paper's 2.1M env steps with the main study's schedule, "
-                "hyper-parameters, network settings and seeds; the main runs (600k) of the same "
-                "methods beside them. converged = mean training return over the last 10% of "
-                "updates; final eval = deterministic evaluation at the last checkpoint. The "
-                "device column names where each run trained (the GPU script, "
-                "`experiments/device_runs.py`, writes the same runs).\n\n")
-        f.write(an.markdown(["task", "method", "converged (full)", "final eval (full)",
-                             "converged (main, 600k)", "final eval (main, 600k)",
-                             "paper (Table 1, converged)", "device"], rows))
-    return rows
+def write(root: str, results_path: str | None, tasks=plan.TASKS, scale: str = "paper") -> None:
+    """Every table, figure and protocol of the studies, then the old-setup part of RESULTS.md."""
+    report_training(root, tasks, scale)
+    behaviour(root, tasks, scale)
+    transfer(root, tasks, scale)
+    episode_gifs(root, tasks, scale)
+    _references_md(root)
+    stability(root, tasks, scale)
+    for study in plan.STUDIES:
+        write_protocol(study, root, [t for t in tasks if t in plan.default_tasks(study)], scale)
+    if results_path:
+        results_md(root, results_path)
