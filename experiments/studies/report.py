@@ -617,7 +617,7 @@ Kept under `experiments/results/`: every run's `config.json`, `metrics.csv`, `ev
 (`behaviour/evals/`, `transfer/evals/`, from which the report builds Table 3 and the transfer \
 table), one episode GIF per task, and the exported actors of the main and fullbudget runs (the \
 policies the evaluations and `experiments/probe_placement.py` load). Removed on 2026-12-21: the \
-exported actors of the ablation-only, sensitivity, agent-count and variant runs (35 MB; no table \
+exported actors of the ablation-only, sensitivity, agent-count and variant runs (43 MB; no table \
 needs them), the compute-plan inputs (`throughput/`, each study's `timing.*` and `log.txt`, the \
 queue logs) and every checkpoint of a finished run; only the unfinished \
 `collection-hepn-N10-2100k-s3` keeps its latest checkpoint under `parked/`. A removed actor comes \
