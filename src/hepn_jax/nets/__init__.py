@@ -26,7 +26,7 @@ import dataclasses
 import math
 from typing import Callable
 
-from hepn_jax.nets.api import Policy
+from hepn_jax.nets.api import OBS_TRANSFORMS, Policy
 from hepn_jax.nets import esp as esp_choices   # its choice tuples validate the config
 from hepn_jax.errors import fail
 
@@ -60,7 +60,8 @@ def _number(lo: float = -math.inf) -> Callable:
 
 # field -> (default, validator), per method family (defaults must match the classes').
 _COMMON = {"init_log_std": (-1.0, _number()), "log_std_min": (-3.0, _number()),
-           "log_std_max": (-0.5, _number()), "obs_scale": (1.0, _number(1e-12))}
+           "log_std_max": (-0.5, _number()), "obs_scale": (1.0, _number(1e-12)),
+           "obs_transform": ("linear", _choice(*OBS_TRANSFORMS))}
 _MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS))}
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
@@ -146,6 +147,7 @@ def make(method: str, **config) -> Policy:
     if cfg["log_std_min"] > cfg["log_std_max"]:
         _fail("log_std_min", cfg["log_std_min"], f"a number <= log_std_max={cfg['log_std_max']}")
     dist = {k: float(cfg.pop(k)) for k in ("log_std_min", "log_std_max", "obs_scale")}
+    dist["obs_transform"] = cfg.pop("obs_transform")
     log_std = float(cfg.pop("init_log_std"))
     if method in ("hepn", "epn", "hpn"):
         from hepn_jax.nets import hepn
@@ -167,12 +169,14 @@ def make(method: str, **config) -> Policy:
 
 _CRITIC = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
            "activation": ("relu", _choice(*_ACTIVATIONS)),
-           "obs_scale": (1.0, _number(1e-12)), "per_agent": (False, _choice(True, False))}
+           "obs_scale": (1.0, _number(1e-12)), "obs_transform": ("linear", _choice(*OBS_TRANSFORMS)),
+           "per_agent": (False, _choice(True, False))}
 
 
 def make_critic(**config):
     """The centralised MAPPO critic (nets.critic.Critic): fields hidden=64, layers=2, activation,
-    obs_scale=1.0 (multiplies the state's vectors), per_agent=False (one
+    obs_scale=1.0 (multiplies the state's vectors), obs_transform="linear" | "log" (then maps
+    them, nets.api.scale_obs), per_agent=False (one
     value per agent from the state and its own observation)."""
     from hepn_jax.nets.critic import Critic, CriticNet
     for key, value in config.items():
@@ -181,7 +185,8 @@ def make_critic(**config):
         _CRITIC[key][1](key, value)
     config = dict(config)
     scale = float(config.pop("obs_scale", 1.0))
-    return Critic(CriticNet(**config), obs_scale=scale)
+    transform = config.pop("obs_transform", "linear")
+    return Critic(CriticNet(**config), obs_scale=scale, obs_transform=transform)
 
 
 __all__ = ["METHODS", "NET_FORMAT", "Policy", "defaults", "legacy_defaults", "make", "with_legacy_defaults", "make_critic"]

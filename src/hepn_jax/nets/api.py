@@ -12,8 +12,12 @@ rarely active, so the mean action, which evaluation applies, is the action PPO t
 (docs/hepn.md, "Policy distribution").
 
 ``obs_scale`` multiplies every observation vector (``x``, ``flat_vec``, ``state_vec``) before
-the network: one scalar for all vectors, so equivariance is untouched. The trainer sets it to
-1 / arena_size, so world-unit features enter every network at O(1).
+the network: one scalar for all vectors, so equivariance is untouched. ``obs_transform`` then
+maps each scaled vector w: ``"linear"`` keeps it, ``"log"`` takes unit(w) log(1 + |w|), a radial
+rescale (so it commutes with every rotation and reflection) that keeps contact-scale vectors
+(|w| ~ 1) as visible as arena-scale ones (|w| ~ 50 -> 3.9). The trainer sets ``obs_scale`` to
+1 / arena_size for ``"linear"`` and to 1 (one world unit, the agents' radius) for ``"log"``
+(docs/hepn.md, "Observation scale").
 """
 from __future__ import annotations
 
@@ -41,12 +45,27 @@ def gaussian_entropy(log_std: jax.Array, n: int) -> jax.Array:
     return n * (log_std + 0.5 * math.log(2.0 * math.pi * math.e))
 
 
-def scale_obs(obs: Obs, scale: float) -> Obs:
-    """Every vector of ``obs`` times the scalar ``scale`` (scalars unchanged)."""
-    if scale == 1.0:
+OBS_TRANSFORMS = ("linear", "log")
+
+
+def log_radial(w: jax.Array, axis: int) -> jax.Array:
+    """unit(w) * log(1 + |w|) along the vector ``axis`` (0 -> 0, with a finite gradient)."""
+    sq = jnp.sum(jnp.square(w), axis=axis, keepdims=True)
+    small = sq < 1e-12
+    r = jnp.sqrt(jnp.where(small, 1.0, sq))
+    return w * jnp.where(small, 1.0, jnp.log1p(r) / r)
+
+
+def scale_obs(obs: Obs, scale: float, transform: str = "linear") -> Obs:
+    """Every vector of ``obs`` times the scalar ``scale``, then ``transform`` (module docstring;
+    scalars unchanged). ``x`` holds its components on axis -2, ``flat_vec`` and ``state_vec``
+    on axis -1."""
+    if scale == 1.0 and transform == "linear":
         return obs
-    return obs.replace(x=obs.x * scale, flat_vec=obs.flat_vec * scale,
-                       state_vec=obs.state_vec * scale)
+    x, flat_vec, state_vec = obs.x * scale, obs.flat_vec * scale, obs.state_vec * scale
+    if transform == "log":
+        x, flat_vec, state_vec = log_radial(x, -2), log_radial(flat_vec, -1), log_radial(state_vec, -1)
+    return obs.replace(x=x, flat_vec=flat_vec, state_vec=state_vec)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,14 +82,15 @@ class Policy:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     obs_scale: float = 1.0
+    obs_transform: str = "linear"
 
     def init(self, key: jax.Array, obs: Obs) -> Params:
         return {"net": self.module.init(key, self.scaled(obs)),
                 "log_std": jnp.asarray(self.init_log_std, jnp.float32)}
 
     def scaled(self, obs: Obs) -> Obs:
-        """``obs`` with every vector multiplied by ``obs_scale``."""
-        return scale_obs(obs, self.obs_scale)
+        """``obs`` with every vector multiplied by ``obs_scale``, then ``obs_transform``."""
+        return scale_obs(obs, self.obs_scale, self.obs_transform)
 
     def project(self, params: Params, log_std_max=None) -> Params:
         """``params`` with the log-std clipped into its bounds (after an optimiser step);

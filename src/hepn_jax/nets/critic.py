@@ -49,9 +49,10 @@ class Critic:
 
     module: CriticNet
     obs_scale: float = 1.0          # multiplies the state's vectors (see nets.api.scale_obs)
+    obs_transform: str = "linear"   # then "linear" | "log" (nets.api.scale_obs)
 
     def init(self, key: jax.Array, obs: Obs) -> Any:
-        return self.module.init(key, scale_obs(obs, self.obs_scale))
+        return self.module.init(key, scale_obs(obs, self.obs_scale, self.obs_transform))
 
     def apply(self, params: Any, obs: Obs) -> jax.Array:
-        return jnp.asarray(self.module.apply(params, scale_obs(obs, self.obs_scale)), jnp.float32)
+        return jnp.asarray(self.module.apply(params, scale_obs(obs, self.obs_scale, self.obs_transform)), jnp.float32)

@@ -351,14 +351,16 @@ class _MB:
 
 def resolve(config: TrainConfig) -> TrainConfig:
     """Fill defaults that depend on the task: every actor and the critic get
-    ``obs_scale = 1 / arena_size`` unless their config sets it, so world-unit vectors enter
-    every network at O(1) (the same scalar for every vector keeps the symmetry)."""
+    ``obs_scale = 1 / arena_size`` (``obs_transform="linear"``) or 1 (``"log"``) unless their
+    config sets it, so world-unit vectors enter every network at O(1) (the same scalar for
+    every vector keeps the symmetry; nets.api.scale_obs)."""
     config = config.validate()
     size = float(build_env(config).config.arena_size)
-    if "obs_scale" not in config.net:
-        config = dataclasses.replace(config, net={**config.net, "obs_scale": 1.0 / size})
-    if "obs_scale" not in config.critic:
-        config = dataclasses.replace(config, critic={**config.critic, "obs_scale": 1.0 / size})
+    for part in ("net", "critic"):
+        cfg = getattr(config, part)
+        if "obs_scale" not in cfg:
+            scale = 1.0 if cfg.get("obs_transform", "linear") == "log" else 1.0 / size
+            config = dataclasses.replace(config, **{part: {**cfg, "obs_scale": scale}})
     return config
 
 
