@@ -31,7 +31,7 @@ from hepn_jax.errors import ConfigError
 
 SKIP_NAN_CHECK = ("episode_return",)   # NaN until the first episode ends, by design
 # An update whose approximate KL exceeds this is reported on stderr (healthy: ~0.001-0.01). Such
-# updates led to the three faults in experiments/results/diverged/; see studies/stability.py.
+# updates led to the three faults in experiments/results/diverged/; see experiments/studies/report.py (stability).
 KL_WARNING = 1.0
 EVAL_KEY = 0x5EED
 
