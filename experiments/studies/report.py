@@ -26,20 +26,22 @@ from studies import evaluate as ev
 from studies import execute, paper, plan
 
 HEADING = "# The old setup: the studies below"
-FINAL_FRACTION, SMOOTH, WINDOW = 0.1, 5, 5
-TRAINED = ("main", "ablation", "sensitivity", "agents", "variants", "fullbudget")
+FINAL_FRACTION, SMOOTH, WINDOW, SPIKE = 0.1, 5, 5, 1.0
 NAMES, TASK = paper.METHOD_NAMES, paper.TASK_NAMES
 
 
-# ----- measures -----------------------------------------------------------------------------
+# ----- measures and formatting ----------------------------------------------------------------
 def _window(total_updates: int) -> int:
     return max(1, int(math.ceil(FINAL_FRACTION * total_updates)))
 
 
+def _finite_mean(v: np.ndarray) -> float:
+    return float(np.mean(v[np.isfinite(v)])) if np.isfinite(v).any() else float("nan")
+
+
 def converged(y: np.ndarray, total_updates: int) -> float:
     """Mean over the last FINAL_FRACTION of the budget's updates (NaN-aware)."""
-    tail = y[-_window(total_updates):]
-    return float(np.mean(tail[np.isfinite(tail)])) if np.isfinite(tail).any() else float("nan")
+    return _finite_mean(y[-_window(total_updates):])
 
 
 def tail_ratio(num: np.ndarray, den: np.ndarray, total_updates: int) -> float:
@@ -55,8 +57,7 @@ def at_steps(x: np.ndarray, y: np.ndarray, steps: float) -> float:
     idx = np.nonzero(x <= steps)[0]
     if not idx.size or x[-1] < steps:
         return float("nan")
-    w = y[max(0, idx[-1] - WINDOW + 1): idx[-1] + 1]
-    return float(np.mean(w[np.isfinite(w)])) if np.isfinite(w).any() else float("nan")
+    return _finite_mean(y[max(0, idx[-1] - WINDOW + 1): idx[-1] + 1])
 
 
 def smooth(y: np.ndarray, k: int = SMOOTH) -> np.ndarray:
@@ -68,15 +69,33 @@ def mean_std(values) -> tuple[float, float, int]:
     return (float(v.mean()), float(v.std(ddof=0)), len(v)) if len(v) else (np.nan, np.nan, 0)
 
 
-def fmt(mean: float, std: float | None = None, digits: int = 2) -> str:
+def fmt(mean: float, std: float | None = None, digits: int = 1) -> str:
     if mean != mean:
         return "n/a"
-    return f"{mean:.{digits}f}" if std is None or std != std else f"{mean:.{digits}f} ± {std:.{digits}f}"
+    return f"{mean:.{digits}f}" + ("" if std is None or std != std else f" ± {std:.{digits}f}")
+
+
+def _ms(values) -> str:
+    """'mean ± std' over seeds, without the count."""
+    return fmt(*mean_std(values)[:2])
 
 
 def markdown(header: list, rows: list) -> str:
     lines = ["| " + " | ".join(map(str, header)) + " |", "|" + "---|" * len(header)]
     return "\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows]) + "\n"
+
+
+def _write(base: str, name: str, title: str, intro: str, body) -> None:
+    """``body`` a DataFrame: a CSV; text: a markdown page under ``# title`` and ``intro``."""
+    os.makedirs(base, exist_ok=True)
+    if isinstance(body, pd.DataFrame):
+        return body.to_csv(os.path.join(base, name), index=False)
+    with open(os.path.join(base, name), "w") as f:
+        f.write(f"# {title}\n\n" + (f"{intro}\n\n" if intro else "") + body)
+
+
+def _csv(base: str, name: str, df: pd.DataFrame) -> None:
+    _write(base, name, "", "", df)
 
 
 # ----- runs -> members ------------------------------------------------------------------------
@@ -145,20 +164,12 @@ def merged_members(runs: list[tuple[dict, dict]]) -> dict:
     return {i: m for i, m in enumerate(m for mems in chosen for m in mems.values())}
 
 
-def group(summaries: list[dict]) -> dict:
-    """One summary of several runs (a cell merged from one-seed runs)."""
-    if len(summaries) == 1:
-        return summaries[0]
-    return {"status": merge_status([s["status"] for s in summaries]),
-            "members": merged_members([(s["status"], s["members"]) for s in summaries])}
-
-
-def _cell(summary: dict, key: str = "converged", digits: int = 1, scale: float = 1.0):
+def _cell(summary: dict, key: str = "converged", scale: float = 1.0):
     """(text, mean, std, n) of ``key`` over the members, flagged with the run's status."""
     mean, std, n = mean_std([scale * m[key] for m in summary["members"].values()])
     if n == 0:
         return ("FAILED" if summary["status"]["state"] == "failed" else "not run"), mean, std, 0
-    return f"{fmt(mean, std, digits)} (n={n}){_flag(summary['status'])}", mean, std, n
+    return f"{fmt(mean, std)} (n={n}){_flag(summary['status'])}", mean, std, n
 
 
 def member_frame(cells: dict, names=("task", "method")) -> pd.DataFrame:
@@ -199,24 +210,20 @@ def _chart(path, means: pd.DataFrame, stds: pd.DataFrame, title, ylabel, kind="b
                 grid_axis="y", legend_size=7)
 
 
+def _cell_chart(path, cells: dict, rows: dict, series, title: str, name=None) -> None:
+    """Bars of the converged return of ``cells[rows[x] + (s,)]``: x = the keys of ``rows``."""
+    stats = {i: pd.DataFrame({x: [_cell(cells[k + (m,)])[i] for m in series]
+                              for x, k in rows.items()},
+                             index=pd.Index([NAMES[m] for m in series], name=name)).T
+             for i in (1, 2)}
+    _chart(path, stats[1], stats[2], title, "converged return")
+
+
 def _refs(root, task) -> dict:
     path = os.path.join(root, "references", "references.csv")
-    if not os.path.exists(path):
-        return {}
-    df = pd.read_csv(path)
+    df = pd.read_csv(path) if os.path.exists(path) else pd.DataFrame(columns=["task"])
     return {f"{r.policy} policy (references)": r.eval_return
             for r in df[df.task == task].itertuples()}
-
-
-def _write(base: str, name: str, title: str, intro: str, body: str) -> None:
-    os.makedirs(base, exist_ok=True)
-    with open(os.path.join(base, name), "w") as f:
-        f.write(f"# {title}\n\n" + (f"{intro}\n\n" if intro else "") + body)
-
-
-def _csv(base: str, name: str, df: pd.DataFrame) -> None:
-    os.makedirs(base, exist_ok=True)
-    df.to_csv(os.path.join(base, name), index=False)
 
 
 # ----- the studies ----------------------------------------------------------------------------
@@ -229,60 +236,54 @@ def report_training(root: str, tasks, scale: str) -> None:
         out = {}
         for label, s in plan.runs_for(study, tasks, scale):
             out.setdefault(key(label, s), []).append(runs[s.run_id])
-        return {k: group(v) for k, v in out.items()}
+        return {k: v[0] if len(v) == 1 else   # a cell merged from one-seed runs
+                {"status": merge_status([s["status"] for s in v]),
+                 "members": merged_members([(s["status"], s["members"]) for s in v])}
+                for k, v in out.items()}
 
-    main = cells("main")
-    base = os.path.join(root, "main")
-    rows = [[NAMES[m]] + [_cell(main[t, m])[0] for t in tasks] +
-            [_cell(main[t, m], "auc")[0] for t in tasks] for m in plan.MAIN_METHODS]
+    main, base = cells("main"), os.path.join(root, "main")
+    keys = {"converged": "converged", "auc": "mean over run"}
     _write(base, "table.md", "Main comparison (paper Fig. 3), N = 10", "converged = mean "
            "training return over the last 10% of updates; mean over run = area under the "
            "learning curve divided by its length (higher = faster). Mean ± std over seeds.",
-           markdown(["method"] + [f"{TASK[t]} converged" for t in tasks] +
-                    [f"{TASK[t]} mean over run" for t in tasks], rows))
+           markdown(["method"] + [f"{TASK[t]} {c}" for c in keys.values() for t in tasks],
+                    [[NAMES[m]] + [_cell(main[t, m], k)[0] for k in keys for t in tasks]
+                     for m in plan.MAIN_METHODS]))
     _csv(base, "final_returns.csv", member_frame(main))
     for t in tasks:
-        at = {NAMES[m]: main[t, m] for m in plan.MAIN_METHODS}
-        _plot(_curves(at), os.path.join(base, f"fig3_{t}.png"), f"{TASK[t]}, N = 10 (Fig. 3)")
-        evals = {}
-        for m, s in plan.runs_for("main", [t], scale):
-            df = _rows(s.directory(root), "eval")
-            for seed, g in (df.groupby("seed") if "eval_return" in df else []):
-                evals.setdefault(NAMES[m], {})[seed] = (g.env_steps.to_numpy(float),
-                                                       g.eval_return.to_numpy(float))
+        _plot(_curves({NAMES[m]: main[t, m] for m in plan.MAIN_METHODS}),
+              os.path.join(base, f"fig3_{t}.png"), f"{TASK[t]}, N = 10 (Fig. 3)")
+        evals = {NAMES[m]: {seed: (g.env_steps.to_numpy(float), g.eval_return.to_numpy(float))
+                            for seed, g in df.groupby("seed")}
+                 for m, s in plan.runs_for("main", [t], scale)
+                 if "eval_return" in (df := _rows(s.directory(root), "eval")) and len(df)}
         _plot(evals, os.path.join(base, f"fig3_{t}_eval.png"),
               f"{TASK[t]}: deterministic evaluation", "eval return (mean action)", _refs(root, t))
 
     abl, base = cells("ablation"), os.path.join(root, "ablation")
-    rows = [[NAMES[m]] + [f"{_cell(abl[t, m])[0]} / paper "
-                          f"{paper.TABLE1[m][paper.TASK_INDEX[t]]}" for t in tasks]
-            for m in plan.ABLATION_METHODS]
     _write(base, "table1.md", "Ablation (paper Table 1): converged return, ours / paper",
            "GPN is the GraphSAGE run of the main study (as in the paper).",
-           markdown(["model"] + [TASK[t] for t in tasks], rows))
+           markdown(["model"] + [TASK[t] for t in tasks],
+                    [[NAMES[m]] + [f"{_cell(abl[t, m])[0]} / paper "
+                                   f"{paper.TABLE1[m][paper.TASK_INDEX[t]]}" for t in tasks]
+                     for m in plan.ABLATION_METHODS]))
     _csv(base, "table1.csv", member_frame(abl))
     for t in tasks:
-        stats = [(NAMES[m], *_cell(abl[t, m])[1:3]) for m in plan.ABLATION_METHODS]
-        df = pd.DataFrame(stats, columns=["model", "mean", "std"]).set_index("model")
-        _chart(os.path.join(base, f"table1_{t}.png"), df[["mean"]].T.rename(index={"mean": TASK[t]}),
-               df[["std"]].T.rename(index={"std": TASK[t]}), f"Ablation: {TASK[t]}",
-               "converged return")
+        _cell_chart(os.path.join(base, f"table1_{t}.png"), abl, {TASK[t]: (t,)},
+                    plan.ABLATION_METHODS, f"Ablation: {TASK[t]}", "model")
 
     base, table, frames = os.path.join(root, "sensitivity"), [], []
     for _, spec in plan.runs_for("sensitivity", tasks, scale):
         s, early = runs[spec.run_id], plan.budget("sensitivity", spec.task, scale).early_steps
-        df = pd.DataFrame([{"task": spec.task, "partition_coef": m["coef"], "seed": m["seed"],
-                            "early_steps": early, "early_return": at_steps(m["x"], m["y"], early),
-                            "final_steps": int(m["env_steps"]), "converged_return": m["converged"],
-                            "state": s["status"]["state"]} for m in s["members"].values()],
-                          columns=["task", "partition_coef", "seed", "early_steps",
-                                   "early_return", "final_steps", "converged_return", "state"])
-        frames.append(df)
-        by = df.groupby("partition_coef")
-        stats = pd.DataFrame({f"early ({early / 1000:.0f}k)": by.early_return.mean(),
-                              f"final ({spec.total_steps / 1000:.0f}k)": by.converged_return.mean()})
-        spread = pd.DataFrame({c: g.std(ddof=0) for c, g in
-                               zip(stats.columns, (by.early_return, by.converged_return))})
+        frames.append(df := pd.DataFrame(
+            [(spec.task, m["coef"], m["seed"], early, at_steps(m["x"], m["y"], early),
+              int(m["env_steps"]), m["converged"], s["status"]["state"]) for m in s["members"].values()],
+            columns=["task", "partition_coef", "seed", "early_steps", "early_return", "final_steps",
+                     "converged_return", "state"]))
+        by = df.groupby("partition_coef")[["early_return", "converged_return"]]
+        stats, spread = by.mean(), by.std(ddof=0)
+        stats.columns = spread.columns = [f"early ({early / 1000:.0f}k)",
+                                          f"final ({spec.total_steps / 1000:.0f}k)"]
         stats.index = spread.index = pd.Index([f"{c:g}" for c in stats.index],
                                               name="partition-loss coefficient")
         _chart(os.path.join(base, f"fig5_{spec.task}.png"), stats, spread,
@@ -290,12 +291,10 @@ def report_training(root: str, tasks, scale: str) -> None:
         _plot(_curves({"hepn": s}, by_coef=True), os.path.join(base, f"curves_{spec.task}.png"),
               f"{TASK[spec.task]}: HEPN sweep")
         done = s["status"]["env_steps"]
-        for c in spec.coefs:
-            g = df[df.partition_coef == c]
-            e = (fmt(*mean_std(g.early_return)[:2], 1) if done >= early
-                 else f"not reached yet ({done / 1000:.0f}k)")
-            table.append([TASK[spec.task], f"{c:g}", e,
-                          fmt(*mean_std(g.converged_return)[:2], 1) + _flag(s["status"])])
+        table += [[TASK[spec.task], f"{c:g}", _ms(g.early_return) if done >= early
+                   else f"not reached yet ({done / 1000:.0f}k)",
+                   _ms(g.converged_return) + _flag(s["status"])]
+                  for c in spec.coefs for g in [df[df.partition_coef == c]]]
     _csv(base, "sensitivity.csv", pd.concat(frames) if frames else pd.DataFrame())
     _write(base, "fig5.md", "Partition-loss sensitivity (paper Fig. 5)", "One vmapped HEPN "
            "sweep per task (coefficients x seeds in one program). Early = mean training return "
@@ -303,22 +302,18 @@ def report_training(root: str, tasks, scale: str) -> None:
            markdown(["task", "coefficient", "early", "final"], table))
 
     agents = cells("agents", lambda label, s: (s.task, s.num_agents, label))
-    base, counts = os.path.join(root, "agents"), sorted({k[1] for k in agents})
-    rows, caps = [], []
+    base, rows, caps = os.path.join(root, "agents"), [], []
+    counts = list(zip(sorted({k[1] for k in agents}), plan.AGENT_COUNTS))
     for t in tasks:
-        means, stds = {}, {}
-        for n, paper_n in zip(counts, plan.AGENT_COUNTS):
-            ref = paper.TABLE2[(t, paper_n)]
-            got = [_cell(agents[t, n, m]) for m in plan.MAIN_METHODS]
-            rows.append([TASK[t], n] + [f"{g[0]} / paper {r}" for g, r in zip(got, ref)])
-            means[f"N={n}"], stds[f"N={n}"] = [g[1] for g in got], [g[2] for g in got]
-            if t == "pursuit":
-                caps.append([n] + [_cell(agents[t, n, m], "capture_rate", scale=100.0)[0]
-                                   for m in plan.MAIN_METHODS])
-        names = [NAMES[m] for m in plan.MAIN_METHODS]
-        _chart(os.path.join(base, f"table2_{t}.png"), pd.DataFrame(means, index=names).T,
-               pd.DataFrame(stds, index=names).T,
-               f"{TASK[t]}: number of agents (Table 2)", "converged return")
+        rows += [[TASK[t], n] + [f"{_cell(agents[t, n, m])[0]} / paper {r}"
+                                 for m, r in zip(plan.MAIN_METHODS, paper.TABLE2[(t, p)])]
+                 for n, p in counts]
+        if t == "pursuit":
+            caps = [[n] + [_cell(agents[t, n, m], "capture_rate", 100.0)[0]
+                           for m in plan.MAIN_METHODS] for n, _ in counts]
+        _cell_chart(os.path.join(base, f"table2_{t}.png"), agents,
+                    {f"N={n}": (t, n) for n, _ in counts}, plan.MAIN_METHODS,
+                    f"{TASK[t]}: number of agents (Table 2)")
     _write(base, "table2.md", "Number of agents (paper Table 2): converged return, ours / paper",
            "", markdown(["task", "N"] + [NAMES[m] for m in plan.MAIN_METHODS], rows))
     _csv(base, "table2.csv", member_frame(agents, ("task", "num_agents", "method")))
@@ -330,13 +325,12 @@ def report_training(root: str, tasks, scale: str) -> None:
 
     base, rows, curves = os.path.join(root, "variants"), [], {}
     for t in [t for t in tasks if t in plan.default_tasks("variants")]:
-        hepn = main[t, "hepn"]
-        seeds = set(plan.budget("variants", t, scale).seeds)
-        ref = {**hepn, "members": {k: m for k, m in hepn["members"].items() if m["seed"] in seeds}}
-        at = {"HEPN (main run)": (ref, "defaults")}
-        for name, spec in plan.runs_for("variants", [t], scale):
-            at[f"HEPN {name}"] = (runs[spec.run_id], ", ".join(f"{k}={v}" for k, v in spec.net))
-        rows += [[TASK[t], label, net, _cell(s)[0], _cell(s, "auc")[0], _cell(s, "final_eval")[0]]
+        hepn, seeds = main[t, "hepn"], set(plan.budget("variants", t, scale).seeds)
+        at = {"HEPN (main run)": ({**hepn, "members": {k: m for k, m in hepn["members"].items()
+                                                       if m["seed"] in seeds}}, "defaults")}
+        at.update({f"HEPN {name}": (runs[spec.run_id], ", ".join(f"{k}={v}" for k, v in spec.net))
+                   for name, spec in plan.runs_for("variants", [t], scale)})
+        rows += [[TASK[t], label, net] + [_cell(s, k)[0] for k in ("converged", "auc", "final_eval")]
                  for label, (s, net) in at.items()]
         _plot(_curves({k: s for k, (s, _) in at.items()}), os.path.join(base, f"curves_{t}.png"),
               f"{TASK[t]}: HEPN variants (seeds {sorted(seeds)})")
@@ -351,17 +345,16 @@ def report_training(root: str, tasks, scale: str) -> None:
     full, base, rows = cells("fullbudget"), os.path.join(root, "fullbudget"), []
     for t in [t for t in tasks if t in plan.FULLBUDGET_TASKS]:
         at = {}
-        for m in plan.FULLBUDGET_METHODS:
-            f, short = full[t, m], main[t, m]
-            spec = dict(plan.runs_for("fullbudget", [t], scale))[m]
+        for m, spec in plan.runs_for("fullbudget", [t], scale):
             timing = execute._read(os.path.join(spec.directory(root), "timing.json"),
                                    {"sessions": []})["sessions"]
             value = paper.TABLE1.get(m)
-            rows.append([TASK[t], NAMES[m], _cell(f)[0], _cell(f, "final_eval")[0],
-                         _cell(short)[0], _cell(short, "final_eval")[0],
-                         f"{value[paper.TASK_INDEX[t]]:g}" if value else "Fig. 3 only",
-                         ", ".join(sorted({s.get("device", "?") for s in timing})) or "not run"])
-            at[f"{NAMES[m]}, {spec.total_steps / 1e6:.1f}M"], at[f"{NAMES[m]}, main run"] = f, short
+            rows.append([TASK[t], NAMES[m]] + [_cell(s, k)[0] for s in (full[t, m], main[t, m])
+                                               for k in ("converged", "final_eval")]
+                        + [f"{value[paper.TASK_INDEX[t]]:g}" if value else "Fig. 3 only",
+                           ", ".join(sorted({s.get("device", "?") for s in timing})) or "not run"])
+            at[f"{NAMES[m]}, {spec.total_steps / 1e6:.1f}M"] = full[t, m]
+            at[f"{NAMES[m]}, main run"] = main[t, m]
         _plot(_curves(at), os.path.join(base, f"curves_{t}.png"),
               f"{TASK[t]}, N = 10: the paper's full budget")
     _csv(base, "fullbudget.csv", member_frame(full))
@@ -409,9 +402,14 @@ def evaluations(study: str, root: str, tasks, scale: str, counts=(None,)):
     return pd.DataFrame(rows), missing, spent
 
 
+def _of(df: pd.DataFrame, task: str, method: str | None = None) -> pd.DataFrame:
+    """The rows of one task (and method) of an :func:`evaluations` frame, which may be empty."""
+    return df[(df.task == task) & ((df.method == method) if method else True)] if len(df) else df
+
+
 def _captures(g: pd.DataFrame) -> list[str]:
     mean, std, n = mean_std(100.0 * g.captured)
-    return [f"{fmt(mean, std, 1)} (n={n})", ", ".join(fmt(p, digits=1) for p in 100.0 * g.captured)]
+    return [f"{fmt(mean, std)} (n={n})", ", ".join(fmt(p) for p in 100.0 * g.captured)]
 
 
 def behaviour(root: str, tasks, scale: str) -> float:
@@ -421,15 +419,13 @@ def behaviour(root: str, tasks, scale: str) -> float:
     _csv(base, "table3.csv", df.drop(columns=["trained_n", "eval_n"], errors="ignore"))
     table, caps = [], []
     for m in plan.MAIN_METHODS:
-        row = [NAMES[m]]
+        table.append([NAMES[m]])
         for t in tasks:
-            g = df[(df.task == t) & (df.method == m)] if len(df) else df
-            for i, (name, _) in enumerate(_columns(t, scale)):
-                ours = fmt(*mean_std(g[name])[:2], 1) if len(g) else missing.get((t, m), "not run")
-                row.append(f"{ours} / paper {paper.TABLE3[m][t][i]}")
+            g = _of(df, t, m)
+            table[-1] += [f"{_ms(g[name]) if len(g) else missing.get((t, m), 'not run')} / paper "
+                          f"{paper.TABLE3[m][t][i]}" for i, (name, _) in enumerate(_columns(t, scale))]
             if t == "pursuit":
                 caps.append([NAMES[m]] + (_captures(g) if len(g) else [missing[t, m], ""]))
-        table.append(row)
     _write(base, "table3.md", "Behaviour analysis (paper Table 3), ours / paper", "Deterministic "
            f"(mean-action) policies of the main study, {episodes} episodes of {length} steps per "
            "seed, mean ± std over seeds. Rendezvous: sum of pairwise distances at the step; "
@@ -443,10 +439,8 @@ def behaviour(root: str, tasks, scale: str) -> float:
                "action); mean ± std over seeds, then each seed. The paper reports no capture rate.",
                markdown(["model", "captured", "per seed"], caps))
     for t in tasks:
-        g = df[df.task == t] if len(df) else df
-        if len(g):
-            cols = [n for n, _ in _columns(t, scale)]
-            by = g.groupby("method", sort=False)[cols]
+        if len(g := _of(df, t)):
+            by = g.groupby("method", sort=False)[[n for n, _ in _columns(t, scale)]]
             _chart(os.path.join(base, f"table3_{t}.png"), by.mean().rename(index=NAMES).T,
                    by.std(ddof=0).rename(index=NAMES).T, f"{TASK[t]}: behaviour (Table 3)",
                    "distance")
@@ -463,14 +457,12 @@ def transfer(root: str, tasks, scale: str) -> float:
     for t in tasks:
         means, stds = {}, {}
         for m in plan.TRANSFER_METHODS:
-            g = df[(df.task == t) & (df.method == m)] if len(df) else df
-            if not len(g):
+            if not len(g := _of(df, t, m)):
                 table.append([TASK[t], NAMES[m]] + [missing.get((t, m), "not run")] * len(counts))
                 continue
             by = g.groupby("eval_n").eval_return
-            means[NAMES[m]], stds[NAMES[m]] = by.mean(), by.std(ddof=0)
-            table.append([TASK[t], NAMES[m]] + [fmt(means[NAMES[m]][n], stds[NAMES[m]][n], 1)
-                                                for n in counts])
+            mean, std = means[NAMES[m]], stds[NAMES[m]] = by.mean(), by.std(ddof=0)
+            table.append([TASK[t], NAMES[m]] + [fmt(mean[n], std[n]) for n in counts])
             if t == "pursuit":
                 caps.append([NAMES[m]] + [_captures(g[g.eval_n == n])[0] for n in counts])
         if means:
@@ -501,9 +493,8 @@ def episode_gifs(root: str, tasks, scale: str) -> None:
 
 def references(root: str, tasks) -> None:
     """No action and the scripted controllers under the evaluation protocol (a minute)."""
-    df = pd.DataFrame([ev.reference(t, p) for t in tasks for p in ("zero", "scripted")])
-    os.makedirs(os.path.join(root, "references"), exist_ok=True)
-    df.to_csv(os.path.join(root, "references", "references.csv"), index=False)
+    _csv(os.path.join(root, "references"), "references.csv",
+         pd.DataFrame([ev.reference(t, p) for t in tasks for p in ("zero", "scripted")]))
 
 
 def _references_md(root: str) -> None:
@@ -522,9 +513,6 @@ def _references_md(root: str) -> None:
            "consensus on the visible neighbours; Pursuit chase when the evader is seen, else go to "
            "the centre; Collection PD towards the nearest non-empty pool with a push away from "
            "neighbours closer than 3). Pursuit: captures = fraction of episodes ended by a capture.\n")
-
-
-SPIKE = 1.0
 
 
 def stability(root: str, tasks, scale: str) -> pd.DataFrame:
