@@ -175,10 +175,9 @@ def test_extreme_swarm_sizes(n_agents):
 @pytest.mark.parametrize("arena", ["disk", "torus"])
 def test_rank_search_gives_top_k_tables(arena):
     """Comparison ranks and lax.top_k give identical idx, rel and valid, ties included, with
-    both layouts of the rank reductions (N <= RANK_MIDDLE_AXIS_MAX and above), padded to
-    RANK_LANES or not."""
+    both layouts of the rank reductions (N <= RANK_MIDDLE_AXIS_MAX and above)."""
     rng = np.random.default_rng(0)
-    for n, k in [(2, 1), (10, 9), (16, 10), (17, 10), (25, 10), (33, 10)]:   # 16: no padding
+    for n, k in [(2, 1), (10, 9), (16, 10), (17, 10), (25, 10), (33, 10)]:
         pos = rng.uniform(-50, 50, (64, n, 2)).astype(np.float32)
         pos[:8, 1] = pos[:8, 0]                                       # coincident agents
         pos[8:16] = np.round(pos[8:16] / 20) * 20                     # lattice: exact ties
@@ -202,9 +201,10 @@ def test_rank_search_gives_top_k_tables(arena):
 
 
 @pytest.mark.parametrize("comm_global", [False, True])
-def test_neighbour_key_equals_the_key_from_adjacency(comm_global):
-    """neighbour_table's key straight from the distances gives nearest_neighbours' tables (built
-    from the float adjacency), with coincident agents, exact ties and agents on the radius."""
+def test_neighbour_table_is_the_nearest_neighbours_of_the_graph(comm_global):
+    """neighbour_table's rows are nearest_neighbours' of the comm graph, and both are NumPy's
+    stable sort of the distances over the graph's edges (ties to the lower index), with
+    coincident agents, exact ties and agents on the radius."""
     rng = np.random.default_rng(1)
     pos = rng.uniform(-50, 50, (64, 10, 2)).astype(np.float32)
     pos[:8, 1] = pos[:8, 0]
@@ -216,16 +216,19 @@ def test_neighbour_key_equals_the_key_from_adjacency(comm_global):
     def tables(p, v):
         diff, dist = geo.pairwise(p, "disk", 50.0)
         adj = geo.comm_graph(dist, 40.0, comm_global)
-        key = jnp.where((adj > 0) & ~jnp.eye(10, dtype=bool), dist, jnp.inf)
-        _, rel, valid = geo.nearest_neighbours(diff, dist, adj, 9)
+        idx, rel, valid = geo.nearest_neighbours(diff, dist, adj, 9)
         table = geo.neighbour_table(p, v, arena="disk", size=50.0, comm_radius=40.0,
                                     comm_global=comm_global, k=9)
-        return key, geo.neighbour_key(dist, 40.0, comm_global), (adj, rel, valid), table
+        return dist, idx, (adj, rel, valid), table
 
-    key, direct, ref, table = tables(jnp.asarray(pos), jnp.asarray(vel))
-    np.testing.assert_array_equal(key, direct)
+    dist, idx, ref, table = tables(jnp.asarray(pos), jnp.asarray(vel))
     for want, got in zip(ref, (table[1], table[2], table[4])):
         np.testing.assert_array_equal(want, got)
+    key = np.where((np.asarray(ref[0]) > 0) & ~np.eye(10, dtype=bool), np.asarray(dist), np.inf)
+    order = np.argsort(key, axis=-1, kind="stable")[..., :9]
+    valid = np.take_along_axis(np.isfinite(key), order, axis=-1)
+    np.testing.assert_array_equal(np.asarray(ref[2]), valid.astype(np.float32))
+    np.testing.assert_array_equal(np.where(valid, np.asarray(idx), -1), np.where(valid, order, -1))
     assert 0 < float(ref[2].mean()) <= 1 and (comm_global or float(ref[2].mean()) < 1)
 
 

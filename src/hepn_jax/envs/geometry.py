@@ -3,10 +3,13 @@
 All vectors are world-frame and centred on the arena centre (the origin). Nothing here clips,
 normalises or perturbs a vector per axis unless the arena itself is axis-aligned (``square`` and
 ``torus``), so on the ``disk`` arena every function commutes with any orthogonal transform.
+
+Plain ``jnp`` except two measured layouts (``experiments/bench_geometry.py``, the vmapped and
+scanned env step of the three tasks; table in ``docs/benchmarks.md``): the integrator and arena
+boundary on per-axis components (:func:`integrate`) and the k-nearest search by comparison ranks
+(:func:`_rank_search`).
 """
 from __future__ import annotations
-
-import math
 
 import jax
 import jax.numpy as jnp
@@ -16,73 +19,36 @@ ARENAS = ("disk", "square", "torus")
 _EPS = 1e-12
 
 
-def sum_sq(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
-    """Sum of squares along ``axis``. A short last axis (n <= 4) is summed by explicit slices,
-    which XLA fuses with the surrounding element-wise code; a reduce op splits the fusion (on
-    CPU each such reduce became its own kernel)."""
-    if axis in (-1, v.ndim - 1) and v.shape[-1] <= 4:
-        sq = v[..., 0] * v[..., 0]
-        for i in range(1, v.shape[-1]):
-            sq = sq + v[..., i] * v[..., i]
-        return sq[..., None] if keepdims else sq
-    return jnp.sum(v * v, axis=axis, keepdims=keepdims)
-
-
-def dot(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Inner product over the last axis (broadcasting), fused like :func:`sum_sq`."""
-    a, b = jnp.broadcast_arrays(a, b)
-    if a.shape[-1] <= 4:
-        out = a[..., 0] * b[..., 0]
-        for i in range(1, a.shape[-1]):
-            out = out + a[..., i] * b[..., i]
-        return out
-    return jnp.sum(a * b, axis=-1)
-
-
-def total(x: jax.Array, axis: int | tuple[int, ...] | None = None) -> jax.Array:
-    """``jnp.sum(x, axis)`` of a float array, computed as a dot with a vector of ones.
-
-    XLA:CPU runs a reduce over a vmapped env's small axes as a slow kernel: in the scanned
-    Rendezvous step (N = 10, 4096 envs) the (4096, 10, 10) pair sum of the reward took 3.7 of
-    ~26 ms. As a matrix-vector product it is a BLAS call. ``precision=HIGHEST`` keeps it a
-    float32 sum on accelerators (whose default may round the operands to bf16/tf32); only the
-    summation order, i.e. the last bits, differs from ``jnp.sum``.
-    """
-    axes = tuple(range(x.ndim)) if axis is None else (axis,) if isinstance(axis, int) else axis
-    axes = tuple(sorted(a % x.ndim for a in axes))
-    keep = [a for a in range(x.ndim) if a not in axes]
-    size = math.prod(x.shape[a] for a in axes)
-    rows = jnp.transpose(x, keep + list(axes)).reshape([x.shape[a] for a in keep] + [size])
-    return jnp.dot(rows, jnp.ones((size,), x.dtype), precision=jax.lax.Precision.HIGHEST)
-
-
 def safe_norm(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
     """Euclidean norm with a finite gradient at zero (coincident agents must not give NaN)."""
-    sq = sum_sq(v, axis=axis, keepdims=keepdims)
+    sq = jnp.sum(v * v, axis=axis, keepdims=keepdims)
     return jnp.where(sq > _EPS, jnp.sqrt(jnp.maximum(sq, _EPS)), 0.0)
 
 
-def _cap_scale(v: jax.Array, cap: float) -> jax.Array:
-    """min(1, cap / |v|) per vector (keepdims), via rsqrt and without dividing by zero.
-
-    No ``where(c, f(where(c, x, 1)), 1)`` guard: XLA:CPU may recompute ``c`` in two fusions with
-    different rounding (e.g. FMA contraction), and where the copies disagree the guarded form
-    returns ``cap * rsqrt(1) = cap`` (a 10x velocity at the speed limit). ``max`` keeps the
-    rsqrt finite and always equal to ~cap / |v| (see :func:`_boundary_components`)."""
-    sq = sum_sq(v, keepdims=True)
-    return jnp.where(sq > cap * cap, cap * jax.lax.rsqrt(jnp.maximum(sq, _EPS)), 1.0)
+def total(x: jax.Array, axis: int | tuple[int, ...] | None = None) -> jax.Array:
+    """``jnp.sum(x, axis)``, the name the tasks' rewards and metrics call."""
+    return jnp.sum(x, axis=axis)
 
 
 def materialize(x: jax.Array) -> jax.Array:
-    """``x``, computed once. An exact identity (x / 1 == x, NaN / 2 is NaN; a subnormal may
-    flush to zero, as it does in the action squash anyway) whose divide XLA rates as expensive,
-    so XLA does not duplicate it, or what produced ``x``, into each consumer.
+    """``x``: the env step's hook on the incoming action (the identity)."""
+    return x
 
-    Without it XLA:CPU fuses whatever produced the action (a benchmark's dynamic slice of its
-    action pool, a policy's Gaussian sample from raw random bits) into the integrator's 21
-    velocity-update kernels and recomputes it in each: the integrator alone ran 1.46x slower.
-    """
-    return x / jnp.where(jnp.isnan(x), 2.0, 1.0).astype(x.dtype)
+
+def _cap_factor(sq: jax.Array, cap: float) -> jax.Array:
+    """min(1, cap / |v|) from |v|^2: finite, with a finite gradient at |v| = 0, and unguarded.
+
+    Never ``where(c, f(where(c, x, 1)), 1)``: XLA:CPU may recompute ``c`` in two fusions with
+    different rounding (e.g. FMA contraction), and where the copies disagreed the guarded form
+    returned ``cap * rsqrt(1) = cap`` (a 10x velocity at the speed limit). Here ``max`` keeps
+    the quotient finite and always ~cap / |v|, whichever way a comparison falls (see
+    :func:`_boundary_components`)."""
+    return jnp.minimum(1.0, cap / jnp.sqrt(jnp.maximum(sq, _EPS)))
+
+
+def _cap_scale(v: jax.Array, cap: float) -> jax.Array:
+    """min(1, cap / |v|) per vector (keepdims)."""
+    return _cap_factor(jnp.sum(v * v, axis=-1, keepdims=True), cap)
 
 
 def squash_action(u: jax.Array) -> jax.Array:
@@ -126,16 +92,16 @@ def _sq(c: list[jax.Array]) -> jax.Array:
 def _boundary_components(p: list, v: list, arena: str, size: float):
     """:func:`apply_boundary` on per-axis component arrays (all ops element-wise, one fusion)."""
     if arena == "disk":
-        # The normal is a unit vector everywhere (rsqrt of max(sq, eps), not of
-        # where(outside, sq, 1)): XLA:CPU recomputes ``outside`` in several fusions, and for an
+        # The normal is a unit vector everywhere (p / sqrt(max(sq, eps)), not a quotient guarded by
+        # where(outside, ..., 1)): XLA:CPU recomputes ``outside`` in several fusions, and for an
         # agent exactly on the wall the copies can disagree by one rounding; the guarded form then
-        # used rsqrt(1) = 1, i.e. "normal" = p, and projected an agent at |p| = 50 to 1,858
-        # (found in a Collection training rollout: one agent-step in 32,000, jit only; the jitted
-        # 10-sub-step integrate held 92 such comparisons in 52 fusions for ~25 distinct ones).
+        # used "normal" = p, and projected an agent at |p| = 50 to 1,858 (found in a Collection
+        # training rollout: one agent-step in 32,000, jit only; the jitted 10-sub-step integrate
+        # held 92 such comparisons in 52 fusions for ~25 distinct ones).
         sq = _sq(p)
         outside = sq > size * size
-        inv = jax.lax.rsqrt(jnp.maximum(sq, _EPS))
-        normal = [pi * inv for pi in p]                                 # unit normal
+        norm = jnp.sqrt(jnp.maximum(sq, _EPS))
+        normal = [pi / norm for pi in p]                                # unit normal
         p = [jnp.where(outside, ni * size, pi) for ni, pi in zip(normal, p)]
         v_out = sum(vi * ni for vi, ni in zip(v, normal))
         hit = outside & (v_out > 0)
@@ -164,11 +130,14 @@ def integrate(pos, vel, action, *, arena: str, size: float, dt: float, substeps:
               damping: float, accel: float, max_speed: float):
     """Holonomic double integrator: ``substeps`` Euler steps of length ``dt`` (unrolled).
 
-    Runs on per-axis component arrays so every operation is element-wise on one shape: XLA then
-    needs about 5 element-wise fusions per sub-step instead of ~10 with reduce kernels on (..., n)
-    arrays (measured ~4x faster on CPU at N = 10, 4096 envs). Mathematically identical to
-    applying, per sub-step, ``clip_speed((1 - damping) v + accel u dt)``, ``x + v dt`` and
-    :func:`apply_boundary`.
+    Runs on per-axis component arrays (``_split``, ``_sq``, :func:`_boundary_components`) so
+    every operation is element-wise on one shape, where (..., n) arrays put a reduce kernel in
+    each norm. Mathematically identical to applying, per sub-step,
+    ``clip_speed((1 - damping) v + accel u dt)``, ``x + v dt`` and an (..., n)-array boundary.
+    Measured 2026-12-21 on a 2-core AMD EPYC VM, CPU only, jax 0.10.2, commit a77d7a6
+    (``experiments/bench_geometry.py``: the whole scanned env step, N = 10, 2048 envs x 100
+    steps, 7 interleaved rounds, against that array form): 2.03x faster on Rendezvous, 1.84x on
+    Pursuit, 1.61x on Collection (medians).
     """
     u = _split(squash_action(action))
     # If accel * dt <= damping * max_speed, |v| <= max_speed is invariant under the update
@@ -177,13 +146,10 @@ def integrate(pos, vel, action, *, arena: str, size: float, dt: float, substeps:
     # (the defaults sit exactly at equality: terminal speed = max speed = 10).
     clip_each = accel * dt > damping * max_speed
     p, v = _split(pos), _split(vel)
-    cap = max_speed * max_speed
     for sub in range(substeps):  # static, small: unrolled so XLA fuses the whole step
         v = [(1.0 - damping) * vi + (accel * dt) * ui for vi, ui in zip(v, u)]
         if clip_each or sub == 0:
-            sq = _sq(v)
-            over = sq > cap
-            scale = jnp.where(over, max_speed * jax.lax.rsqrt(jnp.maximum(sq, _EPS)), 1.0)
+            scale = _cap_factor(_sq(v), max_speed)
             v = [vi * scale for vi in v]
         p = [pi + vi * dt for pi, vi in zip(p, v)]
         p, v = _boundary_components(p, v, arena, size)
@@ -218,12 +184,6 @@ NEIGHBOUR_SEARCHES = ("auto", "rank", "top_k")
 _IN_BOUNDS = "promise_in_bounds"
 RANK_SEARCH_MAX_AGENTS = 32   # "auto" ranks up to this N, then top_k (measured crossover, README)
 RANK_MIDDLE_AXIS_MAX = 20     # the rank reductions' layout switch (see _rank_search)
-RANK_LANES = 8                # the rank comparisons' minor axis is padded to a multiple of this
-
-
-def _pad_inf(key: jax.Array, width: int) -> jax.Array:
-    """key (N, N) with columns of +inf appended up to ``width``."""
-    return jnp.pad(key, ((0, 0), (0, width - key.shape[-1])), constant_values=jnp.inf)
 
 
 def _rank_search(key: jax.Array, k: int) -> jax.Array:
@@ -231,63 +191,31 @@ def _rank_search(key: jax.Array, k: int) -> jax.Array:
 
     rank[i, j] counts the l that precede j in row i, (N, N, N) comparisons reduced over l;
     slot r then holds the j of rank r, one (N, k, N) reduction. Each is one fused XLA kernel,
-    where ``lax.top_k`` on CPU is a single-threaded custom call (2.5x slower on the whole table
-    at N = 10, 4096 envs). The work is O(N^3), so "auto" stops at RANK_SEARCH_MAX_AGENTS.
-    Up to N = RANK_MIDDLE_AXIS_MAX both reductions run over the middle axis of their
-    (vmapped) arrays, above it over the minor one: the same numbers, laid out for XLA:CPU
-    (whole env step 1.11-1.45x faster at N = 10-20 with the middle axis, 0.85x at N = 30).
-    The comparisons' minor axis is padded with +inf keys of index >= N up to a multiple of
-    RANK_LANES: such a key never precedes a real one, so the ranks are unchanged, and the
-    kernel runs on whole vector registers (whole step 1.15-1.24x faster at N = 10, 1.5x at
-    N = 15, 1.03x at N = 20, 1.16x at N = 30, on a 2-core AVX2 CPU, 2026-12).
+    where ``lax.top_k`` on CPU is a single-threaded custom call. The work is O(N^3), so "auto"
+    stops at RANK_SEARCH_MAX_AGENTS. Up to N = RANK_MIDDLE_AXIS_MAX both reductions run over
+    the middle axis of their (vmapped) arrays, above it over the minor one: the same numbers,
+    laid out for XLA:CPU (0.85x at N = 30 with the middle axis, hence the switch).
+
+    Measured 2026-12-21 on a 2-core AMD EPYC VM, CPU only, jax 0.10.2, commits a77d7a6 and
+    2c779ee (``experiments/bench_geometry.py``: the whole scanned env step, N = 10, 2048 envs x
+    100 steps, medians of 7 interleaved rounds, two runs): against ``lax.top_k`` 1.33x / 1.37x
+    on Rendezvous, 1.26x / 1.14x on Pursuit, 1.00x / 1.33x on Collection; the middle-axis
+    layout against the minor one 1.31x, 1.20x, 1.20x.
     """
     n = key.shape[-1]
-    width = -(-n // RANK_LANES) * RANK_LANES
     order = jnp.arange(n, dtype=jnp.int32)
-    wide = jnp.arange(width, dtype=jnp.int32)
     slots = jnp.arange(k, dtype=jnp.int32)
     if n <= RANK_MIDDLE_AXIS_MAX:
-        kl, kj = key[:, :, None], _pad_inf(key, width)[:, None, :]          # [i, l, j]
-        before = (kl < kj) | ((kl == kj) & (order[None, :, None] < wide[None, None, :]))
-        rank = jnp.sum(before.astype(jnp.int32), axis=1)[:, :n]            # (N, N) [i, j]
+        kl, kj = key[:, :, None], key[:, None, :]                            # [i, l, j]
+        before = (kl < kj) | ((kl == kj) & (order[None, :, None] < order[None, None, :]))
+        rank = jnp.sum(before.astype(jnp.int32), axis=1)                    # (N, N) [i, j]
         hit = rank[:, :, None] == slots[None, None, :]                      # [i, j, r]
         return jnp.sum(jnp.where(hit, order[None, :, None], 0), axis=1)
-    kj, kl = key[:, :, None], _pad_inf(key, width)[:, None, :]              # [i, j, l]
-    before = (kl < kj) | ((kl == kj) & (wide[None, None, :] < order[None, :, None]))
+    kj, kl = key[:, :, None], key[:, None, :]                                # [i, j, l]
+    before = (kl < kj) | ((kl == kj) & (order[None, None, :] < order[None, :, None]))
     rank = jnp.sum(before.astype(jnp.int32), axis=-1)                       # (N, N) [i, j]
     hit = rank[:, None, :] == slots[None, :, None]                          # [i, r, j]
     return jnp.sum(jnp.where(hit, order, 0), axis=-1)
-
-
-def neighbour_key(dist: jax.Array, radius: float, fully_connected: bool = False) -> jax.Array:
-    """The search key of :func:`nearest_neighbours` straight from the distances: ``dist`` where
-    ``comm_graph(dist, radius, fully_connected)`` has an edge, +inf elsewhere (the diagonal too).
-
-    Equal to the key built from ``adj``, but one compare from ``dist`` instead of the float
-    adjacency's compare, multiply and compare: the whole scanned env step (N = 10, 4096 envs)
-    ran 1.11-1.14x faster on every task, 1.03x at N = 30 (2026-12, interleaved A/B).
-    """
-    off_diag = ~jnp.eye(dist.shape[0], dtype=bool)
-    edge = off_diag if fully_connected else (dist < radius) & off_diag
-    return jnp.where(edge, dist, jnp.inf)
-
-
-def _table_from_key(diff: jax.Array, key: jax.Array, k: int, search: str):
-    n = key.shape[0]
-    if search not in NEIGHBOUR_SEARCHES:
-        raise ConfigError(f"invalid config: neighbour_search={search!r}; allowed: "
-                         + " | ".join(NEIGHBOUR_SEARCHES))
-    if k == 0:
-        return (jnp.zeros((n, 0), jnp.int32), jnp.zeros((n, 0) + diff.shape[-1:], diff.dtype),
-                jnp.zeros((n, 0), key.dtype))
-    if search == "rank" or (search == "auto" and n <= RANK_SEARCH_MAX_AGENTS):
-        idx = _rank_search(key, k)
-        valid = jnp.isfinite(jnp.take_along_axis(key, idx, axis=1, mode=_IN_BOUNDS))
-    else:
-        neg, idx = jax.lax.top_k(-key, k)
-        valid = jnp.isfinite(neg)
-    rel = jnp.take_along_axis(diff, idx[:, :, None], axis=1, mode=_IN_BOUNDS) * valid[..., None]
-    return idx, rel, valid.astype(key.dtype)
 
 
 def nearest_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int,
@@ -300,8 +228,22 @@ def nearest_neighbours(diff: jax.Array, dist: jax.Array, adj: jax.Array, k: int,
     (``lax.top_k``) or "auto" (rank for N <= RANK_SEARCH_MAX_AGENTS); all give identical tables.
     ``k = 0`` gives empty tables and no search.
     """
-    key = jnp.where((adj > 0) & ~jnp.eye(dist.shape[0], dtype=bool), dist, jnp.inf)
-    return _table_from_key(diff, key, k, search)
+    n = dist.shape[0]
+    if search not in NEIGHBOUR_SEARCHES:
+        raise ConfigError(f"invalid config: neighbour_search={search!r}; allowed: "
+                         + " | ".join(NEIGHBOUR_SEARCHES))
+    if k == 0:
+        return (jnp.zeros((n, 0), jnp.int32), jnp.zeros((n, 0) + diff.shape[-1:], diff.dtype),
+                jnp.zeros((n, 0), dist.dtype))
+    key = jnp.where((adj > 0) & ~jnp.eye(n, dtype=bool), dist, jnp.inf)
+    if search == "rank" or (search == "auto" and n <= RANK_SEARCH_MAX_AGENTS):
+        idx = _rank_search(key, k)
+        valid = jnp.isfinite(jnp.take_along_axis(key, idx, axis=1, mode=_IN_BOUNDS))
+    else:
+        neg, idx = jax.lax.top_k(-key, k)
+        valid = jnp.isfinite(neg)
+    rel = jnp.take_along_axis(diff, idx[:, :, None], axis=1, mode=_IN_BOUNDS) * valid[..., None]
+    return idx, rel, valid.astype(dist.dtype)
 
 
 def neighbour_table(pos: jax.Array, vel: jax.Array, *, arena: str, size: float,
@@ -313,7 +255,6 @@ def neighbour_table(pos: jax.Array, vel: jax.Array, *, arena: str, size: float,
     """
     diff, dist = pairwise(pos, arena, size)
     adj = comm_graph(dist, comm_radius, comm_global)
-    key = neighbour_key(dist, comm_radius, comm_global)   # = nearest_neighbours' key from adj
-    idx, rel_pos, valid = _table_from_key(diff, key, k, search)
+    idx, rel_pos, valid = nearest_neighbours(diff, dist, adj, k, search)
     rel_vel = (vel.at[idx].get(mode=_IN_BOUNDS) - vel[:, None, :]) * valid[..., None]
     return dist, adj, rel_pos, rel_vel, valid
