@@ -25,6 +25,9 @@ today. The tricks (name: trick / plain replacement):
   and ``p / |p|``. Both forms keep the wall fix (no ``where``-guarded argument, see
   ``geometry._cap_scale``).
 
+Since the commit after f55f4c1 the tasks call ``jnp.sum`` and take the action as it comes, so
+``total`` and ``materialize`` only change the step on earlier commits (measured there).
+
 Variants: ``tricks`` (all tricks), ``-NAME`` (all tricks but NAME, which is plain), ``plain`` (no
 trick) and, with ``--kept``, ``kept`` (only the named tricks). The variants of one task are
 compiled first and then timed in interleaved rounds (the order rotates every round); a trick's
@@ -253,7 +256,7 @@ def patched(plain: frozenset[str]):
     """Geometry (and base.materialize) with the given tricks plain, restored on exit."""
     missing = object()
     saved = {name: getattr(geo, name, missing) for name in PATCHED}
-    saved_base = base.materialize
+    saved_base = getattr(base, "materialize", missing)
     fns = geometry(plain)
     for name in PATCHED:
         setattr(geo, name, fns[name])
@@ -266,7 +269,10 @@ def patched(plain: frozenset[str]):
                 delattr(geo, name)
             else:
                 setattr(geo, name, fn)
-        base.materialize = saved_base
+        if saved_base is missing:
+            del base.materialize
+        else:
+            base.materialize = saved_base
 
 
 def compiled_scan(task: str, n_envs: int, steps: int, plain: frozenset[str]):

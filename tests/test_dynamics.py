@@ -7,7 +7,6 @@ Collection training rollout; eager execution gave 50), and the speed clip could 
 velocity. Both tests fail on that code and pass on the unguarded form in ``geometry``.
 """
 import jax
-import pytest
 import jax.numpy as jnp
 import numpy as np
 
@@ -59,36 +58,3 @@ def test_agents_on_the_wall_stay_in_the_arena_and_under_the_speed_limit():
     assert float(jnp.max(jnp.linalg.norm(v, axis=-1))) <= C.max_speed + 1e-3
 
 
-def test_materialize_is_the_identity_bit_for_bit():
-    """The env's action barrier returns its input exactly: signed zeros, infinities, NaN and
-    ordinary values, eagerly and under jit/vmap. Subnormals come back unchanged or as the zero
-    of their sign (XLA:CPU flushes them in some kernels, as it does in the action squash)."""
-    special = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 1e-45, -1e-40, 3.4e38, 1.0, -2.5],
-                       np.float32)
-    x = np.concatenate([special, np.random.default_rng(0).normal(size=990).astype(np.float32)])
-    x = x.reshape(10, 50, 2)
-    sub = (np.abs(x) < np.finfo(np.float32).tiny) & (x != 0)
-    for f in (geo.materialize, jax.jit(geo.materialize), jax.jit(jax.vmap(geo.materialize))):
-        out = np.asarray(f(jnp.asarray(x)))
-        assert out.dtype == np.float32
-        same = (out.view(np.uint32) == x.view(np.uint32)) | (np.isnan(out) & np.isnan(x))
-        assert same[~sub].all()
-        flushed = (out == 0) & (np.signbit(out) == np.signbit(x))
-        assert (same | flushed)[sub].all()
-
-
-@pytest.mark.parametrize("axis", [None, -1, 0, 1, (0, 2), (1, 2)])
-def test_total_is_the_sum(axis):
-    """geometry.total (a dot with ones) equals a float64 NumPy sum over the same axes, eagerly,
-    under jit and under vmap; sums of 0/1 flags are exact (they count, e.g. collision pairs)."""
-    rng = np.random.default_rng(1)
-    x = rng.normal(size=(7, 5, 3)).astype(np.float32)
-    want = np.sum(x.astype(np.float64), axis=axis)
-    for out in (geo.total(jnp.asarray(x), axis), jax.jit(geo.total, static_argnums=1)(x, axis)):
-        assert out.shape == want.shape and out.dtype == jnp.float32
-        np.testing.assert_allclose(np.asarray(out), want, rtol=1e-6, atol=1e-5)
-    batched = jax.vmap(lambda v: geo.total(v, axis))(jnp.stack([x, -x]))
-    np.testing.assert_allclose(np.asarray(batched[1]), -want, rtol=1e-6, atol=1e-5)
-    flags = (x > 0.3).astype(np.float32)
-    assert np.array_equal(np.asarray(geo.total(jnp.asarray(flags), axis)),
-                          np.sum(flags, axis=axis).astype(np.float32))

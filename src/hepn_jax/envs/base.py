@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State
 from flax import struct
 
-from hepn_jax.envs.geometry import ARENAS, NEIGHBOUR_SEARCHES, materialize
+from hepn_jax.envs.geometry import ARENAS, NEIGHBOUR_SEARCHES
 from hepn_jax.errors import ConfigError, fail
 
 
@@ -163,7 +163,7 @@ class SwarmEnv(Env):
 
     def step(self, state: State, action: jax.Array) -> State:
         self.check_action(action)
-        action = materialize(jnp.asarray(action).astype(jnp.float32))   # float32, computed once
+        action = jnp.asarray(action).astype(jnp.float32)
         world, reward, agent_reward, terminated, metrics = self._step_world(
             state.pipeline_state, action)
         obs = self._observe(world)

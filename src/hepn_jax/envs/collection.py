@@ -315,7 +315,7 @@ class Collection(SwarmEnv):
                                  damping=c.damping, accel=c.accel, max_speed=c.max_speed)
         moved = world.replace(pos=pos, vel=vel, t=world.t + 1)
         _, d_pool, inside = self._pool_geometry(moved)
-        count = geo.total(inside.astype(jnp.float32), axis=0)                 # (K,)
+        count = jnp.sum(inside.astype(jnp.float32), axis=0)                 # (K,)
         mined = jnp.minimum(count * c.mine_rate, world.remaining)
         own_mined = inside.astype(jnp.float32) @ (mined / jnp.maximum(count, 1.0))   # (N,)
         remaining = jnp.maximum(world.remaining - mined, 0.0)
@@ -324,7 +324,7 @@ class Collection(SwarmEnv):
         close = (dist < 2.0 * c.agent_radius) & ~jnp.eye(c.num_agents, dtype=bool)
         depth = jnp.where(close, 1.0 - dist / (2.0 * c.agent_radius), 0.0)   # (N, N) in [0, 1]
         pair_cost = c.collision_penalty * close.astype(jnp.float32) + c.collision_depth * depth
-        pairs = 0.5 * geo.total(close.astype(jnp.float32))
+        pairs = 0.5 * jnp.sum(close.astype(jnp.float32))
         own_pairs = 0.5 * jnp.sum(pair_cost, axis=1)                    # half of each pair
         _, _, hit = self._obstacle_geometry(moved)
         hits = jnp.sum(hit.astype(jnp.float32))

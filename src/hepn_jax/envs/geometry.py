@@ -25,16 +25,6 @@ def safe_norm(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array
     return jnp.where(sq > _EPS, jnp.sqrt(jnp.maximum(sq, _EPS)), 0.0)
 
 
-def total(x: jax.Array, axis: int | tuple[int, ...] | None = None) -> jax.Array:
-    """``jnp.sum(x, axis)``, the name the tasks' rewards and metrics call."""
-    return jnp.sum(x, axis=axis)
-
-
-def materialize(x: jax.Array) -> jax.Array:
-    """``x``: the env step's hook on the incoming action (the identity)."""
-    return x
-
-
 def _cap_factor(sq: jax.Array, cap: float) -> jax.Array:
     """min(1, cap / |v|) from |v|^2: finite, with a finite gradient at |v| = 0, and unguarded.
 

@@ -62,8 +62,8 @@ Choices made where the paper is silent
   ``mean_neighbour_fraction`` and ``mean_speed``.
 * Speed (profiled with XLA cost analysis on CPU): the dynamics run on per-axis component arrays
   (see :func:`geometry.integrate`); the neighbour table is found by comparison ranks up to
-  N = 32 and by ``lax.top_k`` above (:func:`geometry.nearest_neighbours`); the reward's and
-  metrics' sums are dots with ones (:func:`geometry.total`, whole step 1.15x).
+  N = 32 and by ``lax.top_k`` above (:func:`geometry.nearest_neighbours`; measured in
+  ``experiments/results/bench_geometry.md``).
 """
 from __future__ import annotations
 
@@ -130,19 +130,19 @@ class Rendezvous(SwarmEnv):
         pairs = n_agents * (n_agents - 1) / 2.0
         capped = jnp.minimum(dist, c.comm_radius) / c.comm_radius
         u = geo.squash_action(action)
-        reward = (-0.5 * geo.total(capped) / pairs
-                  - c.action_penalty * geo.total(u * u) / u.size)
+        reward = (-0.5 * jnp.sum(capped) / pairs
+                  - c.action_penalty * jnp.sum(u * u) / u.size)
         # agent i's share: half of its pairs' terms and its own action penalty
         agent_reward = (-0.5 * jnp.sum(capped, axis=1) / pairs
                         - c.action_penalty * jnp.sum(u * u, axis=1) / u.size)
         adj = geo.comm_graph(dist, c.comm_radius, c.comm_global)
-        total = 0.5 * geo.total(dist)
+        total = 0.5 * jnp.sum(dist)
         metrics = {
             "pairwise_distance_sum": total,
             "mean_pairwise_distance": total / pairs,
             "max_pairwise_distance": jnp.max(dist),
-            "mean_neighbour_fraction": geo.total(adj) / (n_agents * (n_agents - 1)),
-            "mean_speed": geo.total(geo.safe_norm(vel)) / n_agents,
+            "mean_neighbour_fraction": jnp.sum(adj) / (n_agents * (n_agents - 1)),
+            "mean_speed": jnp.sum(geo.safe_norm(vel)) / n_agents,
         }
         return world, reward, agent_reward, jnp.zeros((), bool), metrics
 
@@ -152,7 +152,7 @@ class Rendezvous(SwarmEnv):
         pos, vel = world.pos, world.vel
         dist, adj, rel_pos, rel_vel, valid = geo.neighbour_table(pos, vel, **c.graph_kwargs)
         speed = geo.safe_norm(vel)
-        frac = geo.total(adj, axis=-1) / (n_agents - 1)
+        frac = jnp.sum(adj, axis=-1) / (n_agents - 1)
         h = jnp.stack([speed, frac], axis=-1)
         x = jnp.stack([pos, vel], axis=-1)
         flat_vec = jnp.concatenate([pos[:, None], vel[:, None], rel_pos, rel_vel], axis=1)
