@@ -38,8 +38,9 @@ def _net(method):
     return {"num_clusters": 3} if method in ("hepn", "hpn") else {}
 
 
-def run_one(stage, task, method, seed, steps, hparams=None, tag=""):
-    """Train one run (or read its finished outcome); returns its outcome dict."""
+def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides):
+    """Train one run (or read its finished outcome); returns its outcome dict. ``overrides``
+    are TrainConfig fields (``env``, ``net`` and ``critic`` dicts merge into the defaults)."""
     from hepn_jax.train.config import HParams, TrainConfig
     from hepn_jax.train.outcome import write_outcome
     from hepn_jax.train.runner import Runner
@@ -49,8 +50,10 @@ def run_one(stage, task, method, seed, steps, hparams=None, tag=""):
     if os.path.exists(done):
         with open(done) as f:
             return json.load(f)
-    config = TrainConfig(task=task, method=method, num_agents=10, net=_net(method),
-                         total_steps=steps, checkpoint_every=10_000, eval_every=10, eval_envs=32)
+    overrides = dict(overrides)
+    fields = {"eval_every": 40, "checkpoint_every": 10_000, "eval_envs": 32, **overrides,
+              "net": {**_net(method), **overrides.get("net", {})}}
+    config = TrainConfig(task=task, method=method, num_agents=10, total_steps=steps, **fields)
     hp = HParams(**(hparams or {}))
     t0 = time.time()
     runner = Runner(config, [(seed, hp)], folder, progress=False)
@@ -59,7 +62,8 @@ def run_one(stage, task, method, seed, steps, hparams=None, tag=""):
     write_outcome(runner)
     with open(done) as f:
         out = json.load(f)
-    out.update({"wall_s": wall, "steps_per_s": summary["steps_per_s"], "hparams": hp.to_dict()})
+    out.update({"wall_s": wall, "steps_per_s": summary["steps_per_s"], "hparams": hp.to_dict(),
+                "overrides": overrides})
     with open(done, "w") as f:
         json.dump(out, f, indent=2)
     import shutil
@@ -68,6 +72,40 @@ def run_one(stage, task, method, seed, steps, hparams=None, tag=""):
           f"{out['policy_noisy_eval_return']:.1f}, no action {out['no_action_eval_return']:.1f}) "
           f"in {wall:.0f} s", flush=True)
     return out
+
+
+# The ladder: one change at a time against the previous defaults (64 envs per update, observation
+# vectors divided by the arena size), MLP seed 0 unless named. (tag, task, method, env steps,
+# TrainConfig overrides, HParams overrides)
+PREVIOUS = {"num_envs": 64, "net": {"obs_transform": "linear"}, "critic": {"obs_transform": "linear"}}
+LOG = {"net": {"obs_transform": "log"}, "critic": {"obs_transform": "log"}}
+LADDER = [
+    ("-sense5", "pursuit", "mlp", 160_000, {**PREVIOUS, "env": {"evader_sense_radius": 5.0}}, {}),
+    ("-sense10", "pursuit", "mlp", 160_000, {**PREVIOUS, "env": {"evader_sense_radius": 10.0}}, {}),
+    ("-speed0.5", "pursuit", "mlp", 160_000, {**PREVIOUS, "env": {"evader_speed": 0.5}}, {}),
+    ("-speed0.5-log", "pursuit", "mlp", 160_000, {**PREVIOUS, **LOG, "env": {"evader_speed": 0.5}}, {}),
+    ("-speed0.5-envs16", "pursuit", "mlp", 160_000,
+     {**PREVIOUS, "num_envs": 16, "env": {"evader_speed": 0.5}}, {}),
+    ("-speed0.5-mb16", "pursuit", "mlp", 160_000,
+     {**PREVIOUS, "num_minibatches": 16, "env": {"evader_speed": 0.5}}, {}),
+    ("-speed0.5-lr2e-3", "pursuit", "mlp", 160_000, {**PREVIOUS, "env": {"evader_speed": 0.5}},
+     {"lr": 2e-3, "critic_lr": 2e-3}),
+    ("-log", "pursuit", "mlp", 160_000, {**PREVIOUS, **LOG}, {}),
+    ("-log-envs16", "pursuit", "mlp", 160_000, {**PREVIOUS, **LOG, "num_envs": 16}, {}),
+    ("-std1.5", "collection", "mlp", 160_000,
+     {**PREVIOUS, "net": {"obs_transform": "linear", "init_log_std": -1.5, "log_std_max": -1.5}}, {}),
+    ("-log", "collection", "mlp", 160_000, {**PREVIOUS, **LOG}, {}),
+    ("-log-envs16", "collection", "mlp", 160_000, {**PREVIOUS, **LOG, "num_envs": 16}, {}),
+    ("-log", "collection", "hepn", 160_000, {**PREVIOUS, **LOG}, {}),
+    ("-log", "rendezvous", "mlp", 96_000, {**PREVIOUS, **LOG}, {}),
+    ("-log-envs16", "rendezvous", "mlp", 96_000, {**PREVIOUS, **LOG, "num_envs": 16}, {}),
+    ("-log", "rendezvous", "hepn", 96_000, {**PREVIOUS, **LOG}, {}),
+]
+
+
+def ladder():
+    for tag, task, method, steps, overrides, hparams in LADDER:
+        run_one("ladder", task, method, 0, steps, hparams, tag=tag, **overrides)
 
 
 def tune(methods, lrs, steps):
@@ -109,6 +147,15 @@ def _fmt(v):
     return "-" if v is None or v != v else f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
 
 
+STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous defaults
+    "compare": "the defaults, `make train` budgets",
+    "budget": "the defaults, the paper's budgets",
+    "previous-compare": "the previous defaults (64 envs per update, vectors / arena size), "
+                        "`make train` budgets",
+    "previous-budget": "the previous defaults, the paper's budgets",
+}
+
+
 def report():
     lines = ["# Learning with the defaults", "",
              "Written by `experiments/learning_study.py report` from the run folders beside it.",
@@ -118,11 +165,14 @@ def report():
     if os.path.exists(notes):
         with open(notes) as f:
             lines += [f.read().strip(), ""]
-    tune_rows = _load("tune")
+    lines += _ladder_table()
+    tune_rows = _load("previous-tune")
     if tune_rows:
-        lines += ["## Tuning grid (held-out seed %d, 64k env steps)" % TUNE_SEED, "",
-                  "Run with the log-std at init -1.0, max -0.5 (today's default) and lr the "
-                  "grid value for actor and critic; every method the same grid.", "",
+        lines += ["## Tuning grid of the previous defaults (held-out seed %d, 64k env steps)"
+                  % TUNE_SEED, "",
+                  "Run with the log-std at init -1.0, max -0.5, 64 envs per update, vectors / "
+                  "arena size, and lr the grid value for actor and critic; every method the "
+                  "same grid.", "",
                   "| task | method | lr | deterministic | noisy | no action | wall s |",
                   "|---|---|---|---|---|---|---|"]
         for r in tune_rows:
@@ -130,12 +180,44 @@ def report():
                          f"{_fmt(r['policy_eval_return'])} | {_fmt(r['policy_noisy_eval_return'])}"
                          f" | {_fmt(r['no_action_eval_return'])} | {r['wall_s']:.0f} |")
         lines.append("")
-    for stage in ("compare", "budget"):
+    for stage in STAGES:
         lines += _stage_tables(stage)
     os.makedirs(OUT, exist_ok=True)
     with open(os.path.join(OUT, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def _ladder_table():
+    rows = {r["name"]: r for r in _load("ladder")}
+    if not rows:
+        return []
+    lines = ["## The ladder: one change at a time (MLP unless named, seed 0, N = 10)", "",
+             "Every change against the previous defaults (64 envs x 50 steps per update, vectors"
+             " / arena size). Pursuit: captures = share of the 32 evaluation episodes.", "",
+             "| task | method | change | env steps | deterministic | noisy | captures | "
+             "colliding pairs/step | chase / scripted | no action |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    previous = {r["name"]: r for r in _load("previous-compare")}
+    base = [("-none (previous defaults)", t, m, None, None, None)
+            for t, m in dict.fromkeys((t, m) for _, t, m, _, _, _ in LADDER)]
+    for tag, task, method, steps, _, _ in base + LADDER:
+        r = rows.get(f"{task}-{method}-s0{tag}") or (
+            previous.get(f"{task}-{method}-s0") if steps is None else None)
+        if r is None:
+            lines.append(f"| {task} | {method} | {tag[1:]} | {steps or 0:,} | not run | | | | | |")
+            continue
+        m = r["members"][0]
+        ref = r["references"].get("scripted", {})
+        capt = m.get("eval_terminated") if task == "pursuit" else None
+        pairs = m.get("eval/agent_collisions_mean") if task == "collection" else None
+        ref_cell = _fmt(ref.get("eval_return")) + (
+            f" ({ref.get('eval_terminated', 0):.0%})" if task == "pursuit" else "")
+        lines.append(f"| {task} | {method} | {tag[1:]} | {r['env_steps']:,} | "
+                     f"{_fmt(r['policy_eval_return'])} | {_fmt(r['policy_noisy_eval_return'])} | "
+                     f"{'-' if capt is None else f'{capt:.0%}'} | {_fmt(pairs)} | {ref_cell} | "
+                     f"{_fmt(r['no_action_eval_return'])} |")
+    return lines + [""]
 
 
 def _stage_tables(stage):
@@ -147,7 +229,8 @@ def _stage_tables(stage):
         if not sub:
             continue
         keys = KEYS[task]
-        lines += [f"## {task} (N = 10, {sub[0]['env_steps']:,} env steps per seed; `{stage}`)", "",
+        lines += [f"## {task}: {STAGES[stage]} (N = 10, {sub[0]['env_steps']:,} env steps per seed;"
+                  f" `{stage}`)", "",
                   "| policy | seeds | deterministic return | noisy return | "
                   + " | ".join(k for k, _ in keys) + " | env-steps/s | wall s |",
                   "|---|---|---|---|" + "---|" * len(keys) + "---|---|"]
@@ -172,7 +255,7 @@ def _stage_tables(stage):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("stage", choices=["tune", "compare", "budget", "report"])
+    ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -181,7 +264,9 @@ def main():
                     help="env steps per run (tune: 64k; compare: the task's TASK_STEPS; "
                          "budget: PAPER_STEPS)")
     a = ap.parse_args()
-    if a.stage == "tune":
+    if a.stage == "ladder":
+        ladder()
+    elif a.stage == "tune":
         tune(a.methods, a.lrs, a.steps or 64_000)
     elif a.stage in ("compare", "budget"):
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage)

@@ -72,8 +72,8 @@ def test_hepn_learns_rendezvous():
     # the MLP tests cover it): one init compile, not two. The chunk compiles with RUN_OPT, which
     # compiled as fast as level 0 and ran 3.7x faster (2026-12).
     tr = make_train(HEPN)
-    assert tr.config.net["obs_scale"] == pytest.approx(1 / 20)    # resolved from the arena size
-    assert tr.config.critic["obs_scale"] == pytest.approx(1 / 20)
+    for part in (tr.config.net, tr.config.critic):        # resolved: the log map, one world unit
+        assert part["obs_transform"] == "log" and part["obs_scale"] == 1.0
     hp = HParams().as_arrays()
     initial = jax.jit(tr.init)(KEY, hp)
     chunk = optimized_jit(tr.update_chunk)

@@ -148,8 +148,9 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     from hepn_jax.train import export
     from hepn_jax.train.config import load_json, save_json
     from hepn_jax.train.runner import upgrade_meta
-    assert nets.defaults("hepn")["edge_width"] == 16 and nets.NET_FORMAT == 3
-    fmt2 = {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0, "obs_scale": 1.0}
+    assert nets.defaults("hepn")["edge_width"] == 16 and nets.NET_FORMAT == 4
+    fmt2 = {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0, "obs_scale": 1.0,
+            "obs_transform": "linear"}
     cfg = dataclasses.replace(TINY, method="hepn", net={"x_scale": 0.02, "num_clusters": 2})
     path = str(tmp_path / "config.json")
     save_json(path, cfg, [HParams()], {"seeds": [0]})
@@ -167,7 +168,8 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     with open(path, "w") as f:
         json.dump(payload, f)
     old_cfg = load_json(path)[0]                                     # format 2: its defaults
-    assert old_cfg.net == {**cfg.net, **fmt2} and old_cfg.critic == {"obs_scale": 1.0}
+    assert old_cfg.net == {**cfg.net, **fmt2}
+    assert old_cfg.critic == {"obs_scale": 1.0, "obs_transform": "linear"}
     assert old_cfg.credit == "team" and old_cfg.env == {} and not old_cfg.eval_noise
     pursuit = dataclasses.replace(cfg, task="pursuit", num_agents=4)
     save_json(path, pursuit, [HParams()], {"seeds": [0]})
@@ -191,12 +193,12 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     # an actor exported in format 1 with edge-32 parameters loads and acts like the edge-32 net
     env = make_env("rendezvous", num_agents=3)
     obs = jax.jit(env.reset)(jax.random.PRNGKey(0)).obs
-    old = nets.make("hepn", edge_width=32, **cfg.net)
+    old = nets.make("hepn", edge_width=32, obs_transform="linear", **cfg.net)
     params = jax.jit(old.init)(jax.random.PRNGKey(1), obs)
     folder = export.export_actor(str(tmp_path / "actor"), cfg, params)
     with open(os.path.join(folder, "actor.json")) as f:
         spec = json.load(f)
-    assert spec["format"] == 3
+    assert spec["format"] == 4
     spec["format"] = 1
     with open(os.path.join(folder, "actor.json"), "w") as f:
         json.dump(spec, f)
@@ -209,9 +211,12 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     assert upgrade_meta(meta)["config_shapes"]["net"] == {"x_scale": 0.02, "edge_width": 32,
                                                            **fmt2}
     from hepn_jax.train.config import ADDED_FIELDS
-    assert upgrade_meta({**meta, "format": 3}) == {
-        **meta, "format": 3, "config_shapes": {**meta["config_shapes"], **ADDED_FIELDS}}
-    mlp_meta = {"config_shapes": {"method": "mlp", "net": {}, **ADDED_FIELDS}, "format": 3}
+    assert upgrade_meta({**meta, "format": 4}) == {
+        **meta, "format": 4, "config_shapes": {**meta["config_shapes"], **ADDED_FIELDS}}
+    linear = {"obs_transform": "linear"}          # format 3: the vectors were scaled linearly
+    assert upgrade_meta({**meta, "format": 3})["config_shapes"] == {
+        "method": "hepn", "net": {"x_scale": 0.02, **linear}, "critic": linear, **ADDED_FIELDS}
+    mlp_meta = {"config_shapes": {"method": "mlp", "net": {}, **ADDED_FIELDS}, "format": 4}
     assert upgrade_meta(mlp_meta) == mlp_meta
 
 

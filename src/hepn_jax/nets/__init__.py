@@ -14,8 +14,8 @@ gcs        DAG generator + sequential actor (``GCSPolicy``)    generator loss in
 =========  ==================================================  ===========================
 
 Every method takes ``init_log_std`` (default -1.0, the shared Gaussian log-std's initial value),
-its bounds ``log_std_min`` (-3.0) and ``log_std_max`` (-0.5) and ``obs_scale`` (1.0; the trainer
-sets 1 / arena_size) besides its own fields (:func:`defaults` lists them). Unknown methods, unknown fields and invalid
+its bounds ``log_std_min`` (-3.0) and ``log_std_max`` (-0.5), ``obs_transform`` ("log"; or
+"linear") and ``obs_scale`` (1.0; the trainer sets 1 / arena_size for "linear") besides its own fields (:func:`defaults` lists them). Unknown methods, unknown fields and invalid
 values raise ``ValueError`` naming the field and the allowed values, before anything is traced.
 ``make_critic(**config)`` builds the centralised MAPPO critic shared by every method.
 HEPN/EPN/HPN are imported lazily so this module imports even while they are being edited.
@@ -58,10 +58,11 @@ def _number(lo: float = -math.inf) -> Callable:
     return check
 
 
+OBS_TRANSFORM = "log"      # every actor's and the critic's default (docs/hepn.md, "Observation scale")
 # field -> (default, validator), per method family (defaults must match the classes').
 _COMMON = {"init_log_std": (-1.0, _number()), "log_std_min": (-3.0, _number()),
            "log_std_max": (-0.5, _number()), "obs_scale": (1.0, _number(1e-12)),
-           "obs_transform": ("linear", _choice(*OBS_TRANSFORMS))}
+           "obs_transform": (OBS_TRANSFORM, _choice(*OBS_TRANSFORMS))}
 _MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS))}
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
@@ -102,10 +103,11 @@ def defaults(method: str) -> dict:
 # files carry a ``format``; loading one of an older format first fills the defaults it was saved
 # under. Format 1 -> 2: HEPN's and EPN's ``edge_width`` default went from 32 to 16. Format 2 -> 3:
 # every method's log-std got bounds and a smaller initial value ("*": every method).
-NET_FORMAT = 3
+NET_FORMAT = 4
 LEGACY_DEFAULTS = {1: {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}},
                    2: {"*": {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0,
-                         "obs_scale": 1.0}}}
+                         "obs_scale": 1.0}},
+                   3: {"*": {"obs_transform": "linear"}}}
 
 
 def legacy_defaults(method: str, file_format: int) -> dict:
@@ -169,13 +171,13 @@ def make(method: str, **config) -> Policy:
 
 _CRITIC = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
            "activation": ("relu", _choice(*_ACTIVATIONS)),
-           "obs_scale": (1.0, _number(1e-12)), "obs_transform": ("linear", _choice(*OBS_TRANSFORMS)),
+           "obs_scale": (1.0, _number(1e-12)), "obs_transform": (OBS_TRANSFORM, _choice(*OBS_TRANSFORMS)),
            "per_agent": (False, _choice(True, False))}
 
 
 def make_critic(**config):
     """The centralised MAPPO critic (nets.critic.Critic): fields hidden=64, layers=2, activation,
-    obs_scale=1.0 (multiplies the state's vectors), obs_transform="linear" | "log" (then maps
+    obs_scale=1.0 (multiplies the state's vectors), obs_transform="log" | "linear" (then maps
     them, nets.api.scale_obs), per_agent=False (one
     value per agent from the state and its own observation)."""
     from hepn_jax.nets.critic import Critic, CriticNet
@@ -185,7 +187,7 @@ def make_critic(**config):
         _CRITIC[key][1](key, value)
     config = dict(config)
     scale = float(config.pop("obs_scale", 1.0))
-    transform = config.pop("obs_transform", "linear")
+    transform = config.pop("obs_transform", _CRITIC["obs_transform"][0])
     return Critic(CriticNet(**config), obs_scale=scale, obs_transform=transform)
 
 

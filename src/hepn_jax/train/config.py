@@ -6,11 +6,12 @@ program takes as inputs (learning rate, loss coefficients, ...), so one program 
 sweep over them. Both validate before anything is traced and round-trip through JSON.
 
 The defaults are continuous-control PPO for these tasks, one set for every method (chosen as
-docs/hepn.md, "Training defaults", describes): per-agent credit, 64 envs x 50-step rollouts per
-update (3,200 env steps), 5 epochs x 4 minibatches, Adam (eps 1e-5) at lr 5e-4 for actor and
+docs/hepn.md, "Training defaults", describes): per-agent credit, 16 envs x 50-step rollouts per
+update (800 env steps), 5 epochs x 4 minibatches, Adam (eps 1e-5) at lr 5e-4 for actor and
 critic, no entropy bonus (the log-std is bounded instead, see ``nets.api``), clip 0.2, Huber value
 loss (delta 10) with value clipping, value and advantage normalisation, grad-norm clip 10,
-gamma 0.99, lambda 0.95, 200-step episodes, every observation vector divided by the arena size.
+gamma 0.99, lambda 0.95, 200-step episodes, every observation vector mapped to
+unit(v) log(1 + |v|) (``nets.OBS_TRANSFORM``).
 The original MAPPO-reference schedule (Yu et al. 2022: 16 envs x 200 steps, 10 epochs,
 1 minibatch, lr 7e-4, entropy 0.01, team credit) is :data:`REFERENCE_SCHEDULE`.
 """
@@ -48,7 +49,7 @@ class TrainConfig:
     env: dict = dataclasses.field(default_factory=dict)      # extra kwargs of envs.make
     net: dict = dataclasses.field(default_factory=dict)      # extra kwargs of nets.make
     critic: dict = dataclasses.field(default_factory=dict)   # extra kwargs of nets.make_critic
-    num_envs: int = 64
+    num_envs: int = 16
     rollout_length: int = 50
     episode_length: int = 200
     num_epochs: int = 5
@@ -67,12 +68,12 @@ class TrainConfig:
     adv_norm: bool = True
     huber_delta: float = 10.0
     adam_eps: float = 1e-5
-    eval_every: int = 10              # updates between evaluations (rounded to whole chunks)
+    eval_every: int = 40              # updates between evaluations (rounded to whole chunks)
     eval_envs: int = 8
     eval_length: int = 300            # behaviour evaluation runs 300 steps
     eval_noise: bool = True           # also evaluate with the training noise ("noisy/..." keys)
     eval_metric_steps: tuple = (50, 100, 200)
-    checkpoint_every: int = 10        # updates between checkpoints (rounded to whole chunks)
+    checkpoint_every: int = 40        # updates between checkpoints (rounded to whole chunks)
     keep_checkpoints: int = 2
 
     # --- derived sizes --------------------------------------------------------------------------
@@ -249,7 +250,8 @@ def upgrade_config(saved: dict, file_format: int) -> dict:
     """A saved config dict of an older ``format`` with the settings it was trained under filled
     in: the network defaults of that format (:func:`hepn_jax.nets.legacy_defaults`) and, before
     format 3, team credit, no noisy evaluation, unscaled critic inputs, a constant learning rate
-    and the original task rules (``envs.ORIGINAL_RULES``); fields added to ``TrainConfig`` since
+    and the original task rules (``envs.ORIGINAL_RULES``), before format 4 linear critic inputs;
+    fields added to ``TrainConfig`` since
     (``ADDED_FIELDS``) take the value that behaves as before they existed."""
     saved = dict(saved)
     if file_format < 3:
@@ -259,6 +261,8 @@ def upgrade_config(saved: dict, file_format: int) -> dict:
         saved["critic"] = {"obs_scale": 1.0, **saved.get("critic", {})}
         saved["env"] = {**ORIGINAL_RULES.get(saved.get("task", "rendezvous"), {}),
                         **saved.get("env", {})}
+    if file_format < 4:                   # the critic's vectors were scaled linearly
+        saved["critic"] = {"obs_transform": "linear", **saved.get("critic", {})}
     if "method" in saved:
         from hepn_jax import nets
         saved["net"] = nets.with_legacy_defaults(saved["method"], saved.get("net", {}),

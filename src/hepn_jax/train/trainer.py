@@ -350,17 +350,20 @@ class _MB:
 
 
 def resolve(config: TrainConfig) -> TrainConfig:
-    """Fill defaults that depend on the task: every actor and the critic get
-    ``obs_scale = 1 / arena_size`` (``obs_transform="linear"``) or 1 (``"log"``) unless their
-    config sets it, so world-unit vectors enter every network at O(1) (the same scalar for
-    every vector keeps the symmetry; nets.api.scale_obs)."""
+    """Fill defaults that depend on the task: every actor and the critic get their
+    ``obs_transform`` (default ``nets.OBS_TRANSFORM``) and ``obs_scale`` written out, the scale
+    1 / arena_size for ``"linear"`` and 1 (one world unit) for ``"log"`` unless the config sets
+    it, so world-unit vectors enter every network at O(1) (the same map for every vector keeps
+    the symmetry; nets.api.scale_obs)."""
+    from hepn_jax.nets import OBS_TRANSFORM
     config = config.validate()
     size = float(build_env(config).config.arena_size)
     for part in ("net", "critic"):
         cfg = getattr(config, part)
-        if "obs_scale" not in cfg:
-            scale = 1.0 if cfg.get("obs_transform", "linear") == "log" else 1.0 / size
-            config = dataclasses.replace(config, **{part: {**cfg, "obs_scale": scale}})
+        transform = cfg.get("obs_transform", OBS_TRANSFORM)
+        scale = cfg.get("obs_scale", 1.0 if transform == "log" else 1.0 / size)
+        config = dataclasses.replace(
+            config, **{part: {**cfg, "obs_transform": transform, "obs_scale": scale}})
     return config
 
 
