@@ -185,7 +185,25 @@ def report():
     os.makedirs(OUT, exist_ok=True)
     with open(os.path.join(OUT, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
+    _splice_results_md(lines)
     print("\n".join(lines))
+
+
+def _splice_results_md(lines):
+    """experiments/RESULTS.md's current-setup part (between its two top-level headings) <- these
+    tables, one heading level down."""
+    path = os.path.join(HERE, "RESULTS.md")
+    start, end = "# The current setup\n", "# The old setup: the studies below"
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        text = f.read()
+    if start not in text or end not in text:
+        return
+    body = ["#" + ln if ln.startswith("#") else ln for ln in lines[1:]]
+    head, rest = text.split(start, 1)
+    with open(path, "w") as f:
+        f.write(head + start + "\n".join(body).rstrip() + "\n\n" + end + rest.split(end, 1)[1])
 
 
 def _ladder_table():

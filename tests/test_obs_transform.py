@@ -63,7 +63,9 @@ def test_trainer_resolves_the_scale_of_each_transform_and_rejects_others():
     log = resolve(TrainConfig(task="pursuit", method="mlp", net={"obs_transform": "log"},
                               critic={"obs_transform": "log"}))
     assert log.net["obs_scale"] == 1.0 and log.critic["obs_scale"] == 1.0
-    lin = resolve(TrainConfig(task="pursuit", method="mlp"))
+    assert resolve(TrainConfig(task="pursuit", method="mlp")).net == log.net     # the default
+    lin = resolve(TrainConfig(task="pursuit", method="mlp", net={"obs_transform": "linear"},
+                              critic={"obs_transform": "linear"}))
     assert lin.net["obs_scale"] == pytest.approx(1 / 50) and lin.critic["obs_scale"] == pytest.approx(1 / 50)
     with pytest.raises(ConfigError, match="obs_transform.*linear.*log"):
         nets.make("mlp", obs_transform="sqrt")
