@@ -3,10 +3,11 @@
     .venv/bin/python experiments/bench_defaults.py [--methods mlp hepn] [--tasks pursuit]
 
 "old" is ``config.REFERENCE_SCHEDULE`` (16 envs x 200 steps, 10 epochs, 1 minibatch, team
-credit) on ``envs.ORIGINAL_RULES`` with the format-2 log-std; "new" is today's ``TrainConfig``
-and ``HParams``. Both train N = 10 for one jitted chunk of ``--updates`` updates (3,200 env steps
-each), compiled and run once first, then timed over ``--repeats`` calls, interleaved old/new.
-Prints a markdown table (env steps/s, compile apart).
+credit) on ``envs.ORIGINAL_RULES`` with the format-2 log-std; "previous" the defaults of format 3
+(64 envs x 50 steps, vectors / arena size); "new" is today's ``TrainConfig`` and ``HParams``.
+Each trains N = 10 for one jitted chunk of ``--steps`` env steps (as many updates as that takes),
+compiled and run once first, then timed over ``--repeats`` calls, interleaved. Prints a
+markdown table (env steps/s, compile apart).
 """
 from __future__ import annotations
 
@@ -22,21 +23,25 @@ def _ready(tree):
     return tree
 
 
-def configs(task, method, updates):
+def configs(task, method, chunk_steps):
     from hepn_jax.envs import ORIGINAL_RULES
     from hepn_jax.nets import LEGACY_DEFAULTS
     from hepn_jax.train.config import REFERENCE_SCHEDULE, HParams, TrainConfig
     net = {"num_clusters": 3} if method in ("hepn", "hpn") else {}
-    steps = updates * 3200 * 100
+    steps = chunk_steps * 100
     new = (TrainConfig(task=task, method=method, net=net, total_steps=steps,
-                       chunk_updates=updates), HParams())
-    old_net = {**LEGACY_DEFAULTS[2]["*"], **net,
+                       chunk_updates=max(1, chunk_steps // TrainConfig().batch_steps)), HParams())
+    linear = {"obs_transform": "linear"}
+    previous = (TrainConfig(task=task, method=method, net={**net, **linear}, critic=linear,
+                            num_envs=64, total_steps=steps,
+                            chunk_updates=max(1, chunk_steps // 3200)), HParams())
+    old_net = {**LEGACY_DEFAULTS[2]["*"], **LEGACY_DEFAULTS[3]["*"], **net,
                **({"x_scale": 0.02} if method in ("hepn", "epn", "hpn") else {})}
     old = (TrainConfig(task=task, method=method, net=old_net, total_steps=steps,
-                       chunk_updates=updates, env=dict(ORIGINAL_RULES[task]),
-                       critic={"obs_scale": 1.0}, **REFERENCE_SCHEDULE["config"]),
+                       chunk_updates=max(1, chunk_steps // 3200), env=dict(ORIGINAL_RULES[task]),
+                       critic={"obs_scale": 1.0, **linear}, **REFERENCE_SCHEDULE["config"]),
            HParams(**REFERENCE_SCHEDULE["hparams"]))
-    return {"old": old, "new": new}
+    return {"old": old, "previous": previous, "new": new}
 
 
 def main():
@@ -45,17 +50,17 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=["pursuit", "collection"])
-    ap.add_argument("--updates", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=6400, help="env steps per timed chunk")
     ap.add_argument("--repeats", type=int, default=2)
     a = ap.parse_args()
     print(f"{time.strftime('%Y-%m-%d')}, {platform.processor() or platform.machine()}, "
           f"jax {jax.__version__}, {jax.devices()[0].device_kind}")
-    print("| task | method | old env-steps/s | new env-steps/s | new / old | compile s old, new |")
-    print("|---|---|---|---|---|---|")
+    print("| task | method | old env-steps/s | previous | new | new / old | new / previous |")
+    print("|---|---|---|---|---|---|---|")
     for task in a.tasks:
         for method in a.methods:
             runs = {}
-            for label, (cfg, hp) in configs(task, method, a.updates).items():
+            for label, (cfg, hp) in configs(task, method, a.steps).items():
                 tr = make_train(cfg)
                 hpa = hp.as_arrays()
                 state = jax.jit(tr.init)(jax.random.PRNGKey(0), hpa)
@@ -63,16 +68,17 @@ def main():
                 t0 = time.perf_counter()
                 state = _ready(chunk(state, hpa))[0]
                 runs[label] = {"fn": chunk, "state": state, "hp": hpa, "times": [],
-                               "compile": time.perf_counter() - t0, "steps": cfg.chunk * 3200}
+                               "compile": time.perf_counter() - t0,
+                               "steps": cfg.chunk * cfg.batch_steps}
             for _ in range(a.repeats):
                 for r in runs.values():
                     t0 = time.perf_counter()
                     r["state"] = _ready(r["fn"](r["state"], r["hp"]))[0]
                     r["times"].append(time.perf_counter() - t0)
             rate = {k: r["steps"] / min(r["times"]) for k, r in runs.items()}
-            print(f"| {task} | {method} | {rate['old']:,.0f} | {rate['new']:,.0f} | "
-                  f"{rate['new'] / rate['old']:.2f} | {runs['old']['compile']:.0f}, "
-                  f"{runs['new']['compile']:.0f} |", flush=True)
+            print(f"| {task} | {method} | {rate['old']:,.0f} | {rate['previous']:,.0f} | "
+                  f"{rate['new']:,.0f} | {rate['new'] / rate['old']:.2f} | "
+                  f"{rate['new'] / rate['previous']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":
