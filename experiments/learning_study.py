@@ -200,7 +200,7 @@ def _splice_results_md(lines):
         text = f.read()
     if start not in text or end not in text:
         return
-    body = ["#" + ln if ln.startswith("#") else ln for ln in lines[1:]]
+    body = ["#" + ln if ln.startswith("#") else ln for ln in "\n".join(lines[1:]).split("\n")]
     head, rest = text.split(start, 1)
     with open(path, "w") as f:
         f.write(head + start + "\n".join(body).rstrip() + "\n\n" + end + rest.split(end, 1)[1])
