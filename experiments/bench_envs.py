@@ -38,8 +38,9 @@ from studies.machine import cpu_model
 T, POOL, EPISODE = 128, 8, 100
 
 
-def _compiled_scan(task: str, n_agents: int, n_envs: int, **env_kwargs):
-    """(compile seconds, run()) for a jitted scan of T TrainingWrapper steps."""
+def compiled_scan(task: str, n_agents: int, n_envs: int, steps: int = T, **env_kwargs):
+    """(compile seconds, the first step's rewards, run()) for a jitted scan of ``steps``
+    TrainingWrapper steps."""
     env = envs.make(task, num_agents=n_agents, **env_kwargs)
     wrapped = envs.TrainingWrapper(env, episode_length=EPISODE)
     keys = jax.random.split(jax.random.PRNGKey(0), n_envs)
@@ -50,17 +51,18 @@ def _compiled_scan(task: str, n_agents: int, n_envs: int, **env_kwargs):
         def body(s, i):
             s = wrapped.step(s, actions[i % POOL])
             return s, s.reward
-        return jax.lax.scan(body, state, jnp.arange(T))
+        return jax.lax.scan(body, state, jnp.arange(steps))
 
     t0 = time.perf_counter()
     compiled = jax.jit(run).lower(state, actions).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(state, actions))
-    return compile_s, lambda: jax.block_until_ready(compiled(state, actions))
+    _, rewards = jax.block_until_ready(compiled(state, actions))
+    return compile_s, np.asarray(rewards[0]), lambda: jax.block_until_ready(
+        compiled(state, actions))
 
 
 def bench_jax(task: str, n_agents: int, n_envs: int, reps: int = 3, **env_kwargs):
-    compile_s, run = _compiled_scan(task, n_agents, n_envs, **env_kwargs)
+    compile_s, _, run = compiled_scan(task, n_agents, n_envs, **env_kwargs)
     best, best_cpu = float("inf"), float("inf")
     for _ in range(reps):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -73,7 +75,7 @@ def bench_jax(task: str, n_agents: int, n_envs: int, reps: int = 3, **env_kwargs
 def ab_search(task: str, n_agents: int, n_envs: int, rounds: int = 5):
     """Interleaved rounds of the same scan with neighbour_search "rank" and "top_k": the
     per-round speed-up of rank (time of top_k / time of rank), robust to the machine's drift."""
-    runs = {s: _compiled_scan(task, n_agents, n_envs, neighbour_search=s)[1]
+    runs = {s: compiled_scan(task, n_agents, n_envs, neighbour_search=s)[2]
             for s in ("rank", "top_k")}
     ratios = []
     for _ in range(rounds):

@@ -59,9 +59,11 @@ from hepn_jax.envs import base
 from hepn_jax.envs import geometry as geo
 from studies.machine import cpu_model
 
+import bench_envs
+
 TRICKS = ("sum_sq", "total", "materialize", "rank_search", "rank_lanes", "rank_middle_axis",
           "neighbour_key", "components", "rsqrt_cap")
-N_AGENTS, POOL, EPISODE = 10, 8, 100
+N_AGENTS = 10
 EPS = 1e-12
 PATCHED = ("sum_sq", "safe_norm", "total", "materialize", "_cap_scale", "squash_action",
            "clip_speed", "apply_boundary", "integrate", "neighbour_key", "_table_from_key",
@@ -276,27 +278,10 @@ def patched(plain: frozenset[str]):
 
 
 def compiled_scan(task: str, n_envs: int, steps: int, plain: frozenset[str]):
-    """run() of the jitted scan (compiled under the variant's geometry) and its first reward."""
+    """(compile seconds, first rewards, run()) of bench_envs' scan, traced under the variant's
+    geometry."""
     with patched(plain):
-        env = envs.make(task, num_agents=N_AGENTS)
-        wrapped = envs.TrainingWrapper(env, episode_length=EPISODE)
-        keys = jax.random.split(jax.random.PRNGKey(0), n_envs)
-        actions = jax.random.normal(jax.random.PRNGKey(1),
-                                    (POOL, n_envs, N_AGENTS, env.config.dim))
-        state = jax.jit(wrapped.reset)(keys)
-
-        def run(state, actions):
-            def body(s, i):
-                s = wrapped.step(s, actions[i % POOL])
-                return s, s.reward
-            return jax.lax.scan(body, state, jnp.arange(steps))
-
-        t0 = time.perf_counter()
-        compiled = jax.jit(run).lower(state, actions).compile()
-        compile_s = time.perf_counter() - t0
-    _, rewards = jax.block_until_ready(compiled(state, actions))
-    return compile_s, np.asarray(rewards[0]), lambda: jax.block_until_ready(
-        compiled(state, actions))
+        return bench_envs.compiled_scan(task, N_AGENTS, n_envs, steps)
 
 
 def variant_sets(names: list[str], kept: frozenset[str]) -> dict[str, frozenset[str]]:
