@@ -9,7 +9,8 @@ stage sets, through ``hepn-train``'s own code (:class:`hepn_jax.train.runner.Run
 evaluated with :func:`hepn_jax.train.outcome.write_outcome`: mean actions and training noise on
 the same episodes as no action, the scripted controller and (Pursuit) the privileged encirclement.
 Each run writes its folder under ``experiments/results/learning/<stage>/`` as it goes; a stage
-skips the runs whose ``outcome.json`` exists, so an interrupted stage resumes where it stopped.
+skips the runs whose ``outcome.json`` exists and resumes an unfinished run from its latest
+checkpoint (every 400 updates), so an interrupted stage goes on where it stopped.
 
 * ``tune``: every method in ``--methods`` gets the same grid (``--lrs``, actor and critic alike)
   on the held-out seed ``TUNE_SEED`` (never reported in ``compare``), at ``--steps`` per run on
@@ -23,6 +24,7 @@ skips the runs whose ``outcome.json`` exists, so an interrupted stage resumes wh
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -51,12 +53,14 @@ def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides)
         with open(done) as f:
             return json.load(f)
     overrides = dict(overrides)
-    fields = {"eval_every": 40, "checkpoint_every": 10_000, "eval_envs": 32, **overrides,
+    fields = {"eval_every": 40, "checkpoint_every": 400, "eval_envs": 32, **overrides,
               "net": {**_net(method), **overrides.get("net", {})}}
     config = TrainConfig(task=task, method=method, num_agents=10, total_steps=steps, **fields)
     hp = HParams(**(hparams or {}))
     t0 = time.time()
-    runner = Runner(config, [(seed, hp)], folder, progress=False)
+    from hepn_jax.train.checkpoint import latest_step
+    resume = latest_step(os.path.join(folder, "checkpoints")) is not None   # an interrupted run
+    runner = Runner(config, [(seed, hp)], folder, resume=resume, progress=False)
     summary = runner.run()
     wall = time.time() - t0
     write_outcome(runner)
@@ -103,9 +107,67 @@ LADDER = [
 ]
 
 
+# The second ladder: one change at a time against the current defaults, Pursuit (MLP, seed 0),
+# into results/learning/current-ladder/ (the evader-speed curriculum: :func:`curriculum`).
+CURRENT_LADDER = [
+    ("-team", "pursuit", "mlp", 320_000, {"credit": "team"}, {}),
+    ("-surround0.5", "pursuit", "mlp", 320_000, {"env": {"surround_coef": 0.5}}, {}),
+    ("-cell1", "pursuit", "mlp", 320_000, {"env": {"cell_coef": 1.0}}, {}),
+    ("-cell4", "pursuit", "mlp", 320_000, {"env": {"cell_coef": 4.0}}, {}),
+    ("-cell1-960k", "pursuit", "mlp", 960_000, {"env": {"cell_coef": 1.0}}, {}),
+]
+CURRICULUM = (0.5, 1.0, 1.5, 2.0)      # evader speeds, 160k env steps each
+
+
 def ladder():
     for tag, task, method, steps, overrides, hparams in LADDER:
         run_one("ladder", task, method, 0, steps, hparams, tag=tag, **overrides)
+    for tag, task, method, steps, overrides, hparams in CURRENT_LADDER:
+        run_one("current-ladder", task, method, 0, steps, hparams, tag=tag, **overrides)
+    curriculum("mlp", CURRICULUM, 160_000)
+
+
+def curriculum(method, speeds, steps, seed=0):
+    """Pursuit with the evader's speed raised stage by stage: each stage starts from the previous
+    stage's networks, optimiser and value normaliser (fresh envs and schedule); every stage is
+    evaluated at its own speed and at the task's (2). Rows -> current-ladder/curriculum.json."""
+    import jax
+    from hepn_jax.train.config import HParams, TrainConfig
+    from hepn_jax.train.outcome import write_outcome
+    from hepn_jax.train.runner import Runner
+    path = os.path.join(OUT, "current-ladder", f"curriculum-{method}-s{seed}.json")
+    if os.path.exists(path):
+        return
+    rows, learnt = [], None
+    for i, speed in enumerate(speeds):
+        folder = os.path.join(OUT, "current-ladder", f"curriculum-{method}-s{seed}-stage{i}")
+        config = TrainConfig(task="pursuit", method=method, num_agents=10, total_steps=steps,
+                             eval_envs=32, checkpoint_every=10_000, net=_net(method),
+                             env={"evader_speed": speed})
+        runner = Runner(config, [(seed, HParams())], folder, progress=False)
+        if learnt is not None:
+            runner.state = runner.state.replace(
+                actor_params=learnt.actor_params, critic_params=learnt.critic_params,
+                actor_opt=learnt.actor_opt, critic_opt=learnt.critic_opt,
+                value_norm=learnt.value_norm)
+        runner.run()
+        learnt = runner.state
+        write_outcome(runner)
+        at_task = Runner(dataclasses.replace(config, env={}), [(seed, HParams())],
+                         folder + "-at-task-speed", progress=False)
+        at_task.state = at_task.state.replace(actor_params=learnt.actor_params)
+        ev = at_task.evaluate(write=False)[0]
+        with open(os.path.join(folder, "outcome.json")) as f:
+            out = json.load(f)
+        rows.append({"stage": i, "evader_speed": speed, "env_steps": steps * (i + 1),
+                     "captures": out["members"][0]["eval_terminated"],
+                     "return": out["policy_eval_return"],
+                     "chase_captures": out["references"]["scripted"]["eval_terminated"],
+                     "captures_at_task_speed": ev["eval_terminated"],
+                     "return_at_task_speed": ev["eval_return"]})
+        jax.clear_caches()
+    with open(path, "w") as f:
+        json.dump(rows, f, indent=2)
 
 
 def tune(methods, lrs, steps):
@@ -207,19 +269,46 @@ def _splice_results_md(lines):
 
 
 def _ladder_table():
-    rows = {r["name"]: r for r in _load("ladder")}
+    lines = _ladder_rows(
+        "ladder", LADDER, "## The ladder: one change at a time (MLP unless named, seed 0, N = 10)",
+        "Every change against the previous defaults (64 envs x 50 steps per update, vectors"
+        " / arena size).", "previous-compare")
+    lines += _ladder_rows(
+        "current-ladder", CURRENT_LADDER,
+        "## The Pursuit ladder: one change at a time against the current defaults (MLP, seed 0)",
+        "Every change against the defaults (the first row: the `compare` run at 160k).", "compare")
+    path = os.path.join(OUT, "current-ladder", "curriculum-mlp-s0.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            rows = json.load(f)
+        lines += ["### Evader-speed curriculum (`learning_study.curriculum`)", "",
+                  "Each stage starts from the previous stage's networks, optimiser and value "
+                  "normaliser; 160k env steps per stage; evaluated at the stage's speed and at "
+                  "the task's speed 2.", "",
+                  "| stage | evader speed | env steps so far | captures | return | chase captures "
+                  "| captures at speed 2 | return at speed 2 |", "|---|---|---|---|---|---|---|---|"]
+        for r in rows:
+            lines.append(f"| {r['stage']} | {r['evader_speed']:g} | {r['env_steps']:,} | "
+                         f"{r['captures']:.0%} | {_fmt(r['return'])} | {r['chase_captures']:.0%} | "
+                         f"{r['captures_at_task_speed']:.0%} | {_fmt(r['return_at_task_speed'])} |")
+        lines.append("")
+    return lines
+
+
+def _ladder_rows(stage, entries, heading, against, base_stage):
+    rows = {r["name"]: r for r in _load(stage)}
     if not rows:
         return []
-    lines = ["## The ladder: one change at a time (MLP unless named, seed 0, N = 10)", "",
-             "Every change against the previous defaults (64 envs x 50 steps per update, vectors"
-             " / arena size). Pursuit: captures = share of the 32 evaluation episodes.", "",
+    lines = [heading, "", against + " Pursuit: captures = share of the 32 evaluation episodes.",
+             "",
              "| task | method | change | env steps | deterministic | noisy | captures | "
              "colliding pairs/step | chase / scripted | no action |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    previous = {r["name"]: r for r in _load("previous-compare")}
-    base = [("-none (previous defaults)", t, m, None, None, None)
-            for t, m in dict.fromkeys((t, m) for _, t, m, _, _, _ in LADDER)]
-    for tag, task, method, steps, _, _ in base + LADDER:
+    previous = {r["name"]: r for r in _load(base_stage)}
+    label = "-none (previous defaults)" if base_stage.startswith("previous") else "-none (defaults)"
+    base = [(label, t, m, None, None, None)
+            for t, m in dict.fromkeys((t, m) for _, t, m, _, _, _ in entries)]
+    for tag, task, method, steps, _, _ in base + entries:
         r = rows.get(f"{task}-{method}-s0{tag}") or (
             previous.get(f"{task}-{method}-s0") if steps is None else None)
         if r is None:
