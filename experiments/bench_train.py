@@ -3,8 +3,8 @@
     .venv/bin/python experiments/bench_train.py                 # all methods, N = 10, + sweep modes
     .venv/bin/python experiments/bench_train.py --methods mlp hepn --updates 2 --no-sweep
 
-Per method: the default schedule of ``TrainConfig`` (16 envs x 200-step rollouts = 3,200 env steps
-per update, 10 epochs, 1 minibatch) on Rendezvous with N agents; one jitted chunk of ``--updates``
+Per method: the default schedule of ``TrainConfig`` (16 envs x 50-step rollouts = 800 env steps
+per update, 5 epochs x 4 minibatches) on Rendezvous with N agents; one jitted chunk of ``--updates``
 updates is compiled (timed apart), run once to warm up, then timed over ``--repeats`` calls.
 Sweep modes (MLP and HEPN, ``--sweep-seeds`` seeds): one process with the members vmapped on one
 device, one process with the member axis sharded over 2 forced host devices, and one process per
