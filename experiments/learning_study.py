@@ -27,6 +27,7 @@ import argparse
 import dataclasses
 import json
 import os
+import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -107,7 +108,7 @@ LADDER = [
 ]
 
 
-# The second ladder: one change at a time against the current defaults, Pursuit (MLP, seed 0),
+# The second ladder: one change at a time against the current defaults, Pursuit (seed 0),
 # into results/learning/current-ladder/ (the evader-speed curriculum: :func:`curriculum`).
 CURRENT_LADDER = [
     ("-team", "pursuit", "mlp", 320_000, {"credit": "team"}, {}),
@@ -115,8 +116,11 @@ CURRENT_LADDER = [
     ("-cell1", "pursuit", "mlp", 320_000, {"env": {"cell_coef": 1.0}}, {}),
     ("-cell4", "pursuit", "mlp", 320_000, {"env": {"cell_coef": 4.0}}, {}),
     ("-cell1-960k", "pursuit", "mlp", 960_000, {"env": {"cell_coef": 1.0}}, {}),
+    ("-cell1", "pursuit", "gcs", 320_000, {"env": {"cell_coef": 1.0}}, {}),
 ]
-CURRICULUM = (0.5, 1.0, 1.5, 2.0)      # evader speeds, 160k env steps each
+# evader-speed curricula (name -> speeds), 160k env steps per stage
+CURRICULA = {"curriculum": (0.5, 1.0, 1.5, 2.0),
+             "curriculum-fine": (0.5, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8, 1.9, 2.0)}
 
 
 def ladder():
@@ -124,23 +128,24 @@ def ladder():
         run_one("ladder", task, method, 0, steps, hparams, tag=tag, **overrides)
     for tag, task, method, steps, overrides, hparams in CURRENT_LADDER:
         run_one("current-ladder", task, method, 0, steps, hparams, tag=tag, **overrides)
-    curriculum("mlp", CURRICULUM, 160_000)
+    for name, speeds in CURRICULA.items():
+        curriculum("mlp", speeds, 160_000, name=name)
 
 
-def curriculum(method, speeds, steps, seed=0):
+def curriculum(method, speeds, steps, seed=0, name="curriculum"):
     """Pursuit with the evader's speed raised stage by stage: each stage starts from the previous
     stage's networks, optimiser and value normaliser (fresh envs and schedule); every stage is
-    evaluated at its own speed and at the task's (2). Rows -> current-ladder/curriculum.json."""
+    evaluated at its own speed and at the task's (2). Rows -> current-ladder/<name>-....json."""
     import jax
     from hepn_jax.train.config import HParams, TrainConfig
     from hepn_jax.train.outcome import write_outcome
     from hepn_jax.train.runner import Runner
-    path = os.path.join(OUT, "current-ladder", f"curriculum-{method}-s{seed}.json")
+    path = os.path.join(OUT, "current-ladder", f"{name}-{method}-s{seed}.json")
     if os.path.exists(path):
         return
     rows, learnt = [], None
     for i, speed in enumerate(speeds):
-        folder = os.path.join(OUT, "current-ladder", f"curriculum-{method}-s{seed}-stage{i}")
+        folder = os.path.join(OUT, "current-ladder", f"{name}-{method}-s{seed}-stage{i}")
         config = TrainConfig(task="pursuit", method=method, num_agents=10, total_steps=steps,
                              eval_envs=32, checkpoint_every=10_000, net=_net(method),
                              env={"evader_speed": speed})
@@ -153,10 +158,11 @@ def curriculum(method, speeds, steps, seed=0):
         runner.run()
         learnt = runner.state
         write_outcome(runner)
-        at_task = Runner(dataclasses.replace(config, env={}), [(seed, HParams())],
-                         folder + "-at-task-speed", progress=False)
-        at_task.state = at_task.state.replace(actor_params=learnt.actor_params)
-        ev = at_task.evaluate(write=False)[0]
+        with tempfile.TemporaryDirectory() as tmp:     # the same policy at the task's speed
+            at_task = Runner(dataclasses.replace(config, env={}), [(seed, HParams())], tmp,
+                             progress=False)
+            at_task.state = at_task.state.replace(actor_params=learnt.actor_params)
+            ev = at_task.evaluate(write=False)[0]
         with open(os.path.join(folder, "outcome.json")) as f:
             out = json.load(f)
         rows.append({"stage": i, "evader_speed": speed, "env_steps": steps * (i + 1),
@@ -275,13 +281,16 @@ def _ladder_table():
         " / arena size).", "previous-compare")
     lines += _ladder_rows(
         "current-ladder", CURRENT_LADDER,
-        "## The Pursuit ladder: one change at a time against the current defaults (MLP, seed 0)",
+        "## The Pursuit ladder: one change at a time against the current defaults (seed 0, N = 10)",
         "Every change against the defaults (the first row: the `compare` run at 160k).", "compare")
-    path = os.path.join(OUT, "current-ladder", "curriculum-mlp-s0.json")
-    if os.path.exists(path):
+    for name, speeds in CURRICULA.items():
+        path = os.path.join(OUT, "current-ladder", f"{name}-mlp-s0.json")
+        if not os.path.exists(path):
+            continue
         with open(path) as f:
             rows = json.load(f)
-        lines += ["### Evader-speed curriculum (`learning_study.curriculum`)", "",
+        lines += [f"### Evader-speed curriculum {', '.join(f'{v:g}' for v in speeds)} "
+                  f"(`learning_study.curriculum`, `{name}`)", "",
                   "Each stage starts from the previous stage's networks, optimiser and value "
                   "normaliser; 160k env steps per stage; evaluated at the stage's speed and at "
                   "the task's speed 2.", "",
@@ -336,11 +345,17 @@ def _stage_tables(stage):
         if not sub:
             continue
         keys = KEYS[task]
+        extra = ["first above scripted"] if task == "rendezvous" else []
         lines += [f"## {task}: {STAGES[stage]} (N = 10, {sub[0]['env_steps']:,} env steps per seed;"
                   f" `{stage}`)", "",
                   "| policy | seeds | deterministic return | noisy return | "
-                  + " | ".join(k for k, _ in keys) + " | env-steps/s | wall s |",
-                  "|---|---|---|---|" + "---|" * len(keys) + "---|---|"]
+                  + " | ".join([k for k, _ in keys] + extra) + " | env-steps/s | wall s |",
+                  "|---|---|---|---|" + "---|" * (len(keys) + len(extra)) + "---|---|"]
+        if extra:
+            lines[-2:-2] = ["First above scripted: the first evaluation during training (every 40 "
+                            "updates, mean actions) whose return beats the scripted reference's, "
+                            "as env steps and the wall time to it (the run's wall time pro rata), "
+                            "with the seeds that got there.", ""]
         for method in sorted({r["method"] for r in sub}):
             rs = [r for r in sub if r["method"] == method]
             det = [r["policy_eval_return"] for r in rs]
@@ -350,14 +365,35 @@ def _stage_tables(stage):
                 vals = [r["members"][0].get(k, float("nan")) for r in rs]
                 cells.append(_fmt(float(np.nanmean(vals)) if np.isfinite(vals).any() else None))
             rate = np.mean([r["steps_per_s"] for r in rs])
+            if task == "rendezvous":
+                cells.append(_time_to_scripted(stage, rs))
             lines.append(f"| {method} | {len(rs)} | " + " | ".join(cells)
                          + f" | {rate:.0f} | {np.mean([r['wall_s'] for r in rs]):.0f} |")
         refs = sub[0]["references"]
         for name, ev in refs.items():
-            cells = [f"{ev['eval_return']:.1f}", "-"] + [_fmt(ev.get(k)) for _, k in keys]
+            cells = [f"{ev['eval_return']:.1f}", "-"] + [_fmt(ev.get(k)) for _, k in keys] + \
+                ["-"] * len(extra)
             lines.append(f"| {name} (reference) | - | " + " | ".join(cells) + " | - | - |")
         lines.append("")
     return lines
+
+
+def _time_to_scripted(stage, runs):
+    """'<env steps> (<seeds>/<runs>), ~<s> s': the mean over the seeds that got there of the
+    first training evaluation that beats the scripted reference's return."""
+    import csv
+    hits = []
+    for r in runs:
+        target = r["references"]["scripted"]["eval_return"]
+        with open(os.path.join(OUT, stage, r["name"], "eval.csv")) as f:
+            steps = [int(float(row["env_steps"])) for row in csv.DictReader(f)
+                     if float(row["eval_return"]) > target]
+        if steps:
+            hits.append((steps[0], r["wall_s"] * steps[0] / r["env_steps"]))
+    if not hits:
+        return f"never (0/{len(runs)})"
+    return (f"{sum(h[0] for h in hits) / len(hits) / 1e3:.0f}k ({len(hits)}/{len(runs)}), "
+            f"~{sum(h[1] for h in hits) / len(hits):.0f} s")
 
 
 def main():
