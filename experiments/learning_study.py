@@ -1,5 +1,6 @@
 """Does every method learn every task with the library's defaults? Tuning grid, comparison, targets.
 
+    .venv/bin/python experiments/learning_study.py ladder    # one change at a time, seed 0
     .venv/bin/python experiments/learning_study.py tune      # the learning-rate grid, held-out seed
     .venv/bin/python experiments/learning_study.py compare   # methods x tasks x seeds
     .venv/bin/python experiments/learning_study.py report    # tables -> results/learning/README.md
@@ -12,6 +13,9 @@ Each run writes its folder under ``experiments/results/learning/<stage>/`` as it
 skips the runs whose ``outcome.json`` exists and resumes an unfinished run from its latest
 checkpoint (every 400 updates), so an interrupted stage goes on where it stopped.
 
+* ``ladder``: one change at a time, MLP (HEPN, GCS where named) seed 0: ``LADDER`` against
+  the previous defaults (``ladder/``), ``CURRENT_LADDER`` against the current ones on Pursuit
+  (``current-ladder/``), and the evader-speed curricula ``CURRICULA`` (:func:`curriculum`).
 * ``tune``: every method in ``--methods`` gets the same grid (``--lrs``, actor and critic alike)
   on the held-out seed ``TUNE_SEED`` (never reported in ``compare``), at ``--steps`` per run on
   Collection and Pursuit. The chosen rate is the one with the best mean rank of the
