@@ -31,6 +31,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import tempfile
 import time
 
@@ -75,7 +76,6 @@ def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides)
                 "overrides": overrides})
     with open(done, "w") as f:
         json.dump(out, f, indent=2)
-    import shutil
     shutil.rmtree(os.path.join(folder, "checkpoints"), ignore_errors=True)   # finished: no state
     print(f"{stage} {name}: eval {out['policy_eval_return']:.1f} (noisy "
           f"{out['policy_noisy_eval_return']:.1f}, no action {out['no_action_eval_return']:.1f}) "
@@ -162,6 +162,7 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum"):
         runner.run()
         learnt = runner.state
         write_outcome(runner)
+        shutil.rmtree(os.path.join(folder, "checkpoints"), ignore_errors=True)   # finished
         with tempfile.TemporaryDirectory() as tmp:     # the same policy at the task's speed
             at_task = Runner(dataclasses.replace(config, env={}), [(seed, HParams())], tmp,
                              progress=False)
