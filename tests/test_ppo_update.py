@@ -172,8 +172,10 @@ def test_log_std_stays_in_its_bounds():
 
 def test_log_std_cap_falls_to_log_std_end():
     """With ``log_std_end`` the log-std's cap falls linearly over the updates and reaches it in
-    the last one; without it the log-std is free below ``log_std_max``."""
-    config = dataclasses.replace(CONFIG, log_std_end=-2.5, total_steps=3 * CONFIG.batch_steps)
+    the last one; without it the log-std is free below ``log_std_max``. (The cap is the
+    trainer's, the same for every method: the MLP compiles fastest.)"""
+    base = dataclasses.replace(CONFIG, method="mlp", net={})
+    config = dataclasses.replace(base, log_std_end=-2.5, total_steps=3 * CONFIG.batch_steps)
     tr = make_train(config)
     hp = HParams().as_arrays()
     state = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
@@ -184,7 +186,7 @@ def test_log_std_cap_falls_to_log_std_end():
         cap = top + (-2.5 - top) * (u + 1) / 3
         assert float(state.actor_params["log_std"]) <= cap + 1e-6
     assert float(state.actor_params["log_std"]) == pytest.approx(-2.5)
-    free = make_train(CONFIG)
+    free = make_train(base)
     s0 = jax.jit(free.init)(jax.random.PRNGKey(0), hp)
     s1, _ = jax.jit(free.update)(s0, hp)
     assert abs(float(s1.actor_params["log_std"]) - free.policy.init_log_std) < 0.1
