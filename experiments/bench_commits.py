@@ -22,10 +22,11 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
+
+from studies.machine import cpu_model
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -66,14 +67,6 @@ def _measure(tree: str, task: str, method: str, updates: int, repeats: int, extr
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "PYTHONWARNINGS": "ignore"})
     return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.machine()
 
 
 def _rev(commit: str) -> str:
@@ -121,7 +114,7 @@ def main(argv=None):
                 subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", tree],
                                capture_output=True)
     lines = [f"## {a.task}, {revs[0]} -> {revs[1]} ({datetime.date.today()}, "
-             f"{_cpu()}, {os.cpu_count()} cores)", "",
+             f"{cpu_model()}, {os.cpu_count()} cores)", "",
              f"N = 10, 64 envs x 50 steps, 5 epochs x 4 minibatches; env steps/s of {a.updates} "
              f"updates per call, best of {a.repeats} calls and {a.rounds} alternating rounds."
              + "".join(f" {n}: {revs[1]} with {json.dumps(e)}." for n, e in variants), "",
