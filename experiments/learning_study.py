@@ -121,6 +121,8 @@ CURRENT_LADDER = [
     ("-cell4", "pursuit", "mlp", 320_000, {"env": {"cell_coef": 4.0}}, {}),
     ("-cell1-960k", "pursuit", "mlp", 960_000, {"env": {"cell_coef": 1.0}}, {}),
     ("-cell1", "pursuit", "gcs", 320_000, {"env": {"cell_coef": 1.0}}, {}),
+    ("-ring1", "pursuit", "mlp", 320_000, {"env": {"ring_coef": 1.0}}, {}),
+    ("-ring3", "pursuit", "mlp", 320_000, {"env": {"ring_coef": 3.0}}, {}),
 ]
 # evader-speed curricula (name -> speeds), 160k env steps per stage
 CURRICULA = {"curriculum": (0.5, 1.0, 1.5, 2.0),
@@ -136,10 +138,11 @@ def ladder():
         curriculum("mlp", speeds, 160_000, name=name)
 
 
-def curriculum(method, speeds, steps, seed=0, name="curriculum"):
+def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None):
     """Pursuit with the evader's speed raised stage by stage: each stage starts from the previous
     stage's networks, optimiser and value normaliser (fresh envs and schedule); every stage is
-    evaluated at its own speed and at the task's (2). Rows -> current-ladder/<name>-....json."""
+    evaluated at its own speed and at the task's (2). ``env``: other Pursuit fields of every
+    stage. Rows -> current-ladder/<name>-....json."""
     import jax
     from hepn_jax.train.config import HParams, TrainConfig
     from hepn_jax.train.outcome import write_outcome
@@ -152,7 +155,7 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum"):
         folder = os.path.join(OUT, "current-ladder", f"{name}-{method}-s{seed}-stage{i}")
         config = TrainConfig(task="pursuit", method=method, num_agents=10, total_steps=steps,
                              eval_envs=32, checkpoint_every=10_000, net=_net(method),
-                             env={"evader_speed": speed})
+                             env={**(env or {}), "evader_speed": speed})
         runner = Runner(config, [(seed, HParams())], folder, progress=False)
         if learnt is not None:
             runner.state = runner.state.replace(
@@ -164,7 +167,7 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum"):
         write_outcome(runner)
         shutil.rmtree(os.path.join(folder, "checkpoints"), ignore_errors=True)   # finished
         with tempfile.TemporaryDirectory() as tmp:     # the same policy at the task's speed
-            at_task = Runner(dataclasses.replace(config, env={}), [(seed, HParams())], tmp,
+            at_task = Runner(dataclasses.replace(config, env=env or {}), [(seed, HParams())], tmp,
                              progress=False)
             at_task.state = at_task.state.replace(actor_params=learnt.actor_params)
             ev = at_task.evaluate(write=False)[0]

@@ -17,9 +17,11 @@ CONFIGS = {  # name: overrides; small N, the rank path (N > 10) and the top_k pa
     "disk": dict(num_agents=6),
     "disk-original": dict(num_agents=6, **ORIGINAL),
     "torus": dict(num_agents=12, arena="torus", reward_norm="global", **ORIGINAL),
-    "square": dict(num_agents=20, arena="square", comm_radius=30.0, evader_visibility="local"),
-    "disk-cell": dict(num_agents=6, cell_coef=2.0, surround_coef=0.5),
-    "torus-cell": dict(num_agents=12, arena="torus", cell_coef=1.0, cell_rays=16),
+    "square": dict(num_agents=20, arena="square", comm_radius=30.0, evader_visibility="local",
+                   observe_ring=True),
+    "disk-cell": dict(num_agents=6, cell_coef=2.0, surround_coef=0.5, ring_coef=1.5,
+                      observe_ring=True, comm_radius=30.0),
+    "torus-cell": dict(num_agents=12, arena="torus", cell_coef=1.0, cell_rays=16, ring_coef=0.5),
 }
 
 
@@ -54,6 +56,19 @@ def np_one_sided(rel):
     return np.linalg.norm(away.mean(0))
 
 
+def np_ring(rel):
+    """|g_ccw - g_cw| / (2 pi) per pursuer: the bearings around the evader sorted, each
+    pursuer's gaps to the next one along the sorted circle on either side."""
+    bearing = np.arctan2(-rel[:, 1], -rel[:, 0])
+    order = np.argsort(bearing)
+    s = bearing[order]
+    ahead = np.diff(np.append(s, s[0] + 2 * math.pi))      # sorted k -> k + 1 (ccw)
+    behind = np.roll(ahead, 1)                              # k - 1 -> k
+    out = np.empty(len(rel))
+    out[order] = np.abs(ahead - behind) / (2 * math.pi)
+    return out
+
+
 def np_reward(dist, c, rel=None, evader=None):
     """The team reward of docs/tasks.md from the pursuer-to-evader vectors e - x_i."""
     if c.reward == "distance":
@@ -62,6 +77,8 @@ def np_reward(dist, c, rel=None, evader=None):
             out -= c.surround_coef * np_one_sided(rel)
         if c.cell_coef:
             out -= c.cell_coef * np_cell(rel, evader, c) / np_arena_area(c)
+        if c.ring_coef:
+            out -= c.ring_coef * np_ring(rel).mean()
         return out
     big_r = c.evader_sense_radius if c.reward_norm == "sense" else {
         "disk": 2 * c.arena_size, "square": 2 * math.sqrt(2) * c.arena_size,
@@ -146,7 +163,8 @@ def test_rollout_matches_numpy(name):
             area = np_cell(rel, new["evader"], c)
             shared = (c.capture_reward * float(dist.min() < c.capture_radius)
                       - c.surround_coef * np_one_sided(rel) - c.cell_coef * area / np_arena_area(c))
-            share = -dist / (c.num_agents * c.arena_size) + shared / c.num_agents
+            own = -dist / c.arena_size - c.ring_coef * np_ring(rel)
+            share = (own + shared) / c.num_agents
             np.testing.assert_allclose(float(state.metrics["cell_area"]),
                                        area / np_arena_area(c), rtol=1e-3, atol=1e-6)
         else:
@@ -188,8 +206,25 @@ def check_obs(state, c):
         rel[:len(nbrs)] = diff[i, nbrs]
         np.testing.assert_allclose(o.flat_vec[i, 2:2 + k], rel, atol=1e-4)
         np.testing.assert_allclose(o.flat_scalar[i, 2:], np.arange(k) < len(nbrs))
-    np.testing.assert_allclose(o.flat_vec[:, -1], o.x[..., 2], atol=1e-6)
+        if c.observe_ring:
+            np.testing.assert_allclose(o.x[i, :, 3], np_ring_midpoint(to_e[i], diff[i, nbrs])
+                                       * seen[i], atol=1e-3)
+    np.testing.assert_allclose(o.flat_vec[:, 2 * k + 2:], np.swapaxes(o.x[..., 2:], 1, 2),
+                               atol=1e-6)
     assert o.state.shape == ((2 * c.num_agents + 1) * 2 + 2 * c.num_agents,)
+
+
+def np_ring_midpoint(to_e, rel):
+    """Pursuer i's move to halfway between its angular neighbours on its circle around the
+    evader: the gaps from the sorted bearings of the neighbours it sees (rel = x_j - x_i)."""
+    if len(rel) == 0:
+        return np.zeros(2)
+    away = -to_e
+    a = math.atan2(away[1], away[0])
+    ccw = sorted((math.atan2(*(away + r)[::-1]) - a) % (2 * math.pi) for r in rel)
+    turn = 0.5 * (ccw[0] - (2 * math.pi - ccw[-1]))
+    radius = np.linalg.norm(away)
+    return radius * np.array([math.cos(a + turn), math.sin(a + turn)]) - away
 
 
 def _custom_state(env, reset, pos, evader):
@@ -235,10 +270,26 @@ def test_coincident_pursuers_give_no_nan():
     ("evader_sense_radius", -1.0), ("pursuer_sense_radius", 0.0), ("capture_radius", 0.0),
     ("max_candidates", 0), ("num_agents", 1), ("reward", "capped"), ("capture_reward", -1.0),
     ("evader_visibility", "radius"), ("distance_unit", "metre"), ("cell_coef", -1.0),
-    ("cell_rays", 5), ("cell_rays", 2)])
+    ("ring_coef", -0.5), ("cell_rays", 5), ("cell_rays", 2)])
 def test_invalid_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         Pursuit(**{field: value})
+
+
+def test_ring_imbalance_is_zero_on_any_even_ring_and_grows_when_one_sided():
+    from hepn_jax.envs.pursuit import ring_imbalance
+    rng = np.random.default_rng(0)
+    angles = 2 * np.pi * np.arange(7) / 7 + 0.3
+    radii = rng.uniform(2, 30, 7)                            # any distances
+    even = -np.stack([np.cos(angles), np.sin(angles)], -1) * radii[:, None]   # e - x_i
+    np.testing.assert_allclose(ring_imbalance(jnp.asarray(even, jnp.float32)), 0, atol=1e-5)
+    side = -np.stack([np.cos(angles / 4), np.sin(angles / 4)], -1) * radii[:, None]
+    got = np.asarray(ring_imbalance(jnp.asarray(side, jnp.float32)))
+    np.testing.assert_allclose(got, np_ring(side), atol=1e-5)
+    assert got.max() > 0.5                                   # the two ends face the open side
+    rel = rng.normal(size=(9, 2)) * 10
+    np.testing.assert_allclose(ring_imbalance(jnp.asarray(rel, jnp.float32)), np_ring(rel),
+                               atol=1e-5)
 
 
 def test_reward_normalisers():

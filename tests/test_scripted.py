@@ -10,12 +10,13 @@ from hepn_jax.envs import scripted
 from hepn_jax.train.evaluation import evaluate_policy
 
 
-@pytest.mark.parametrize("task", envs.TASKS)
+@pytest.mark.parametrize("task,name", [(t, "scripted") for t in envs.TASKS]
+                         + [("pursuit", "ring")])
 @pytest.mark.parametrize("det", [1, -1])
-def test_scripted_policies_are_equivariant(task, det):
+def test_scripted_policies_are_equivariant(task, name, det):
     env = envs.make(task, num_agents=6)
     k = env.config.k_neighbours
-    act = scripted.make(task)
+    act = scripted.make(task, name)
     policy = jax.jit(lambda obs: act(obs, k))             # jitted: one compile, not one per op
     step = jax.jit(lambda state: env.step(state, policy(state.obs)))
     state = jax.jit(env.reset)(jax.random.PRNGKey(3))
@@ -46,7 +47,21 @@ def test_scripted_policies_beat_doing_nothing(task, metric):
     assert float(out["scripted"][metric]) < 0.7 * float(out["zero"][metric])   # isolated agents stay put
 
 
+def test_ring_controller_captures_where_the_chase_does_not():
+    env = envs.make("pursuit", num_agents=10)
+    k = env.config.k_neighbours
+    out = {}
+    for name in ("scripted", "ring"):
+        act = jax.vmap(lambda obs, f=scripted.make("pursuit", name): f(obs, k))
+        out[name] = jax.jit(lambda key: evaluate_policy(
+            env, act, key, num_envs=32, length=300, horizon=200))(jax.random.PRNGKey(0))
+    assert float(out["ring"]["eval_terminated"]) >= 0.8           # 94-100% on 64 episodes
+    assert float(out["scripted"]["eval_terminated"]) <= 0.2       # the chase: 3%
+
+
 def test_scripted_make_rejects_unknown_names():
+    with pytest.raises(ValueError, match="policy.*scripted \\| zero"):
+        scripted.make("rendezvous", "ring")
     with pytest.raises(ValueError, match="policy.*scripted \\| zero"):
         scripted.make("rendezvous", "greedy")
     with pytest.raises(ValueError, match="task.*rendezvous"):

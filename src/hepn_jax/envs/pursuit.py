@@ -38,13 +38,16 @@ captured = [min_i d_i < capture_radius]. ``reward="distance"`` (the default)::
     r = -mean_i d_i / arena_size + capture_reward * captured     # capture_reward = 10
         - surround_coef * |mean_i unit(x_i - e)|                 # optional, 0 by default
         - cell_coef * cell_area / arena_area                     # optional, 0 by default
+        - ring_coef * mean_i |g_ccw,i - g_cw,i| / (2 pi)         # optional, 0 by default
 
 with cell_area the evader's Voronoi cell measured along ``cell_rays`` rays
-(:func:`evader_cell`) and arena_area pi s^2 (disk) or 4 s^2 (square, torus), s = arena_size.
+(:func:`evader_cell`), arena_area pi s^2 (disk) or 4 s^2 (square, torus), s = arena_size, and
+g_ccw,i, g_cw,i the angles from pursuer i to its next neighbours around the evader
+(:func:`ring_imbalance`).
 ``reward="nearest"`` (the original): r = -min(min_i d_i, R) / R with R the evader sensing radius
 (``reward_norm="sense"``) or the arena diameter (``"global"``). Each pursuer's share
-(:func:`pursuit_agent_reward`): ``distance``, its own -d_i / (N arena_size) plus 1/N of the
-capture, surround and cell terms; ``nearest``, r / N.
+(:func:`pursuit_agent_reward`): ``distance``, its own distance and ring terms / N plus 1/N of
+the capture, surround and cell terms; ``nearest``, r / N.
 
 Start
 -----
@@ -122,12 +125,19 @@ class PursuitConfig(WorldConfig):
     # "distance" reward: minus this times the area of the evader's Voronoi cell / the arena's
     # area (Zhou et al. 2016: pursuers that shrink the cell the evader escapes into capture it)
     cell_coef: float = 0.0
+    # "distance" reward: minus this times the mean over pursuers of |g_ccw - g_cw| / (2 pi), the
+    # imbalance of the angular gaps to a pursuer's two neighbours around the evader (0 when the
+    # pursuers stand evenly spaced on any ring around it); each pursuer is credited its own
+    ring_coef: float = 0.0
     cell_rays: int = 64                  # rays that measure the cell (:func:`evader_cell`)
     reward_norm: str = "sense"           # "nearest" reward: R = evader_sense_radius | diameter
     # "global": every pursuer observes the vector to the evader; "local": only within
     # pursuer_sense_radius (the original; zero vector and a capped distance beyond it).
     evader_visibility: str = "global"
     distance_unit: str = "arena"         # h's evader distance: / arena_size, or world units
+    # add :func:`ring_midpoint` as a 4th vector of x (and the last row of flat_vec): the move
+    # along a pursuer's circle around the evader to halfway between the angular neighbours it sees
+    observe_ring: bool = False
 
     allowed_arenas = ("disk", "square", "torus")
 
@@ -154,7 +164,7 @@ class PursuitConfig(WorldConfig):
             _fail("reward", self.reward, " | ".join(REWARDS))
         if not isinstance(self.cell_rays, int) or self.cell_rays < 4 or self.cell_rays % 2:
             _fail("cell_rays", self.cell_rays, "an even integer >= 4")
-        for name in ("capture_reward", "surround_coef", "cell_coef"):
+        for name in ("capture_reward", "surround_coef", "cell_coef", "ring_coef"):
             if not getattr(self, name) >= 0:
                 _fail(name, getattr(self, name), "a number >= 0")
         if self.evader_visibility not in VISIBILITIES:
@@ -277,6 +287,45 @@ def one_sidedness(rel: jax.Array) -> jax.Array:
                                   axis=0))
 
 
+def ring_imbalance(rel: jax.Array) -> jax.Array:
+    """|g_ccw - g_cw| / (2 pi) per pursuer (N,) from ``rel`` (N, 2) = e - x_i.
+
+    g_ccw and g_cw are the angles, seen from the evader, from pursuer i to the next pursuer
+    counter-clockwise and clockwise (they sum to 2 pi). It is 0 when i stands halfway between
+    its two angular neighbours, so 0 for every pursuer exactly when they are evenly spaced around
+    the evader at any distances. O(2)-invariant: a reflection swaps the two gaps.
+    """
+    away = -rel
+    bearing = jnp.arctan2(away[:, 1], away[:, 0])
+    ccw = jnp.mod(bearing[None, :] - bearing[:, None], 2.0 * jnp.pi)   # (i, j): i -> j ccw
+    other = ~jnp.eye(rel.shape[0], dtype=bool)
+    g_ccw = jnp.min(jnp.where(other, ccw, 2.0 * jnp.pi), axis=1)
+    g_cw = 2.0 * jnp.pi - jnp.max(jnp.where(other, ccw, 0.0), axis=1)
+    return jnp.abs(g_ccw - g_cw) / (2.0 * jnp.pi)
+
+
+def ring_midpoint(to_e: jax.Array, rel_pos: jax.Array, valid: jax.Array) -> jax.Array:
+    """The displacement (N, 2) from pursuer i to the point of its circle around the evader
+    halfway between its two angular neighbours, from what i observes: ``to_e`` (N, 2) = e - x_i
+    and its neighbour table ``rel_pos`` (N, k, 2) = x_j - x_i with ``valid`` (N, k).
+
+    With a = the bearing of x_i - e and g_ccw, g_cw the angles to the nearest valid neighbour
+    counter-clockwise and clockwise, the point is e + |x_i - e| (cos, sin)(a + (g_ccw - g_cw)/2)
+    (zero with no valid neighbour). O(2)-equivariant: a reflection swaps the gaps and the sense.
+    """
+    away = -to_e                                                        # x_i - e
+    others = away[:, None, :] + rel_pos                                 # x_j - e
+    a = jnp.arctan2(away[:, 1], away[:, 0])
+    ccw = jnp.mod(jnp.arctan2(others[..., 1], others[..., 0]) - a[:, None], 2.0 * jnp.pi)
+    seen = valid > 0
+    g_ccw = jnp.min(jnp.where(seen, ccw, 2.0 * jnp.pi), axis=1)
+    g_cw = 2.0 * jnp.pi - jnp.max(jnp.where(seen, ccw, 0.0), axis=1)
+    turn = jnp.where(jnp.any(seen, axis=1), 0.5 * (g_ccw - g_cw), 0.0)
+    c, s = jnp.cos(turn)[:, None], jnp.sin(turn)[:, None]
+    rotated = c * away + s * jnp.stack([-away[:, 1], away[:, 0]], axis=-1)
+    return rotated - away
+
+
 def evader_cell(rel: jax.Array, evader: jax.Array, c: PursuitConfig) -> jax.Array:
     """The area of the evader's Voronoi cell, measured along ``c.cell_rays`` rays.
 
@@ -309,28 +358,31 @@ def pursuit_reward(rel: jax.Array, dist: jax.Array, captured: jax.Array,
     ``distance``: r = -mean_i |e - x_i| / arena_size + capture_reward * [captured]
                       - surround_coef * |mean_i unit(x_i - e)|
                       - cell_coef * cell_area / arena_area
+                      - ring_coef * mean_i |g_ccw,i - g_cw,i| / (2 pi)
     ``nearest``:  r = -min(min_i |e - x_i|, R) / R
     """
     if c.reward == "distance":
         return (-jnp.mean(dist) / c.arena_size + c.capture_reward * captured
                 - c.surround_coef * one_sidedness(rel)
-                - c.cell_coef * cell_area / arena_area(c.arena, c.arena_size))
+                - c.cell_coef * cell_area / arena_area(c.arena, c.arena_size)
+                - c.ring_coef * jnp.mean(ring_imbalance(rel)))
     big_r = c.reward_radius
     return -jnp.minimum(jnp.min(dist), big_r) / big_r
 
 
 def pursuit_agent_reward(rel: jax.Array, dist: jax.Array, captured: jax.Array,
                          c: PursuitConfig, cell_area: jax.Array = 0.0) -> jax.Array:
-    """The team reward split over the pursuers (N,): each its own distance term and an equal
-    share of the capture bonus, the surround term and the cell term (``distance``), or an equal
-    share (``nearest``). The cell is shared, not split by the edges each pursuer bounds: with
+    """The team reward split over the pursuers (N,): each its own distance and ring terms and an
+    equal share of the capture bonus, the surround term and the cell term (``distance``), or an
+    equal share (``nearest``). The cell is shared, not split by the edges each pursuer bounds: with
     that split a pursuer lowered its own share by backing off until the wall bounded the cell
     instead, and the learnt cell grew (docs/tasks.md)."""
     n = dist.shape[0]
     if c.reward == "distance":
         shared = (c.capture_reward * captured - c.surround_coef * one_sidedness(rel)
                   - c.cell_coef * cell_area / arena_area(c.arena, c.arena_size))
-        return -dist / (n * c.arena_size) + shared / n
+        own = -dist / c.arena_size - c.ring_coef * ring_imbalance(rel)
+        return (own + shared) / n
     return jnp.full((n,), pursuit_reward(rel, dist, captured, c) / n)
 
 
@@ -357,6 +409,7 @@ class Pursuit(SwarmEnv):
         # Reward (module docstring, "Reward"; pursuit_reward), d_i = |e - x_i| after both moves:
         #   "distance": r = -mean_i d_i / arena_size + capture_reward * [min_i d_i < capture_radius]
         #                   - surround_coef * |mean_i unit(x_i - e)| - cell_coef * cell / arena_area
+        #                   - ring_coef * mean_i |g_ccw,i - g_cw,i| / (2 pi)
         #   "nearest":  r = -min(min_i d_i, R) / R
         c = self.config
         direction = evader_direction(world.evader, world.pos, c.evader_sense_radius, c.arena,
@@ -393,9 +446,12 @@ class Pursuit(SwarmEnv):
         if c.distance_unit == "arena":
             d_e = d_e / c.arena_size
         h = jnp.stack([seen, d_e], axis=-1)
-        x = jnp.stack([pos, vel, to_e], axis=-1)
-        flat_vec = jnp.concatenate([pos[:, None], vel[:, None], rel_pos, rel_vel, to_e[:, None]],
-                                   axis=1)
+        vectors = [pos, vel, to_e]
+        if c.observe_ring:
+            vectors.append(ring_midpoint(to_e, rel_pos, valid) * seen[:, None])
+        x = jnp.stack(vectors, axis=-1)
+        flat_vec = jnp.concatenate([pos[:, None], vel[:, None], rel_pos, rel_vel,
+                                    jnp.stack(vectors[2:], axis=1)], axis=1)
         flat_scalar = jnp.concatenate([h, valid], axis=-1)
         state_vec = jnp.concatenate([pos, vel, world.evader[None, :]], axis=0)
         return Obs(x=x, h=h, adj=adj, flat_vec=flat_vec, flat_scalar=flat_scalar,

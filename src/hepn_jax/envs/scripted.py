@@ -10,6 +10,8 @@ deterministic evaluation: its Gaussian head starts with means of ~0.
 * ``rendezvous``: PD consensus, u = kp * mean of the visible neighbours' relative positions -
   kd * v (agents with no neighbour only brake).
 * ``pursuit``: chase the evader when it is visible, otherwise head for the arena centre.
+  ``pursuit_ring`` (name 'ring') closes a ring from each pursuer's own observation: it steers
+  to halfway between the angular neighbours it sees, at 0.7 of their mean distance.
   ``pursuit_encircle`` (name 'encircle') is PRIVILEGED: it reads every pursuer's position from
   the global state to close a ring around the evader.
 * ``collection``: PD control towards the nearest non-empty pool, pushed away from neighbours
@@ -70,6 +72,26 @@ def collection(obs, num_neighbours: int, kp: float = 0.1, kd: float = 0.2,
     return kp * target - kd * obs.x[:, :, 1] + push
 
 
+def pursuit_ring(obs, num_neighbours: int, shrink: float = 0.7, kp: float = 0.3,
+                 kd: float = 0.3):
+    """Decentralised encirclement from each pursuer's own observation (not privileged).
+
+    A pursuer steers by PD control to the point halfway between the two angular neighbours it
+    sees around the evader (:func:`~hepn_jax.envs.pursuit.ring_midpoint`), at ``shrink`` times
+    the mean distance to the evader of itself and those neighbours.
+    """
+    from hepn_jax.envs.pursuit import ring_midpoint
+    to_e, vel = obs.x[:, :, 2], obs.x[:, :, 1]
+    rel, valid = _neighbours(obs, num_neighbours)
+    away = -to_e                                                         # x_i - e
+    bearing = _unit(away + ring_midpoint(to_e, rel, valid))
+    others = geo.safe_norm(away[:, None, :] + rel)
+    mean_r = ((geo.safe_norm(away) + jnp.sum(others * valid, 1))
+              / (1.0 + jnp.sum(valid, 1)))
+    target = to_e + shrink * mean_r[:, None] * bearing                  # relative to x_i
+    return kp * target - kd * vel
+
+
 def pursuit_encircle(obs, num_neighbours: int = 0, shrink: float = 0.5, min_radius: float = 0.0,
                      kp: float = 0.3, kd: float = 0.3):
     """PRIVILEGED encirclement: reads every pursuer's position from the global state.
@@ -96,21 +118,25 @@ def pursuit_encircle(obs, num_neighbours: int = 0, shrink: float = 0.5, min_radi
 
 
 POLICIES = {"rendezvous": rendezvous, "pursuit": pursuit, "collection": collection}
+OTHERS = {"pursuit": {"ring": pursuit_ring}}            # further controllers on the observation
 PRIVILEGED = {"pursuit": {"encircle": pursuit_encircle}}
 
 
 def names(task: str) -> tuple[str, ...]:
-    """The reference policies of ``task``: 'scripted', 'zero' and its privileged ones."""
-    return ("scripted", "zero") + tuple(PRIVILEGED.get(task, {}))
+    """The reference policies of ``task``: 'scripted', 'zero', its other controllers and its
+    privileged ones."""
+    return ("scripted", "zero") + tuple(OTHERS.get(task, {})) + tuple(PRIVILEGED.get(task, {}))
 
 
 def make(task: str, name: str = "scripted"):
     """``act(obs) -> actions`` for one env: ``name`` is 'scripted' (the task's controller above),
-    'zero', or a privileged controller of the task (``PRIVILEGED``, e.g. Pursuit's 'encircle')."""
+    'zero', another controller of the task (``OTHERS``, e.g. Pursuit's 'ring') or a privileged
+    one (``PRIVILEGED``, e.g. Pursuit's 'encircle')."""
     if task not in POLICIES:
         raise ConfigError(f"invalid config: task={task!r}; allowed: {' | '.join(POLICIES)}")
     if name not in names(task):
         raise ConfigError(f"invalid config: policy={name!r}; allowed: {' | '.join(names(task))}")
-    if name in PRIVILEGED.get(task, {}):
-        return PRIVILEGED[task][name]
+    for table in (OTHERS, PRIVILEGED):
+        if name in table.get(task, {}):
+            return table[task][name]
     return zero if name == "zero" else POLICIES[task]

@@ -88,7 +88,7 @@ def write_outcome(runner) -> str:
                               "noisy/"))
     for name, ev in refs.items():
         label = {"zero": "no action", "scripted": "scripted controller"}.get(
-            name, f"{name} (privileged)")
+            name, f"{name} (privileged)" if name in scripted.PRIVILEGED.get(c.task, {}) else name)
         lines.append(_row(label, ev, keys))
     path = os.path.join(runner.run_dir, "outcome.md")
     with open(path, "w") as f:
