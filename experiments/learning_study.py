@@ -138,11 +138,12 @@ def ladder():
         curriculum("mlp", speeds, 160_000, name=name)
 
 
-def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None):
+def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_env=None):
     """Pursuit with the evader's speed raised stage by stage: each stage starts from the previous
     stage's networks, optimiser and value normaliser (fresh envs and schedule); every stage is
-    evaluated at its own speed and at the task's (2). ``env``: other Pursuit fields of every
-    stage. Rows -> current-ladder/<name>-....json."""
+    evaluated at its own speed and on the task (speed 2). ``env``: other Pursuit fields of every
+    stage; ``task_env``: those of the task it is evaluated on (default ``env``).
+    Rows -> current-ladder/<name>-....json."""
     import jax
     from hepn_jax.train.config import HParams, TrainConfig
     from hepn_jax.train.outcome import write_outcome
@@ -167,7 +168,8 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None):
         write_outcome(runner)
         shutil.rmtree(os.path.join(folder, "checkpoints"), ignore_errors=True)   # finished
         with tempfile.TemporaryDirectory() as tmp:     # the same policy at the task's speed
-            at_task = Runner(dataclasses.replace(config, env=env or {}), [(seed, HParams())], tmp,
+            task = env if task_env is None else task_env
+            at_task = Runner(dataclasses.replace(config, env=task or {}), [(seed, HParams())], tmp,
                              progress=False)
             at_task.state = at_task.state.replace(actor_params=learnt.actor_params)
             ev = at_task.evaluate(write=False)[0]

@@ -270,7 +270,7 @@ def test_coincident_pursuers_give_no_nan():
     ("evader_sense_radius", -1.0), ("pursuer_sense_radius", 0.0), ("capture_radius", 0.0),
     ("max_candidates", 0), ("num_agents", 1), ("reward", "capped"), ("capture_reward", -1.0),
     ("evader_visibility", "radius"), ("distance_unit", "metre"), ("cell_coef", -1.0),
-    ("ring_coef", -0.5), ("cell_rays", 5), ("cell_rays", 2)])
+    ("ring_coef", -0.5), ("ring_start", 1.5), ("ring_start_radius", 0.0), ("cell_rays", 5), ("cell_rays", 2)])
 def test_invalid_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         Pursuit(**{field: value})
@@ -290,6 +290,26 @@ def test_ring_imbalance_is_zero_on_any_even_ring_and_grows_when_one_sided():
     rel = rng.normal(size=(9, 2)) * 10
     np.testing.assert_allclose(ring_imbalance(jnp.asarray(rel, jnp.float32)), np_ring(rel),
                                atol=1e-5)
+
+
+def test_ring_start_places_the_pursuers_evenly_around_the_evader():
+    from hepn_jax.envs.pursuit import ring_imbalance
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+    uniform = jax.vmap(Pursuit(num_agents=8).reset)(keys)
+    never = jax.vmap(Pursuit(num_agents=8, ring_start=0.0, ring_start_radius=12.0).reset)(keys)
+    np.testing.assert_array_equal(uniform.obs.x, never.obs.x)       # 0: the uniform starts
+    half = jax.vmap(Pursuit(num_agents=8, ring_start=0.5, ring_start_radius=12.0).reset)(keys)
+    d = np.linalg.norm(np.asarray(half.obs.x[..., 2]), axis=-1)     # (64, 8)
+    ring = np.ptp(d, axis=1) < 1e-3
+    assert 16 <= ring.sum() <= 48                                   # about half of the starts
+    assert np.all((d[ring] >= 3.0 - 1e-4) & (d[ring] <= 12.0 + 1e-4))
+    imbalance = jax.vmap(ring_imbalance)(half.obs.x[..., 2])
+    assert float(np.max(np.asarray(imbalance)[ring])) <= 0.8 / 8 + 1e-4    # jitter <= 0.2 slot
+    centre = np.asarray(half.pipeline_state.evader)[ring]
+    assert np.all(np.linalg.norm(centre, axis=-1) <= 50.0 - 12.0 + 1e-4)
+    np.testing.assert_array_equal(np.asarray(half.obs.x)[~ring], np.asarray(uniform.obs.x)[~ring])
+    with pytest.raises(ValueError, match="ring_start_radius"):
+        Pursuit(ring_start=0.5, ring_start_radius=50.0)
 
 
 def test_reward_normalisers():

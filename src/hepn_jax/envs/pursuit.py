@@ -138,6 +138,11 @@ class PursuitConfig(WorldConfig):
     # add :func:`ring_midpoint` as a 4th vector of x (and the last row of flat_vec): the move
     # along a pursuer's circle around the evader to halfway between the angular neighbours it sees
     observe_ring: bool = False
+    # the fraction of episodes that start with the pursuers on a ring around the evader (radius
+    # uniform in [ring_start_radius / 4, ring_start_radius], evenly spaced with a random phase and
+    # jitter): a training start distribution in which a capture is near (0: every start uniform)
+    ring_start: float = 0.0
+    ring_start_radius: float = 20.0
 
     allowed_arenas = ("disk", "square", "torus")
 
@@ -153,7 +158,7 @@ class PursuitConfig(WorldConfig):
         if self.dim != 2:
             _fail("dim", self.dim, "2 (the Voronoi-escape evader is planar)")
         for name in ("evader_speed", "evader_sense_radius", "pursuer_sense_radius",
-                     "capture_radius"):
+                     "capture_radius", "ring_start_radius"):
             if not getattr(self, name) > 0:
                 _fail(name, getattr(self, name), "a number > 0")
         if not isinstance(self.max_candidates, int) or self.max_candidates < 1:
@@ -169,6 +174,10 @@ class PursuitConfig(WorldConfig):
                 _fail(name, getattr(self, name), "a number >= 0")
         if self.evader_visibility not in VISIBILITIES:
             _fail("evader_visibility", self.evader_visibility, " | ".join(VISIBILITIES))
+        if not 0.0 <= self.ring_start <= 1.0:
+            _fail("ring_start", self.ring_start, "a fraction in [0, 1]")
+        if self.ring_start > 0 and not self.ring_start_radius < self.arena_size:
+            _fail("ring_start_radius", self.ring_start_radius, f"< arena_size ({self.arena_size})")
         if self.distance_unit not in DISTANCE_UNITS:
             _fail("distance_unit", self.distance_unit, " | ".join(DISTANCE_UNITS))
         return self
@@ -402,8 +411,26 @@ class Pursuit(SwarmEnv):
         kp, ke = jax.random.split(key)
         pos = geo.sample_in_arena(kp, (c.num_agents,), c.dim, c.arena, c.arena_size)
         evader = geo.sample_in_arena(ke, (), c.dim, c.arena, c.arena_size)
+        if c.ring_start > 0:
+            pos, evader = self._ring_start(jax.random.fold_in(key, 1), pos, evader)
         return PursuitWorld(pos=pos, vel=jnp.zeros_like(pos), evader=evader,
                             evader_vel=jnp.zeros_like(evader), t=jnp.zeros((), jnp.int32))
+
+    def _ring_start(self, key, pos, evader):
+        """With probability ``ring_start``: the evader at least ``ring_start_radius`` inside the
+        arena and the pursuers evenly spaced around it (random phase, +-0.2 of a slot jitter)."""
+        c = self.config
+        kuse, ke, kr, kphase, kjit = jax.random.split(key, 5)
+        radius = c.ring_start_radius * jax.random.uniform(kr, (), minval=0.25, maxval=1.0)
+        centre = geo.sample_in_arena(ke, (), c.dim, c.arena, c.arena_size,
+                                     margin=c.ring_start_radius)
+        slot = 2.0 * jnp.pi / c.num_agents
+        angle = (jax.random.uniform(kphase, (), maxval=2.0 * jnp.pi) + slot * (
+            jnp.arange(c.num_agents) + jax.random.uniform(kjit, (c.num_agents,), minval=-0.2,
+                                                          maxval=0.2)))
+        ring = centre + radius * jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
+        use = jax.random.bernoulli(kuse, c.ring_start)
+        return jnp.where(use, ring, pos), jnp.where(use, centre, evader)
 
     def _step_world(self, world: PursuitWorld, action: jax.Array):
         # Reward (module docstring, "Reward"; pursuit_reward), d_i = |e - x_i| after both moves:
