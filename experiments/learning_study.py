@@ -114,6 +114,7 @@ LADDER = [
 
 # The second ladder: one change at a time against the current defaults, Pursuit (seed 0),
 # into results/learning/current-ladder/ (the evader-speed curriculum: :func:`curriculum`).
+RING_OBS = {"observe_ring": True}
 CURRENT_LADDER = [
     ("-team", "pursuit", "mlp", 320_000, {"credit": "team"}, {}),
     ("-surround0.5", "pursuit", "mlp", 320_000, {"env": {"surround_coef": 0.5}}, {}),
@@ -123,10 +124,28 @@ CURRENT_LADDER = [
     ("-cell1", "pursuit", "gcs", 320_000, {"env": {"cell_coef": 1.0}}, {}),
     ("-ring1", "pursuit", "mlp", 320_000, {"env": {"ring_coef": 1.0}}, {}),
     ("-ring3", "pursuit", "mlp", 320_000, {"env": {"ring_coef": 3.0}}, {}),
+    ("-obsring", "pursuit", "mlp", 320_000, {"env": RING_OBS}, {}),
+    ("-obsring-ring1", "pursuit", "mlp", 320_000, {"env": {**RING_OBS, "ring_coef": 1.0}}, {}),
+    ("-obsring-stdmin1", "pursuit", "mlp", 320_000,
+     {"env": RING_OBS, "net": {"log_std_min": -1.0}}, {}),
+    ("-obsring-team", "pursuit", "mlp", 320_000, {"env": RING_OBS, "credit": "team"}, {}),
+    ("-capture50", "pursuit", "mlp", 320_000, {"env": {"capture_reward": 50.0}}, {}),
+    ("-obsring-capture50", "pursuit", "mlp", 320_000,
+     {"env": {**RING_OBS, "capture_reward": 50.0}}, {}),
+    ("-collide4", "collection", "mlp", 320_000, {"env": {"collision_penalty": 4.0}}, {}),
+    ("-collide10", "collection", "mlp", 320_000, {"env": {"collision_penalty": 10.0}}, {}),
 ]
-# evader-speed curricula (name -> speeds), 160k env steps per stage
-CURRICULA = {"curriculum": (0.5, 1.0, 1.5, 2.0),
-             "curriculum-fine": (0.5, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8, 1.9, 2.0)}
+# staged runs: name -> (evader speed per stage, env steps per stage, the Pursuit fields of every
+# stage, those of the task it is evaluated on); one stage at speed 2 is a plain run evaluated on
+# another start distribution
+CURRICULA = {
+    "curriculum": ((0.5, 1.0, 1.5, 2.0), 160_000, {}, {}),
+    "curriculum-fine": ((0.5, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8, 1.9, 2.0), 160_000,
+                        {}, {}),
+    "curriculum-obsring": ((0.5, 1.0, 1.5, 2.0), 160_000, RING_OBS, RING_OBS),
+    "ringstart": ((2.0,), 320_000, {"ring_start": 0.5}, {}),
+    "ringstart-obsring": ((2.0,), 320_000, {**RING_OBS, "ring_start": 0.5}, RING_OBS),
+}
 
 
 def ladder():
@@ -134,8 +153,8 @@ def ladder():
         run_one("ladder", task, method, 0, steps, hparams, tag=tag, **overrides)
     for tag, task, method, steps, overrides, hparams in CURRENT_LADDER:
         run_one("current-ladder", task, method, 0, steps, hparams, tag=tag, **overrides)
-    for name, speeds in CURRICULA.items():
-        curriculum("mlp", speeds, 160_000, name=name)
+    for name, (speeds, steps, env, task_env) in CURRICULA.items():
+        curriculum("mlp", speeds, steps, name=name, env=env, task_env=task_env)
 
 
 def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_env=None):
@@ -293,19 +312,20 @@ def _ladder_table():
         "current-ladder", CURRENT_LADDER,
         "## The Pursuit ladder: one change at a time against the current defaults (seed 0, N = 10)",
         "Every change against the defaults (the first row: the `compare` run at 160k).", "compare")
-    for name, speeds in CURRICULA.items():
+    for name, (speeds, steps, env, task_env) in CURRICULA.items():
         path = os.path.join(OUT, "current-ladder", f"{name}-mlp-s0.json")
         if not os.path.exists(path):
             continue
         with open(path) as f:
             rows = json.load(f)
-        lines += [f"### Evader-speed curriculum {', '.join(f'{v:g}' for v in speeds)} "
+        fields = f"; every stage `{env}`, evaluated on `{task_env}`" if env else ""
+        lines += [f"### Staged run {', '.join(f'{v:g}' for v in speeds)} "
                   f"(`learning_study.curriculum`, `{name}`)", "",
                   "Each stage starts from the previous stage's networks, optimiser and value "
-                  "normaliser; 160k env steps per stage; evaluated at the stage's speed and at "
-                  "the task's speed 2.", "",
+                  f"normaliser; {steps // 1000}k env steps per stage{fields}; evaluated at the "
+                  "stage's own settings and on the task (speed 2, uniform starts).", "",
                   "| stage | evader speed | env steps so far | captures | return | chase captures "
-                  "| captures at speed 2 | return at speed 2 |", "|---|---|---|---|---|---|---|---|"]
+                  "| captures on the task | return on the task |", "|---|---|---|---|---|---|---|---|"]
         for r in rows:
             lines.append(f"| {r['stage']} | {r['evader_speed']:g} | {r['env_steps']:,} | "
                          f"{r['captures']:.0%} | {_fmt(r['return'])} | {r['chase_captures']:.0%} | "

@@ -190,3 +190,26 @@ def test_log_std_cap_falls_to_log_std_end():
     s0 = jax.jit(free.init)(jax.random.PRNGKey(0), hp)
     s1, _ = jax.jit(free.update)(s0, hp)
     assert abs(float(s1.actor_params["log_std"]) - free.policy.init_log_std) < 0.1
+
+
+def test_team_share_mixes_the_agent_and_team_rewards():
+    """With ``team_share`` w each agent learns from (1 - w) * its own share + w * team / N."""
+    cfg = dataclasses.replace(CONFIG, method="mlp", net={})
+    key, hp = jax.random.PRNGKey(3), HP.as_arrays()
+    rewards = {}
+    for w in (0.0, 1.0, 0.25):
+        tr = make_train(dataclasses.replace(cfg, team_share=w))
+        state = jax.jit(tr.init)(key, hp)
+        _, traj, _ = fast_jit(tr._rollout)(state)
+        rewards[w] = np.asarray(traj.reward)                          # (T, E, N)
+    own, team_split = rewards[0.0], rewards[1.0]
+    np.testing.assert_allclose(team_split, np.broadcast_to(team_split.mean(-1, keepdims=True),
+                                                           team_split.shape), rtol=1e-6)
+    np.testing.assert_allclose(team_split.sum(-1), own.sum(-1), rtol=1e-5)   # shares sum to the team
+    assert np.abs(own - team_split).max() > 1e-3                            # not vacuous
+    np.testing.assert_allclose(rewards[0.25], 0.75 * own + 0.25 * team_split, rtol=1e-5, atol=1e-7)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="team_share"):
+            dataclasses.replace(cfg, team_share=bad).validate()
+    with pytest.raises(ValueError, match="team_share"):
+        dataclasses.replace(cfg, team_share=0.5, credit="team").validate()

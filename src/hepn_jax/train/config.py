@@ -63,6 +63,9 @@ class TrainConfig:
     # "agent": every agent's advantage comes from its own share of the team reward and its own
     # critic value (docs/hepn.md, "Credit assignment"); "team": the team reward for all agents
     credit: str = "agent"
+    # "agent" credit only: each agent's reward is (1 - team_share) * its own share
+    # + team_share * team reward / N (0: its own share; 1: the team reward split equally)
+    team_share: float = 0.0
     chunk_updates: int = 5            # updates per jitted call of the host loop
     value_norm: bool = True
     adv_norm: bool = True
@@ -133,6 +136,10 @@ class TrainConfig:
             _fail("net.num_clusters", k, f"an integer with 1 <= K < num_agents = {self.num_agents}")
         if self.credit not in CREDITS:
             _fail("credit", self.credit, " | ".join(CREDITS))
+        if not (isinstance(self.team_share, (int, float)) and 0.0 <= self.team_share <= 1.0):
+            _fail("team_share", self.team_share, "a number in [0, 1]")
+        if self.team_share and self.credit != "agent":
+            _fail("team_share", self.team_share, '0 unless credit="agent"')
         if self.lr_schedule not in LR_SCHEDULES:
             _fail("lr_schedule", self.lr_schedule, " | ".join(LR_SCHEDULES))
         if self.log_std_end is not None and not (isinstance(self.log_std_end, (int, float))

@@ -132,6 +132,10 @@ class Trainer:
             has_ret = jnp.maximum(has_ret, done)
             ep_ret = jnp.where(done > 0, 0.0, ep_ret)
             reward = env_state.info["agent_reward"] if c.credit == "agent" else env_state.reward
+            if c.team_share:
+                n = reward.shape[-1]
+                reward = ((1.0 - c.team_share) * reward
+                          + c.team_share * env_state.reward[..., None] / n)
             tr = Transition(obs=obs, action=action, log_prob=log_prob, extras=extras, value=value,
                             next_value=next_value, reward=reward, done=done, truncation=trunc)
             env_means = {k: jnp.mean(v) for k, v in env_state.metrics.items()}
