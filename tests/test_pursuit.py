@@ -20,8 +20,9 @@ CONFIGS = {  # name: overrides; small N, the rank path (N > 10) and the top_k pa
     "square": dict(num_agents=20, arena="square", comm_radius=30.0, evader_visibility="local",
                    observe_ring=True),
     "disk-cell": dict(num_agents=6, cell_coef=2.0, surround_coef=0.5, ring_coef=1.5,
-                      observe_ring=True, comm_radius=30.0),
-    "torus-cell": dict(num_agents=12, arena="torus", cell_coef=1.0, cell_rays=16, ring_coef=0.5),
+                      observe_ring=True, comm_radius=30.0, push_coef=2.0),
+    "torus-cell": dict(num_agents=12, arena="torus", cell_coef=1.0, cell_rays=16, ring_coef=0.5,
+                       push_coef=1.0),
 }
 
 
@@ -66,6 +67,22 @@ def np_ring(rel):
     behind = np.roll(ahead, 1)                              # k - 1 -> k
     out = np.empty(len(rel))
     out[order] = np.abs(ahead - behind) / (2 * math.pi)
+    return out
+
+
+def np_push(old, new, c):
+    """Each pursuer's difference to the others' distance term: the evader's move recomputed
+    with that pursuer left out of the pursuer list (the evader oracle of test_evader)."""
+    n = c.num_agents
+    others = lambda e, i: sum(np.linalg.norm(np_wrap(e - new["pos"][j], c)) for j in range(n)
+                              if j != i)
+    out = np.zeros(n)
+    for i in range(n):
+        rest = np.delete(old["pos"], i, axis=0)
+        d = oracle(old["evader"], rest, c.arena, c.arena_size, c.evader_sense_radius,
+                   c.max_candidates)
+        e_cf, _ = np_boundary(old["evader"] + c.evader_speed * d, np.zeros(2), c)
+        out[i] = (others(e_cf, i) - others(new["evader"], i)) / (n * c.arena_size)
     return out
 
 
@@ -164,7 +181,7 @@ def test_rollout_matches_numpy(name):
             shared = (c.capture_reward * float(dist.min() < c.capture_radius)
                       - c.surround_coef * np_one_sided(rel) - c.cell_coef * area / np_arena_area(c))
             own = -dist / c.arena_size - c.ring_coef * np_ring(rel)
-            share = (own + shared) / c.num_agents
+            share = (own + shared) / c.num_agents + c.push_coef * np_push(old, new, c)
             np.testing.assert_allclose(float(state.metrics["cell_area"]),
                                        area / np_arena_area(c), rtol=1e-3, atol=1e-6)
         else:
@@ -270,7 +287,8 @@ def test_coincident_pursuers_give_no_nan():
     ("evader_sense_radius", -1.0), ("pursuer_sense_radius", 0.0), ("capture_radius", 0.0),
     ("max_candidates", 0), ("num_agents", 1), ("reward", "capped"), ("capture_reward", -1.0),
     ("evader_visibility", "radius"), ("distance_unit", "metre"), ("cell_coef", -1.0),
-    ("ring_coef", -0.5), ("ring_start", 1.5), ("ring_start_radius", 0.0), ("cell_rays", 5), ("cell_rays", 2)])
+    ("ring_coef", -0.5), ("ring_start", 1.5), ("ring_start_radius", 0.0),
+    ("push_coef", -1.0), ("cell_rays", 5), ("cell_rays", 2)])
 def test_invalid_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         Pursuit(**{field: value})

@@ -142,6 +142,10 @@ class PursuitConfig(WorldConfig):
     # uniform in [ring_start_radius / 4, ring_start_radius], evenly spaced with a random phase and
     # jitter): a training start distribution in which a capture is near (0: every start uniform)
     ring_start: float = 0.0
+    # "distance" reward, agent shares only: each pursuer also gets push_coef times the
+    # difference its presence made to the other pursuers' distance term through the evader's
+    # move (:meth:`Pursuit._push_credit`); the shares then no longer sum to the team reward
+    push_coef: float = 0.0
     ring_start_radius: float = 20.0
 
     allowed_arenas = ("disk", "square", "torus")
@@ -169,7 +173,7 @@ class PursuitConfig(WorldConfig):
             _fail("reward", self.reward, " | ".join(REWARDS))
         if not isinstance(self.cell_rays, int) or self.cell_rays < 4 or self.cell_rays % 2:
             _fail("cell_rays", self.cell_rays, "an even integer >= 4")
-        for name in ("capture_reward", "surround_coef", "cell_coef", "ring_coef"):
+        for name in ("capture_reward", "surround_coef", "cell_coef", "ring_coef", "push_coef"):
             if not getattr(self, name) >= 0:
                 _fail(name, getattr(self, name), "a number >= 0")
         if self.evader_visibility not in VISIBILITIES:
@@ -432,6 +436,27 @@ class Pursuit(SwarmEnv):
         use = jax.random.bernoulli(kuse, c.ring_start)
         return jnp.where(use, ring, pos), jnp.where(use, centre, evader)
 
+    def _push_credit(self, before: PursuitWorld, pos, evader):
+        """(N,): for each pursuer i, the others' distance term -sum_{j != i} d_j / (N s) with the
+        evader's actual move minus that with the move it would have made had i been absent
+        (a difference reward: positive when i drove the evader towards the others)."""
+        c = self.config
+        n = pos.shape[0]
+        far = before.evader + jnp.array([1.5 * c.evader_sense_radius, 0.0])   # never a candidate
+        without = jnp.where(jnp.eye(n, dtype=bool)[:, :, None], far, before.pos[None])
+
+        def evader_without(p):
+            step = c.evader_speed * evader_direction(before.evader, p, c.evader_sense_radius,
+                                                     c.arena, c.arena_size, c.max_candidates)
+            return geo.apply_boundary(before.evader + step, step, c.arena, c.arena_size)[0]
+
+        def others(e):                                   # (N,): sum over j != i of d_j
+            d = self._evader_dist(e, pos)[1]
+            return jnp.sum(d) - d
+        counterfactual = jax.vmap(evader_without)(without)                   # (N, 2)
+        d_cf = jax.vmap(lambda e, i: others(e)[i])(counterfactual, jnp.arange(n))
+        return (d_cf - others(evader)) / (n * c.arena_size)
+
     def _step_world(self, world: PursuitWorld, action: jax.Array):
         # Reward (module docstring, "Reward"; pursuit_reward), d_i = |e - x_i| after both moves:
         #   "distance": r = -mean_i d_i / arena_size + capture_reward * [min_i d_i < capture_radius]
@@ -447,6 +472,7 @@ class Pursuit(SwarmEnv):
                                  size=c.arena_size, dt=c.dt, substeps=c.substeps,
                                  damping=c.damping, accel=c.accel, max_speed=c.max_speed)
         moved = geo.displacement(world.evader, evader, c.arena, c.arena_size)
+        before = world
         world = PursuitWorld(pos=pos, vel=vel, evader=evader, evader_vel=moved, t=world.t + 1)
         rel, dist = self._evader_dist(evader, pos)
         d_min = jnp.min(dist)
@@ -454,6 +480,8 @@ class Pursuit(SwarmEnv):
         cell = evader_cell(rel, evader, c)
         reward = pursuit_reward(rel, dist, captured, c, cell)
         agent_reward = pursuit_agent_reward(rel, dist, captured, c, cell)
+        if c.push_coef and c.reward == "distance":
+            agent_reward = agent_reward + c.push_coef * self._push_credit(before, pos, evader)
         metrics = {"captures": captured.astype(jnp.float32), "d_min": d_min,
                    "d_max": jnp.max(dist), "d_mean": jnp.mean(dist),
                    "cell_area": cell / arena_area(c.arena, c.arena_size)}
