@@ -132,6 +132,8 @@ CURRENT_LADDER = [
     ("-capture50", "pursuit", "mlp", 320_000, {"env": {"capture_reward": 50.0}}, {}),
     ("-obsring-capture50", "pursuit", "mlp", 320_000,
      {"env": {**RING_OBS, "capture_reward": 50.0}}, {}),
+    ("-push1", "pursuit", "mlp", 320_000, {"env": {"push_coef": 1.0}}, {}),
+    ("-push3", "pursuit", "mlp", 320_000, {"env": {"push_coef": 3.0}}, {}),
     ("-collide4", "collection", "mlp", 320_000, {"env": {"collision_penalty": 4.0}}, {}),
     ("-collide10", "collection", "mlp", 320_000, {"env": {"collision_penalty": 10.0}}, {}),
 ]

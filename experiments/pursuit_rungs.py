@@ -13,8 +13,8 @@ CPU cores, so an interrupted one restarts). Two measures:
   over the first 20 steps and the rest; the chase (``scripted.pursuit``) on the same starts.
 
 The rungs: a static evader (``evader_speed=0.01``), every episode starting on a ring around the
-evader (``ring_start=1``), each with the per-agent credit, the team reward, and the two mixed
-(``team_share``). Table -> ``results/learning/rungs/README.md``.
+evader (``ring_start=1``), each with the per-agent credit, the team reward, the two mixed
+(``team_share``), and the difference reward for driving the evader (``push_coef``). Table -> ``results/learning/rungs/README.md``.
 """
 from __future__ import annotations
 
@@ -35,9 +35,7 @@ RUNGS = [
     ("ring-team", 192_000, RING, {"credit": "team"}, {}),
     ("ring-team-envs64", 192_000, RING, {"credit": "team", "num_envs": 64}, {}),
     ("ring-share0.5", 96_000, RING, {"team_share": 0.5}, {}),
-    ("ring-lr2e-3", 96_000, RING, {}, {"lr": 2e-3, "critic_lr": 2e-3}),
-    ("ring-std1.5", 48_000, RING, {"net": {"init_log_std": -1.5, "log_std_max": -1.5}}, {}),
-    ("ring-gamma0.95", 48_000, RING, {}, {"gamma": 0.95}),
+    ("ring-push1", 96_000, {**RING, "push_coef": 1.0}, {}, {}),
 ]
 
 
@@ -59,9 +57,9 @@ def probe(env, act, key, steps=200, envs=64):
 
     state = jax.vmap(env.reset)(jax.random.split(key, envs))
     _, (norm, cos, caught) = jax.lax.scan(step, (state, jnp.ones(envs)), None, length=steps)
-    return {"captures": float(jnp.sum(caught)) / envs,
-            "norm_early": float(jnp.mean(norm[:20])), "norm_late": float(jnp.mean(norm[20:])),
-            "cos_early": float(jnp.mean(cos[:20])), "cos_late": float(jnp.mean(cos[20:]))}
+    return {"captures": jnp.sum(caught) / envs,
+            "norm_early": jnp.mean(norm[:20]), "norm_late": jnp.mean(norm[20:]),
+            "cos_early": jnp.mean(cos[:20]), "cos_late": jnp.mean(cos[20:])}
 
 
 def run_rung(name, steps, env, fields, hparams):
@@ -88,11 +86,12 @@ def run_rung(name, steps, env, fields, hparams):
         lambda o: trainer.policy.mean(params, o)[0]), k_))
     chase = jax.jit(lambda k_: probe(trainer.env, jax.vmap(lambda o: scripted.pursuit(o, k)), k_))
     zero = jax.jit(lambda k_: probe(trainer.env, jax.vmap(scripted.zero), k_))
+    floats = lambda d: {k_: float(v) for k_, v in jax.device_get(d).items()}
     out = {"name": name, "env_steps": steps, "env": env, "fields": fields, "hparams": hparams,
            "eval_return": last["eval_return"], "eval_captures": last["eval_terminated"],
            "eval_distance": last["eval/d_mean_mean"],
-           "log_std": float(params["log_std"]), "policy": policy(key), "chase": chase(key),
-           "no_action": zero(key)}
+           "log_std": float(params["log_std"]), "policy": floats(policy(key)),
+           "chase": floats(chase(key)), "no_action": floats(zero(key))}
     os.makedirs(OUT, exist_ok=True)
     with open(path, "w") as f:
         json.dump(out, f, indent=2)
