@@ -47,7 +47,8 @@ g_ccw,i, g_cw,i the angles from pursuer i to its next neighbours around the evad
 ``reward="nearest"`` (the original): r = -min(min_i d_i, R) / R with R the evader sensing radius
 (``reward_norm="sense"``) or the arena diameter (``"global"``). Each pursuer's share
 (:func:`pursuit_agent_reward`): ``distance``, its own distance and ring terms / N plus 1/N of
-the capture, surround and cell terms; ``nearest``, r / N.
+the capture, surround and cell terms, plus ``push_coef`` times its difference reward
+(:meth:`Pursuit._push_credit`; 0 by default); ``nearest``, r / N.
 
 Start
 -----
