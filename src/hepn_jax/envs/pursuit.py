@@ -376,10 +376,11 @@ def pursuit_reward(rel: jax.Array, dist: jax.Array, captured: jax.Array,
     ``nearest``:  r = -min(min_i |e - x_i|, R) / R
     """
     if c.reward == "distance":
+        ring = jnp.mean(ring_imbalance(rel)) if c.ring_coef else 0.0
         return (-jnp.mean(dist) / c.arena_size + c.capture_reward * captured
                 - c.surround_coef * one_sidedness(rel)
                 - c.cell_coef * cell_area / arena_area(c.arena, c.arena_size)
-                - c.ring_coef * jnp.mean(ring_imbalance(rel)))
+                - c.ring_coef * ring)
     big_r = c.reward_radius
     return -jnp.minimum(jnp.min(dist), big_r) / big_r
 
@@ -395,7 +396,9 @@ def pursuit_agent_reward(rel: jax.Array, dist: jax.Array, captured: jax.Array,
     if c.reward == "distance":
         shared = (c.capture_reward * captured - c.surround_coef * one_sidedness(rel)
                   - c.cell_coef * cell_area / arena_area(c.arena, c.arena_size))
-        own = -dist / c.arena_size - c.ring_coef * ring_imbalance(rel)
+        own = -dist / c.arena_size
+        if c.ring_coef:
+            own = own - c.ring_coef * ring_imbalance(rel)
         return (own + shared) / n
     return jnp.full((n,), pursuit_reward(rel, dist, captured, c) / n)
 
