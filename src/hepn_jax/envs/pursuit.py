@@ -43,7 +43,7 @@ captured = [min_i d_i < capture_radius]. ``reward="distance"`` (the default)::
 with cell_area the evader's Voronoi cell measured along ``cell_rays`` rays
 (:func:`evader_cell`), arena_area pi s^2 (disk) or 4 s^2 (square, torus), s = arena_size, and
 g_ccw,i, g_cw,i the angles from pursuer i to its next neighbours around the evader
-(:func:`ring_imbalance`).
+(:func:`~hepn_jax.envs.ring.ring_imbalance`).
 ``reward="nearest"`` (the original): r = -min(min_i d_i, R) / R with R the evader sensing radius
 (``reward_norm="sense"``) or the arena diameter (``"global"``). Each pursuer's share
 (:func:`pursuit_agent_reward`): ``distance``, its own distance and ring terms / N plus 1/N of
@@ -96,6 +96,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from hepn_jax.envs import geometry as geo
+from hepn_jax.envs.ring import ring_imbalance, ring_midpoint
 from hepn_jax.envs.base import Obs, SwarmEnv, WorldConfig, _fail
 from hepn_jax.errors import ConfigError
 
@@ -136,7 +137,7 @@ class PursuitConfig(WorldConfig):
     # pursuer_sense_radius (the original; zero vector and a capped distance beyond it).
     evader_visibility: str = "global"
     distance_unit: str = "arena"         # h's evader distance: / arena_size, or world units
-    # add :func:`ring_midpoint` as a 4th vector of x (and the last row of flat_vec): the move
+    # add ring.ring_midpoint as a 4th vector of x (and the last row of flat_vec): the move
     # along a pursuer's circle around the evader to halfway between the angular neighbours it sees
     observe_ring: bool = False
     # the fraction of episodes that start with the pursuers on a ring around the evader (radius
@@ -299,45 +300,6 @@ def one_sidedness(rel: jax.Array) -> jax.Array:
     surround the evader evenly, 1 when they all sit in one direction."""
     return geo.safe_norm(jnp.mean(-rel / jnp.maximum(geo.safe_norm(rel, keepdims=True), 1e-6),
                                   axis=0))
-
-
-def ring_imbalance(rel: jax.Array) -> jax.Array:
-    """|g_ccw - g_cw| / (2 pi) per pursuer (N,) from ``rel`` (N, 2) = e - x_i.
-
-    g_ccw and g_cw are the angles, seen from the evader, from pursuer i to the next pursuer
-    counter-clockwise and clockwise (they sum to 2 pi). It is 0 when i stands halfway between
-    its two angular neighbours, so 0 for every pursuer exactly when they are evenly spaced around
-    the evader at any distances. O(2)-invariant: a reflection swaps the two gaps.
-    """
-    away = -rel
-    bearing = jnp.arctan2(away[:, 1], away[:, 0])
-    ccw = jnp.mod(bearing[None, :] - bearing[:, None], 2.0 * jnp.pi)   # (i, j): i -> j ccw
-    other = ~jnp.eye(rel.shape[0], dtype=bool)
-    g_ccw = jnp.min(jnp.where(other, ccw, 2.0 * jnp.pi), axis=1)
-    g_cw = 2.0 * jnp.pi - jnp.max(jnp.where(other, ccw, 0.0), axis=1)
-    return jnp.abs(g_ccw - g_cw) / (2.0 * jnp.pi)
-
-
-def ring_midpoint(to_e: jax.Array, rel_pos: jax.Array, valid: jax.Array) -> jax.Array:
-    """The displacement (N, 2) from pursuer i to the point of its circle around the evader
-    halfway between its two angular neighbours, from what i observes: ``to_e`` (N, 2) = e - x_i
-    and its neighbour table ``rel_pos`` (N, k, 2) = x_j - x_i with ``valid`` (N, k).
-
-    With a = the bearing of x_i - e and g_ccw, g_cw the angles to the nearest valid neighbour
-    counter-clockwise and clockwise, the point is e + |x_i - e| (cos, sin)(a + (g_ccw - g_cw)/2)
-    (zero with no valid neighbour). O(2)-equivariant: a reflection swaps the gaps and the sense.
-    """
-    away = -to_e                                                        # x_i - e
-    others = away[:, None, :] + rel_pos                                 # x_j - e
-    a = jnp.arctan2(away[:, 1], away[:, 0])
-    ccw = jnp.mod(jnp.arctan2(others[..., 1], others[..., 0]) - a[:, None], 2.0 * jnp.pi)
-    seen = valid > 0
-    g_ccw = jnp.min(jnp.where(seen, ccw, 2.0 * jnp.pi), axis=1)
-    g_cw = 2.0 * jnp.pi - jnp.max(jnp.where(seen, ccw, 0.0), axis=1)
-    turn = jnp.where(jnp.any(seen, axis=1), 0.5 * (g_ccw - g_cw), 0.0)
-    c, s = jnp.cos(turn)[:, None], jnp.sin(turn)[:, None]
-    rotated = c * away + s * jnp.stack([-away[:, 1], away[:, 0]], axis=-1)
-    return rotated - away
 
 
 def evader_cell(rel: jax.Array, evader: jax.Array, c: PursuitConfig) -> jax.Array:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from hepn_jax.envs import geometry as geo
+from hepn_jax.envs.ring import ring_midpoint
 from hepn_jax.errors import ConfigError
 
 
@@ -77,10 +78,9 @@ def pursuit_ring(obs, num_neighbours: int, shrink: float = 0.7, kp: float = 0.3,
     """Decentralised encirclement from each pursuer's own observation (not privileged).
 
     A pursuer steers by PD control to the point halfway between the two angular neighbours it
-    sees around the evader (:func:`~hepn_jax.envs.pursuit.ring_midpoint`), at ``shrink`` times
+    sees around the evader (:func:`~hepn_jax.envs.ring.ring_midpoint`), at ``shrink`` times
     the mean distance to the evader of itself and those neighbours.
     """
-    from hepn_jax.envs.pursuit import ring_midpoint
     to_e, vel = obs.x[:, :, 2], obs.x[:, :, 1]
     rel, valid = _neighbours(obs, num_neighbours)
     away = -to_e                                                         # x_i - e
