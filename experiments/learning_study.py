@@ -115,6 +115,7 @@ LADDER = [
 # The second ladder: one change at a time against the current defaults, Pursuit (seed 0),
 # into results/learning/current-ladder/ (the evader-speed curriculum: :func:`curriculum`).
 RING_OBS = {"observe_ring": True}
+PUSH3 = {"push_coef": 3.0}
 CURRENT_LADDER = [
     ("-team", "pursuit", "mlp", 320_000, {"credit": "team"}, {}),
     ("-surround0.5", "pursuit", "mlp", 320_000, {"env": {"surround_coef": 0.5}}, {}),
@@ -134,6 +135,16 @@ CURRENT_LADDER = [
      {"env": {**RING_OBS, "capture_reward": 50.0}}, {}),
     ("-push1", "pursuit", "mlp", 320_000, {"env": {"push_coef": 1.0}}, {}),
     ("-push3", "pursuit", "mlp", 320_000, {"env": {"push_coef": 3.0}}, {}),
+    ("-obsring-push3", "pursuit", "mlp", 320_000, {"env": {**RING_OBS, "push_coef": 3.0}}, {}),
+    ("-push5", "pursuit", "mlp", 320_000, {"env": {"push_coef": 5.0}}, {}),
+    ("-push3-2.1M", "pursuit", "mlp", 2_112_000, {"env": PUSH3}, {}),
+    ("-push3-share0.25", "pursuit", "mlp", 320_000, {"env": PUSH3, "team_share": 0.25}, {}),
+    ("-push3-gamma0.995", "pursuit", "mlp", 320_000, {"env": PUSH3}, {"gamma": 0.995}),
+    ("-push3-kl0.02", "pursuit", "mlp", 320_000, {"env": PUSH3}, {"target_kl": 0.02}),
+    ("-push3-envs64", "pursuit", "mlp", 640_000, {"env": PUSH3, "num_envs": 64}, {}),
+    ("-push3-agile", "pursuit", "mlp", 320_000,
+     {"env": {**PUSH3, "damping": 0.05, "accel": 50.0}}, {}),
+    ("-agile", "pursuit", "mlp", 320_000, {"env": {"damping": 0.05, "accel": 50.0}}, {}),
     ("-collide4", "collection", "mlp", 320_000, {"env": {"collision_penalty": 4.0}}, {}),
     ("-collide10", "collection", "mlp", 320_000, {"env": {"collision_penalty": 10.0}}, {}),
 ]
@@ -147,6 +158,7 @@ CURRICULA = {
     "curriculum-obsring": ((0.5, 1.0, 1.5, 2.0), 160_000, RING_OBS, RING_OBS),
     "ringstart": ((2.0,), 320_000, {"ring_start": 0.5}, {}),
     "ringstart-obsring": ((2.0,), 320_000, {**RING_OBS, "ring_start": 0.5}, RING_OBS),
+    "ringstart-push3": ((2.0,), 320_000, {"ring_start": 0.5, "push_coef": 3.0}, PUSH3),
 }
 
 

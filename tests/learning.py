@@ -41,12 +41,12 @@ class FrozenFeatures(Trainer):
 
     head: str = "out"
 
-    def _sgd_step(self, state, mb, group, hp):
-        new, metrics = super()._sgd_step(state, mb, group, hp)
+    def _sgd_step(self, state, stopped, mb, group, hp):
+        new, stopped, metrics = super()._sgd_step(state, stopped, mb, group, hp)
         keep = lambda path, old, upd: upd if any(
             getattr(k, "key", None) in (self.head, "log_std") for k in path) else old
         params = jax.tree_util.tree_map_with_path(keep, state.actor_params, new.actor_params)
-        return new.replace(actor_params=params), metrics
+        return new.replace(actor_params=params), stopped, metrics
 
 
 def frozen(trainer: Trainer, method: str) -> FrozenFeatures:

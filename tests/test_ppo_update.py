@@ -213,3 +213,27 @@ def test_team_share_mixes_the_agent_and_team_rewards():
             dataclasses.replace(cfg, team_share=bad).validate()
     with pytest.raises(ValueError, match="team_share"):
         dataclasses.replace(cfg, team_share=0.5, credit="team").validate()
+
+
+def test_kl_early_stop_takes_one_step_then_no_more():
+    """``target_kl``: the first minibatch starts at the rollout policy (KL 0) and steps; with a
+    tiny target every later minibatch is skipped, so each parameter moves by at most one Adam
+    step (lr); a huge target changes nothing against no early stop."""
+    cfg = dataclasses.replace(CONFIG, method="mlp", net={}, num_epochs=3, num_minibatches=2,
+                              num_envs=4)
+    tr = make_train(cfg)
+    hp = HParams(lr=1e-2)
+    state0 = jax.jit(tr.init)(jax.random.PRNGKey(0), hp.as_arrays())
+    step = jax.jit(tr.update)
+    run = lambda **kw: jax.device_get(step(state0, dataclasses.replace(hp, **kw).as_arrays()))
+    off, huge, tiny = run(), run(target_kl=1e9), run(target_kl=1e-12)
+    for a, b in zip(jax.tree.leaves(off[0].actor_params), jax.tree.leaves(huge[0].actor_params)):
+        np.testing.assert_array_equal(a, b)
+    assert float(off[1]["kl_stopped"]) == 0.0
+    assert float(tiny[1]["kl_stopped"]) == pytest.approx(5 / 6)   # 6 minibatches, 1 step
+    moves = [np.max(np.abs(np.asarray(b) - np.asarray(a))) for a, b in zip(
+        jax.tree.leaves(state0.actor_params), jax.tree.leaves(tiny[0].actor_params))]
+    assert 0 < max(moves) <= 1e-2 * (1 + 1e-4)
+    full = [np.max(np.abs(np.asarray(b) - np.asarray(a))) for a, b in zip(
+        jax.tree.leaves(state0.actor_params), jax.tree.leaves(off[0].actor_params))]
+    assert max(full) > 1.5e-2                                     # without the stop: several

@@ -194,6 +194,10 @@ class HParams:
     esp_coef: float = 0.1            # ESP symmetry-consistency weight
     gcs_coef: float = 1.0            # GCS generator score-function weight
     gcs_acyclic_coef: float = 1.0    # GCS acyclicity penalty weight (when the generator uses one)
+    # KL early stop (as Stable-Baselines3): once a minibatch's approximate KL from the rollout
+    # policy exceeds 1.5 x target_kl, that minibatch and the rest of the update take no step
+    # (0: never stop)
+    target_kl: float = 0.0
 
     def validate(self) -> "HParams":
         for f in dataclasses.fields(self):

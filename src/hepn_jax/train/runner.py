@@ -125,7 +125,10 @@ def read_rows(path: str) -> list[dict]:
 
 def upgrade_meta(meta: dict) -> dict:
     """Checkpoint metadata of an older format -> the config it was trained with
-    (:func:`hepn_jax.train.config.upgrade_config`)."""
+    (:func:`hepn_jax.train.config.upgrade_config`); hyper-parameters added since take their
+    defaults (the value every earlier run trained with)."""
+    if isinstance(meta.get("hparams"), list):
+        meta = {**meta, "hparams": [{**HParams().to_dict(), **h} for h in meta["hparams"]]}
     cfg = meta.get("config_shapes")
     if not isinstance(cfg, dict) or "method" not in cfg:
         return meta

@@ -192,9 +192,12 @@ class Trainer:
                            optax.scale_by_adam(eps=self.config.adam_eps),
                            optax.scale(-lr))
 
-    def _sgd_step(self, state: RunnerState, mb, group, hp):
+    def _sgd_step(self, state: RunnerState, stopped, mb, group, hp):
+        """One optimiser step on minibatch ``mb``, or none once the KL early stop has fired
+        (``stopped``, or this minibatch's KL above 1.5 x ``target_kl``): (state, stopped, metrics)."""
         grads, metrics = jax.grad(self._loss, has_aux=True)(
             (state.actor_params, state.critic_params), mb, group, hp)
+        stopped = stopped | ((hp["target_kl"] > 0) & (metrics["approx_kl"] > 1.5 * hp["target_kl"]))
         frac = self._lr_fraction(state.update)
         actor_opt = self._optimiser(frac * hp["lr"], hp["max_grad_norm"])
         critic_opt = self._optimiser(frac * hp["critic_lr"], hp["max_grad_norm"])
@@ -204,9 +207,13 @@ class Trainer:
         actor_params = self.policy.project(actor_params, self._log_std_cap(state.update))
         critic_params = optax.apply_updates(state.critic_params, u_critic)
         metrics = {**metrics, "grad_norm_actor": optax.global_norm(grads[0]),
-                   "grad_norm_critic": optax.global_norm(grads[1])}
-        return state.replace(actor_params=actor_params, critic_params=critic_params,
-                             actor_opt=actor_state, critic_opt=critic_state), metrics
+                   "grad_norm_critic": optax.global_norm(grads[1]),
+                   "kl_stopped": stopped.astype(jnp.float32)}
+        old = (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt)
+        new = (actor_params, critic_params, actor_state, critic_state)
+        kept = jax.tree.map(lambda o, n: jnp.where(stopped, o, n), old, new)
+        return state.replace(actor_params=kept[0], critic_params=kept[1], actor_opt=kept[2],
+                             critic_opt=kept[3]), stopped, metrics
 
     def update(self, state: RunnerState, hp):
         """One MAPPO update (rollout + GAE + epochs); returns (state, scalar metrics)."""
@@ -246,7 +253,6 @@ class Trainer:
 
         # --- update: num_epochs passes over shuffled minibatches, one optimiser step each
         def epoch(carry, k):
-            st = carry
             if c.num_minibatches == 1:
                 mbs = jax.tree.map(lambda x: x[None], batch)
             else:
@@ -254,14 +260,16 @@ class Trainer:
                 mbs = jax.tree.map(lambda x: x[perm].reshape((c.num_minibatches, c.minibatch_size)
                                                              + x.shape[1:]), batch)
 
-            def minibatch(st, mb):
+            def minibatch(carry, mb):
                 mb = _MB(**{**mb, "old_log_prob": jnp.moveaxis(mb["old_log_prob"], 1, 0),
                             "old_value": jnp.moveaxis(mb["old_value"], 1, 0)})
-                return self._sgd_step(st, mb, group, hp)
+                st, stopped, metrics = self._sgd_step(*carry, mb, group, hp)
+                return (st, stopped), metrics
 
-            return jax.lax.scan(minibatch, st, mbs)
+            return jax.lax.scan(minibatch, carry, mbs)
 
-        state, sgd_metrics = jax.lax.scan(epoch, state, jax.random.split(k_perm, c.num_epochs))
+        (state, _), sgd_metrics = jax.lax.scan(epoch, (state, jnp.zeros((), bool)),
+                                               jax.random.split(k_perm, c.num_epochs))
         state = state.replace(update=state.update + 1)
         # --- diagnostics
         finished = jnp.sum(state.has_return)
