@@ -139,12 +139,7 @@ CURRENT_LADDER = [
     ("-push5", "pursuit", "mlp", 320_000, {"env": {"push_coef": 5.0}}, {}),
     ("-push3-2.1M", "pursuit", "mlp", 2_112_000, {"env": PUSH3}, {}),
     ("-push3-share0.25", "pursuit", "mlp", 320_000, {"env": PUSH3, "team_share": 0.25}, {}),
-    ("-push3-gamma0.995", "pursuit", "mlp", 320_000, {"env": PUSH3}, {"gamma": 0.995}),
-    ("-push3-kl0.02", "pursuit", "mlp", 320_000, {"env": PUSH3}, {"target_kl": 0.02}),
-    ("-push3-envs64", "pursuit", "mlp", 640_000, {"env": PUSH3, "num_envs": 64}, {}),
-    ("-push3-agile", "pursuit", "mlp", 320_000,
-     {"env": {**PUSH3, "damping": 0.05, "accel": 50.0}}, {}),
-    ("-agile", "pursuit", "mlp", 320_000, {"env": {"damping": 0.05, "accel": 50.0}}, {}),
+    ("-team-2.1M", "pursuit", "mlp", 2_112_000, {"credit": "team"}, {}),
     ("-collide4", "collection", "mlp", 320_000, {"env": {"collision_penalty": 4.0}}, {}),
     ("-collide10", "collection", "mlp", 320_000, {"env": {"collision_penalty": 10.0}}, {}),
 ]

@@ -222,7 +222,7 @@ def test_kl_early_stop_takes_one_step_then_no_more():
     cfg = dataclasses.replace(CONFIG, method="mlp", net={}, num_epochs=3, num_minibatches=2,
                               num_envs=4)
     tr = make_train(cfg)
-    hp = HParams(lr=1e-2)
+    hp = HParams(lr=1e-2, target_kl=0.0)
     state0 = jax.jit(tr.init)(jax.random.PRNGKey(0), hp.as_arrays())
     step = jax.jit(tr.update)
     run = lambda **kw: jax.device_get(step(state0, dataclasses.replace(hp, **kw).as_arrays()))

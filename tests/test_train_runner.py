@@ -218,10 +218,11 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
         "method": "hepn", "net": {"x_scale": 0.02, **linear}, "critic": linear, **ADDED_FIELDS}
     mlp_meta = {"config_shapes": {"method": "mlp", "net": {}, **ADDED_FIELDS}, "format": 4}
     assert upgrade_meta(mlp_meta) == mlp_meta
-    # hyper-parameters added since a checkpoint was saved take their defaults
-    from hepn_jax.train.config import HParams
-    saved = {k: v for k, v in HParams().to_dict().items() if k != "target_kl"}
-    assert upgrade_meta({**mlp_meta, "hparams": [saved]})["hparams"] == [HParams().to_dict()]
+    # hyper-parameters added since a checkpoint was saved take the values it trained with
+    from hepn_jax.train.config import ADDED_HPARAMS
+    full = HParams(**ADDED_HPARAMS).to_dict()
+    saved = {k: v for k, v in full.items() if k not in ADDED_HPARAMS}
+    assert upgrade_meta({**mlp_meta, "hparams": [saved]})["hparams"] == [full]
 
 
 def test_sweep_in_pinned_processes_equals_the_single_process_sweep(tmp_path):

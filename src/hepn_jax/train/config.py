@@ -8,10 +8,10 @@ sweep over them. Both validate before anything is traced and round-trip through 
 The defaults are continuous-control PPO for these tasks, one set for every method (chosen as
 docs/hepn.md, "Training defaults", describes): per-agent credit, 16 envs x 50-step rollouts per
 update (800 env steps), 5 epochs x 4 minibatches, Adam (eps 1e-5) at lr 5e-4 for actor and
-critic, no entropy bonus (the log-std is bounded instead, see ``nets.api``), clip 0.2, Huber value
-loss (delta 10) with value clipping, value and advantage normalisation, grad-norm clip 10,
-gamma 0.99, lambda 0.95, 200-step episodes, every observation vector mapped to
-unit(v) log(1 + |v|) (``nets.OBS_TRANSFORM``).
+critic, no entropy bonus (the log-std is bounded instead, see ``nets.api``), clip 0.2, a KL early
+stop at 1.5 x 0.02, Huber value loss (delta 10) with value clipping, value and advantage
+normalisation, grad-norm clip 10, gamma 0.99, lambda 0.95, 200-step episodes, every observation
+vector mapped to unit(v) log(1 + |v|) (``nets.OBS_TRANSFORM``).
 The original MAPPO-reference schedule (Yu et al. 2022: 16 envs x 200 steps, 10 epochs,
 1 minibatch, lr 7e-4, entropy 0.01, team credit) is :data:`REFERENCE_SCHEDULE`.
 """
@@ -196,8 +196,8 @@ class HParams:
     gcs_acyclic_coef: float = 1.0    # GCS acyclicity penalty weight (when the generator uses one)
     # KL early stop (as Stable-Baselines3): once a minibatch's approximate KL from the rollout
     # policy exceeds 1.5 x target_kl, that minibatch and the rest of the update take no step
-    # (0: never stop)
-    target_kl: float = 0.0
+    # (0: never stop; docs/hepn.md, "Training defaults")
+    target_kl: float = 0.02
 
     def validate(self) -> "HParams":
         for f in dataclasses.fields(self):
@@ -241,7 +241,7 @@ TASK_STEPS = {"rendezvous": 96_000, "pursuit": 160_000, "collection": 160_000}
 REFERENCE_SCHEDULE = {
     "config": {"num_envs": 16, "rollout_length": 200, "num_epochs": 10, "num_minibatches": 1,
                "credit": "team"},
-    "hparams": {"lr": 7e-4, "critic_lr": 7e-4, "ent_coef": 0.01},
+    "hparams": {"lr": 7e-4, "critic_lr": 7e-4, "ent_coef": 0.01, "target_kl": 0.0},
 }
 
 
@@ -255,6 +255,8 @@ def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | 
 
 # TrainConfig fields newer than some saved files, with the value that reproduces those files.
 ADDED_FIELDS = {"log_std_end": None}
+# HParams fields newer than some saved files, likewise
+ADDED_HPARAMS = {"target_kl": 0.0}
 
 
 def upgrade_config(saved: dict, file_format: int) -> dict:
@@ -292,5 +294,6 @@ def load_json(path):
     fmt = payload.get("format", 1)
     config = TrainConfig.from_dict(upgrade_config(payload["config"], fmt))
     hp = payload["hparams"]
-    hparams = [HParams.from_dict(h) for h in hp] if isinstance(hp, list) else HParams.from_dict(hp)
+    upgrade = lambda h: HParams.from_dict({**ADDED_HPARAMS, **h})
+    hparams = [upgrade(h) for h in hp] if isinstance(hp, list) else upgrade(hp)
     return config, hparams, payload

@@ -25,7 +25,8 @@ import numpy as np
 
 from hepn_jax import nets
 from hepn_jax.train import checkpoint as ckpt
-from hepn_jax.train.config import HParams, TrainConfig, load_json, save_json, upgrade_config
+from hepn_jax.train.config import (ADDED_HPARAMS, HParams, TrainConfig, load_json, save_json,
+                                   upgrade_config)
 from hepn_jax.train.trainer import make_train
 from hepn_jax.errors import ConfigError
 
@@ -126,9 +127,9 @@ def read_rows(path: str) -> list[dict]:
 def upgrade_meta(meta: dict) -> dict:
     """Checkpoint metadata of an older format -> the config it was trained with
     (:func:`hepn_jax.train.config.upgrade_config`); hyper-parameters added since take their
-    defaults (the value every earlier run trained with)."""
+    values every earlier run trained with (``config.ADDED_HPARAMS``)."""
     if isinstance(meta.get("hparams"), list):
-        meta = {**meta, "hparams": [{**HParams().to_dict(), **h} for h in meta["hparams"]]}
+        meta = {**meta, "hparams": [{**ADDED_HPARAMS, **h} for h in meta["hparams"]]}
     cfg = meta.get("config_shapes")
     if not isinstance(cfg, dict) or "method" not in cfg:
         return meta
