@@ -48,6 +48,8 @@ RUNS = {                      # name -> (TrainConfig overrides of the PPO phase,
     # cloned one (and its optimiser state to new) after them
     "team-critic40": ({"credit": "team"}, 40),
     "own-critic40": ({}, 40),
+    # 4x the envs per update, the same number of updates: a less noisy team-reward gradient
+    "team-critic40-envs64": ({"credit": "team", "num_envs": 64, "total_steps": 4 * STEPS}, 40),
 }
 # The same question from a start PPO can reach: 160k env steps with the own share (the pursuers
 # learn to close in), then the team reward split equally (``team_share=1``, which keeps the
@@ -56,8 +58,9 @@ STAGED = {"own160k-then-share1": ({}, 160_000, {"team_share": 1.0})}
 
 
 def _config(overrides: dict) -> TrainConfig:
-    return TrainConfig(task="pursuit", method="mlp", num_agents=10, total_steps=STEPS,
-                       eval_every=40, eval_envs=32, checkpoint_every=400, **overrides)
+    fields = {"total_steps": STEPS, "eval_every": 40, "eval_envs": 32, "checkpoint_every": 400,
+              **overrides}
+    return TrainConfig(task="pursuit", method="mlp", num_agents=10, **fields)
 
 
 def behaviour_clone(runner: Runner, seed: int = 0):
