@@ -40,7 +40,7 @@ from hepn_jax.train.runner import Runner  # noqa: E402
 OUT = os.path.join(os.path.dirname(__file__), "results", "learning", "warmstart")
 STEPS = 320_000
 BC = dict(envs=64, length=300, rounds=4, sgd_steps=1500, batch=512, lr=1e-3)
-RUNS = {                      # name -> (TrainConfig overrides of the PPO phase, critic warm-up)
+RUNS = {  # name -> (TrainConfig overrides of the PPO phase, critic warm-up[, HParams overrides])
     "own": ({}, 0),
     "team": ({"credit": "team"}, 0),
     "push3": ({"env": {"push_coef": 3.0}}, 0),
@@ -50,6 +50,11 @@ RUNS = {                      # name -> (TrainConfig overrides of the PPO phase,
     "own-critic40": ({}, 40),
     # 4x the envs per update, the same number of updates: a less noisy team-reward gradient
     "team-critic40-envs64": ({"credit": "team", "num_envs": 64, "total_steps": 4 * STEPS}, 40),
+    # Monte-Carlo advantages (GAE lambda 1): the critic only as a baseline, so its errors
+    # cannot bias the policy gradient
+    "team-critic40-lambda1": ({"credit": "team"}, 40, {"gae_lambda": 1.0}),
+    # a 5x smaller step for the actor (the critic's as before)
+    "team-critic40-lr1e-4": ({"credit": "team"}, 40, {"lr": 1e-4}),
 }
 # The same question from a start PPO can reach: 160k env steps with the own share (the pursuers
 # learn to close in), then the team reward split equally (``team_share=1``, which keeps the
@@ -127,11 +132,12 @@ def run(name: str, seed: int = 0) -> dict:
     if os.path.isdir(folder):
         shutil.rmtree(folder)             # an unfinished run starts again (no checkpoints)
     t0 = time.time()
-    overrides, warmup = RUNS[name]
+    overrides, warmup, *hparams = RUNS[name]
     config = _config(overrides)
     config = dataclasses.replace(config, total_steps=config.total_steps
                                  + warmup * config.batch_steps)
-    runner = Runner(config, [(seed, HParams(target_kl=0.0))], folder, progress=False)
+    hp = HParams(**{"target_kl": 0.0, **(hparams[0] if hparams else {})})
+    runner = Runner(config, [(seed, hp)], folder, progress=False)
     params, history = behaviour_clone(runner, seed)
     cloned = jax.tree.map(lambda x: x[None], params)
     fresh_opt = runner.state.actor_opt
