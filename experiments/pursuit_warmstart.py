@@ -55,6 +55,8 @@ RUNS = {  # name -> (TrainConfig overrides of the PPO phase, critic warm-up[, HP
     "team-critic40-lambda1": ({"credit": "team"}, 40, {"gae_lambda": 1.0}),
     # a 5x smaller step for the actor (the critic's as before)
     "team-critic40-lr1e-4": ({"credit": "team"}, 40, {"lr": 1e-4}),
+    # the log-std held at its start (-1.0): the noise PPO trains with does not shrink
+    "team-critic40-stdfloor": ({"credit": "team", "net": {"log_std_min": -1.0}}, 40),
 }
 # The same question from a start PPO can reach: 160k env steps with the own share (the pursuers
 # learn to close in), then the team reward split equally (``team_share=1``, which keeps the
