@@ -155,10 +155,13 @@ def main():
     import jax
     from studies.machine import cpu_model
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    c = _config("mlp", a.num_agents, a.updates, a.task)
     lines = [f"# Training throughput, {a.task}, N = {a.num_agents} ({stamp})",
              "",
-             f"Default schedule: 16 envs x 200 steps = 3,200 env steps per update, 10 epochs, "
-             f"1 minibatch; {a.updates} updates per timed chunk, median of {a.repeats}; "
+             f"Default schedule: {c.num_envs} envs x {c.rollout_length} steps = "
+             f"{c.batch_steps:,} env steps per update, {c.num_epochs} epochs x "
+             f"{c.num_minibatches} minibatches; {a.updates} updates per timed chunk, median of "
+             f"{a.repeats}; "
              f"device: {jax.devices()[0].device_kind} ({cpu_model()}), {os.cpu_count()} CPU cores "
              f"visible; load average at start {os.getloadavg()[0]:.1f}.",
              "",
