@@ -18,6 +18,7 @@ to ``warmstart/summary.json``; finished runs are skipped, so the script resumes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -81,6 +82,7 @@ def behaviour_clone(runner: Runner, seed: int = 0):
     mean = jax.vmap(lambda p, o: policy.mean(p, o)[0], (None, 0))
     opt = optax.adam(BC["lr"])
 
+    @functools.partial(jax.jit, static_argnums=2)
     def rollout(p, key, expert: bool):
         state = jax.vmap(env.reset)(jax.random.split(key, BC["envs"]))
 
@@ -115,7 +117,7 @@ def behaviour_clone(runner: Runner, seed: int = 0):
     opt_state, data, history = opt.init(params), None, []
     for r in range(BC["rounds"]):
         key, k_roll, k_fit, k_eval = jax.random.split(key, 4)
-        obs = jax.jit(rollout, static_argnums=2)(params, k_roll, r == 0)
+        obs = rollout(params, k_roll, r == 0)
         data = obs if data is None else jax.tree.map(lambda a, b: jnp.concatenate([a, b]),
                                                       data, obs)
         params, opt_state, loss = fit(params, opt_state, data, k_fit)
@@ -148,11 +150,17 @@ def run(name: str, seed: int = 0) -> dict:
         runner.run(max_chunks=warmup // config.chunk)
         runner.state = runner.state.replace(actor_params=cloned, actor_opt=fresh_opt)
     runner.run()
+    return _finish(runner, [folder], {"bc": history, "wall_s": time.time() - t0})
+
+
+def _finish(runner: Runner, folders, extra: dict) -> dict:
+    """Write the run's outcome (plus ``extra``) and drop the finished runs' checkpoints."""
     write_outcome(runner)
-    shutil.rmtree(os.path.join(folder, "checkpoints"), ignore_errors=True)
+    for f in folders:
+        shutil.rmtree(os.path.join(f, "checkpoints"), ignore_errors=True)
+    done = os.path.join(folders[0], "outcome.json")
     with open(done) as f:
-        out = json.load(f)
-    out.update({"bc": history, "wall_s": time.time() - t0})
+        out = {**json.load(f), **extra}
     with open(done, "w") as f:
         json.dump(out, f, indent=2)
     return out
@@ -175,15 +183,7 @@ def staged(name: str, seed: int = 0) -> dict:
         actor_opt=one.state.actor_opt, critic_opt=one.state.critic_opt,
         value_norm=one.state.value_norm)
     runner.run()
-    write_outcome(runner)
-    for f in (folder, os.path.join(folder, "stage1")):
-        shutil.rmtree(os.path.join(f, "checkpoints"), ignore_errors=True)
-    with open(done) as f:
-        out = json.load(f)
-    out.update({"wall_s": time.time() - t0})
-    with open(done, "w") as f:
-        json.dump(out, f, indent=2)
-    return out
+    return _finish(runner, [folder, os.path.join(folder, "stage1")], {"wall_s": time.time() - t0})
 
 
 def main(names) -> None:
