@@ -140,6 +140,10 @@ CURRENT_LADDER = [
     ("-push3-2.1M", "pursuit", "mlp", 2_112_000, {"env": PUSH3}, {}),
     ("-push3-share0.25", "pursuit", "mlp", 320_000, {"env": PUSH3, "team_share": 0.25}, {}),
     ("-team-2.1M", "pursuit", "mlp", 2_112_000, {"credit": "team"}, {}),
+    # 4x the envs per update (3,200 env steps): single updates from the cloned ring are mostly
+    # gradient noise (experiments/pursuit_update_check.py)
+    ("-team-envs64-2.1M", "pursuit", "mlp", 2_112_000, {"credit": "team", "num_envs": 64}, {}),
+    ("-push3-envs64-2.1M", "pursuit", "mlp", 2_112_000, {"env": PUSH3, "num_envs": 64}, {}),
     ("-collide4", "collection", "mlp", 320_000, {"env": {"collision_penalty": 4.0}}, {}),
     ("-collide10", "collection", "mlp", 320_000, {"env": {"collision_penalty": 10.0}}, {}),
 ]

@@ -17,6 +17,7 @@ to ``warmstart/summary.json``; finished runs are skipped, so the script resumes.
 """
 from __future__ import annotations
 
+import csv
 import dataclasses
 import functools
 import json
@@ -58,6 +59,10 @@ RUNS = {  # name -> (TrainConfig overrides of the PPO phase, critic warm-up[, HP
     "team-critic40-lr1e-4": ({"credit": "team"}, 40, {"lr": 1e-4}),
     # the log-std held at its start (-1.0): the noise PPO trains with does not shrink
     "team-critic40-stdfloor": ({"credit": "team", "net": {"log_std_min": -1.0}}, 40),
+    # a longer horizon: with gamma 0.99 a capture 100 steps ahead (the end of the distance
+    # penalty) is worth 0.37 of its undiscounted value, so closing in now can outweigh it
+    "team-critic40-gamma0.999": ({"credit": "team"}, 40, {"gamma": 0.999}),
+    "own-critic40-gamma0.999": ({}, 40, {"gamma": 0.999}),
 }
 # The same question from a start PPO can reach: 160k env steps with the own share (the pursuers
 # learn to close in), then the team reward split equally (``team_share=1``, which keeps the
@@ -188,18 +193,23 @@ def staged(name: str, seed: int = 0) -> dict:
 
 def main(names) -> None:
     os.makedirs(OUT, exist_ok=True)
-    rows = []
+    path = os.path.join(OUT, "summary.json")
+    rows = [r for r in (json.load(open(path)) if os.path.exists(path) else [])
+            if r["run"] not in names]
     for name in names:
         out = staged(name) if name in STAGED else run(name)
-        evals = [json.loads(line) for line in open(os.path.join(
-            OUT, f"pursuit-mlp-s0-{name}", "eval.jsonl"))]
+        with open(os.path.join(OUT, f"pursuit-mlp-s0-{name}", "eval.csv")) as f:
+            evals = list(csv.DictReader(f))
         rows.append({"run": name, "bc_captures": out["bc"][-1]["captures"] if "bc" in out else None,
-                     "captures_by_env_steps": {int(e["env_steps"]): e["eval_terminated"]
+                     "captures_by_env_steps": {int(float(e["env_steps"])):
+                                               float(e["eval_terminated"])
                                                for e in evals},
                      "final_captures": out["members"][0]["eval_terminated"],
                      "final_return": out["policy_eval_return"]})
         print(rows[-1], flush=True)
-    with open(os.path.join(OUT, "summary.json"), "w") as f:
+    order = list(RUNS) + list(STAGED)
+    rows.sort(key=lambda r: order.index(r["run"]) if r["run"] in order else len(order))
+    with open(path, "w") as f:
         json.dump(rows, f, indent=2)
 
 
