@@ -26,7 +26,7 @@ import subprocess
 import sys
 import tempfile
 
-from studies.machine import cpu_model
+from machine import cpu_model
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)

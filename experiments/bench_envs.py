@@ -33,7 +33,7 @@ import numpy as np
 
 from hepn_jax import envs
 from hepn_jax.envs import geometry as geo
-from studies.machine import cpu_model
+from machine import cpu_model
 
 T, POOL, EPISODE = 128, 8, 100
 

@@ -57,7 +57,7 @@ import numpy as np
 from hepn_jax import envs
 from hepn_jax.envs import base
 from hepn_jax.envs import geometry as geo
-from studies.machine import cpu_model
+from machine import cpu_model
 
 import bench_envs
 

@@ -153,7 +153,7 @@ def main():
     if a.worker:
         return worker(a)
     import jax
-    from studies.machine import cpu_model
+    from machine import cpu_model
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     c = _config("mlp", a.num_agents, a.updates, a.task)
     lines = [f"# Training throughput, {a.task}, N = {a.num_agents} ({stamp})",

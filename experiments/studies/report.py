@@ -574,44 +574,7 @@ FILES = {   # study -> (its tables, its figures per task)
     "stability": (("table.md",), ()),
 }
 BEYOND = "beyond the paper"
-REPRODUCE = f"""{HEADING}
-
-Every study from here on trained with the earlier defaults: the MAPPO reference schedule (16 envs \
-x 200 steps, 10 epochs, 1 minibatch, lr 7e-4, entropy 0.01, team credit, unbounded log-std), on \
-the original task rules (`envs.ORIGINAL_RULES`: Pursuit's capped nearest-pursuer reward and local \
-sighting, Collection's 0.01 distance shaping and fixed pool order). Under it no method did better \
-than standing still on Pursuit or Collection. The runs stay as they were trained and evaluated.
-
-## How to reproduce
-
-```
-make reproduce STUDY=main      # or ablation | sensitivity | agents | behaviour | transfer |
-                               # variants | fullbudget | references | all: train what is missing
-python experiments/reproduce.py all --plan     # every run of the queue and its state
-python experiments/reproduce.py report         # the tables, figures and this part of RESULTS.md
-python experiments/reproduce.py park           # unfinished runs' checkpoints into git
-```
-
-`experiments/studies/plan.py` lists every study's runs, budgets and seeds. Finished runs are \
-skipped, interrupted ones continue from their last checkpoint, evaluations are cached. Checkpoints \
-stay on the machine that trained (`checkpoints/` is git-ignored); `park` copies the latest one of \
-every unfinished run to its git-kept `parked/` folder, from which a fresh checkout resumes exactly. \
-`experiments/device_runs.py` trains the `fullbudget` runs on a GPU (its docstring has the command).
-
-## What the repository keeps of these runs
-
-Kept under `experiments/results/`: every run's `config.json`, `metrics.csv`, `eval.csv`, \
-`timing.json` and `summary.json`, the study tables, CSVs and figures, the cached evaluations \
-(`behaviour/evals/`, `transfer/evals/`, from which the report builds Table 3 and the transfer \
-table), one episode GIF per task, and the exported actors of the main and fullbudget runs (the \
-policies the evaluations and `experiments/probe_placement.py` load). Removed on 2026-12-21: the \
-exported actors of the ablation-only, sensitivity, agent-count and variant runs (43 MB; no table \
-needs them), the compute-plan inputs (`throughput/`, each study's `timing.*` and `log.txt`, the \
-queue logs) and every checkpoint of a finished run; only the unfinished \
-`collection-hepn-N10-2100k-s3` keeps its latest checkpoint under `parked/`. A removed actor comes \
-back by training its run again: move the run folder out of `experiments/results/runs/` and run \
-`make reproduce STUDY=<study> ARGS="--tasks <task>"` (same config, seeds and schedule).
-"""
+REPRODUCE = os.path.join(os.path.dirname(__file__), "old_setup.md")   # the prose on top
 
 
 def _budget_md() -> str:
@@ -655,7 +618,8 @@ def results_md(root: str, path: str) -> str:
             above = f.read().split(HEADING, 1)[0]
     specs = [s for _, s in plan.queue()]
     done = sum(execute.status(s, root)["state"] == "done" for s in specs)
-    parts = [REPRODUCE, "## Budgets, seeds, protocol\n", _budget_md(),
+    with open(REPRODUCE) as f:
+        parts = [f"{HEADING}\n\n{f.read()}", "## Budgets, seeds, protocol\n", _budget_md(),
              "## Results per study (ours next to the paper)\n",
              f"{done} of {len(specs)} training runs finished.\n"]
     rel = os.path.relpath(root, os.path.dirname(os.path.abspath(path)))

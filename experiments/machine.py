@@ -1,6 +1,6 @@
 """What machine a figure came from: the CPU's model and widest vector ISA.
 
-The 2-core VMs that ran these studies changed (an Intel Xeon with AVX512 until 2026-12-17, an
+Used by the benchmarks under experiments/. The 2-core VMs that ran them changed (an Intel Xeon with AVX512 until 2026-12-17, an
 AMD EPYC with AVX2 after, the EPYC training HEPN ~2.4x faster), so every benchmark header
 and every run's timing record names the CPU beside its timings.
 """
