@@ -24,6 +24,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   ``config.TASK_STEPS``, the budget of ``make train``) with the defaults.
 * ``budget``: the same at the paper's budget per task (``PAPER_STEPS``: Rendezvous 400k,
   Pursuit and Collection 2.1M env steps), or ``--steps``, into ``results/learning/budget/``.
+  Those runs, and the ``compare`` ones, trained before the KL early stop was a default;
+  ``budget-kl`` is the same with it, into ``results/learning/budget-kl/``.
 """
 from __future__ import annotations
 
@@ -144,6 +146,11 @@ CURRENT_LADDER = [
     # gradient noise (experiments/pursuit_update_check.py)
     ("-team-envs64-2.1M", "pursuit", "mlp", 2_112_000, {"credit": "team", "num_envs": 64}, {}),
     ("-push3-envs64-2.1M", "pursuit", "mlp", 2_112_000, {"env": PUSH3, "num_envs": 64}, {}),
+    # from scratch the log-std reaches -2.2 by 320k, where the pack that trails the evader is a
+    # local optimum of the team objective (pursuit_update_check.py scratch): keep exploring
+    ("-stdmin1-2.1M", "pursuit", "mlp", 2_112_000, {"net": {"log_std_min": -1.0}}, {}),
+    ("-push3-stdmin1-2.1M", "pursuit", "mlp", 2_112_000,
+     {"env": PUSH3, "net": {"log_std_min": -1.0}}, {}),
     ("-collide4", "collection", "mlp", 320_000, {"env": {"collision_penalty": 4.0}}, {}),
     ("-collide10", "collection", "mlp", 320_000, {"env": {"collision_penalty": 10.0}}, {}),
 ]
@@ -228,7 +235,7 @@ def tune(methods, lrs, steps):
 
 def compare(methods, tasks, seeds, steps, stage="compare"):
     from hepn_jax.train.config import TASK_STEPS
-    default = PAPER_STEPS if stage == "budget" else TASK_STEPS
+    default = PAPER_STEPS if stage.startswith("budget") else TASK_STEPS
     for seed in range(seeds):
         for task in tasks:
             for method in methods:
@@ -258,8 +265,9 @@ def _fmt(v):
 
 
 STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous defaults
-    "compare": "the defaults, `make train` budgets",
-    "budget": "the defaults, the paper's budgets",
+    "compare": "the defaults before the KL early stop (`target_kl=0`), `make train` budgets",
+    "budget-kl": "the defaults, the paper's budgets",
+    "budget": "the defaults before the KL early stop (`target_kl=0`), the paper's budgets",
     "previous-compare": "the previous defaults (64 envs per update, vectors / arena size), "
                         "`make train` budgets",
     "previous-budget": "the previous defaults, the paper's budgets",
@@ -441,7 +449,8 @@ def _time_to_scripted(stage, runs):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "report"])
+    ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
+                                      "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -454,7 +463,7 @@ def main():
         ladder()
     elif a.stage == "tune":
         tune(a.methods, a.lrs, a.steps or 64_000)
-    elif a.stage in ("compare", "budget"):
+    elif a.stage in ("compare", "budget", "budget-kl"):
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage)
     report()
 

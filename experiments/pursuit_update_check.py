@@ -23,7 +23,12 @@ the same way, as theta_0 + a * |mean d| * g / |g|, with GAE's lambda 0.95 (PPO's
 1 (Monte-Carlo returns: only the truncation at the rollout's end uses the critic). If g rises
 where PPO's average step falls, PPO's machinery (epochs, clipping, Adam) bends the direction.
 
-    .venv/bin/python experiments/pursuit_update_check.py   # -> results/learning/warmstart/update_check.json
+``scratch`` asks the same of the policy PPO reaches from scratch (the default own share,
+``SCRATCH_STEPS``: the pursuers trail the evader as one pack), in place of the cloned ring:
+is the pack a local optimum of the team objective, or does the gradient point away from it?
+
+    .venv/bin/python experiments/pursuit_update_check.py          # -> warmstart/update_check.json
+    .venv/bin/python experiments/pursuit_update_check.py scratch  # -> update_check_scratch.json
 """
 from __future__ import annotations
 
@@ -53,9 +58,19 @@ WARMUP = 40          # critic-only updates before the check (the actor is put ba
 LATER = (0, 100, 200)  # updates of member 0 after which the check is taken
 SCALES = (1.0, 4.0, 16.0)
 PG_ROLLOUTS = 4
+SCRATCH_STEPS = 320_000
 
 
-def main() -> None:
+def scratch_actor():
+    """The actor of a default (own share) run of SCRATCH_STEPS from scratch, seed 0."""
+    config = _config({"total_steps": SCRATCH_STEPS})
+    runner = Runner(config, [(0, HParams())], os.path.join("/tmp", "pursuit_update_check_scratch"),
+                    progress=False)
+    runner.run()
+    return jax.tree.map(lambda x: x[0], runner.state.actor_params), runner.evaluate(False)
+
+
+def main(start: str = "ring") -> None:
     t0 = time.time()
     config = dataclasses.replace(_config({"credit": "team", "chunk_updates": 1}),
                                  total_steps=10_000_000)
@@ -64,7 +79,10 @@ def main() -> None:
                     os.path.join("/tmp", "pursuit_update_check"), progress=False)
     tr = runner.trainer
     env, policy = tr.env, tr.policy
-    params, history = behaviour_clone(runner, 0)
+    if start == "scratch":
+        params, history = scratch_actor()
+    else:
+        params, history = behaviour_clone(runner, 0)
     cloned = jax.tree.map(lambda x: jnp.broadcast_to(x, (MEMBERS,) + x.shape), params)
     fresh_opt = runner.state.actor_opt
     runner.state = runner.state.replace(actor_params=cloned)
@@ -111,19 +129,19 @@ def main() -> None:
                                                                  jax.tree.leaves(b))))
     member = lambda tree, m: jax.tree.map(lambda x: x[m], tree)  # noqa: E731
     rows, done = [], 0
-    for later in LATER:
+    for later in LATER if start == "ring" else (0,):
         while done < later:                     # member 0 walks on; the others follow it
             runner.run(max_chunks=1)
             keys = runner.state.key             # each member keeps its own rollout keys
             runner.state = jax.tree.map(lambda x: jnp.broadcast_to(x[0], x.shape),
                                         runner.state).replace(key=keys)
             done += 1
-        start = runner.state
-        theta0 = member(start.actor_params, 0)
+        origin = runner.state
+        theta0 = member(origin.actor_params, 0)
         runner.run(max_chunks=1)                # one update per member, each its own rollout
         steps = [jax.tree.map(lambda a, b: a - b, member(runner.state.actor_params, m), theta0)
                  for m in range(MEMBERS)]
-        runner.state = start
+        runner.state = origin
         mean_step = jax.tree.map(lambda *d: sum(d) / MEMBERS, *steps)
         shift = lambda d, a: jax.tree.map(lambda x, y: x + a * y, theta0, d)  # noqa: E731
         j0 = j(theta0)
@@ -131,7 +149,7 @@ def main() -> None:
         avg = {a: j(shift(mean_step, a)) for a in SCALES}
         pg_rows = {}
         for lam in (0.95, 1.0):
-            g = jax.tree.map(lambda x: jnp.mean(x, 0), pg_members(start, runner.hparams, lam))
+            g = jax.tree.map(lambda x: jnp.mean(x, 0), pg_members(origin, runner.hparams, lam))
             unit = jax.tree.map(lambda x: x * norm(mean_step) / norm(g), g)
             pg_rows[str(lam)] = {
                 "dJ": {str(a): j(shift(unit, a))[0] - j0[0] for a in SCALES},
@@ -153,10 +171,11 @@ def main() -> None:
                                                       for x in jax.tree.leaves(mean_step))))}
         rows.append(row)
         print(json.dumps(row), flush=True)
-        with open(os.path.join(OUT, "update_check.json"), "w") as f:
+        name = "update_check.json" if start == "ring" else f"update_check_{start}.json"
+        with open(os.path.join(OUT, name), "w") as f:
             json.dump({"bc": history, "members": MEMBERS, "eval_envs": EVAL_ENVS,
                        "rows": rows, "wall_s": time.time() - t0}, f, indent=2)
 
 
 if __name__ == "__main__":
-    main()
+    main(*sys.argv[1:])

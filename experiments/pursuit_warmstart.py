@@ -63,6 +63,10 @@ RUNS = {  # name -> (TrainConfig overrides of the PPO phase, critic warm-up[, HP
     # penalty) is worth 0.37 of its undiscounted value, so closing in now can outweigh it
     "team-critic40-gamma0.999": ({"credit": "team"}, 40, {"gamma": 0.999}),
     "own-critic40-gamma0.999": ({}, 40, {"gamma": 0.999}),
+    # single updates are mostly noise (pursuit_update_check.py): one Adam step per epoch on the
+    # whole 3,200-step batch
+    "team-critic40-envs64-mb1": ({"credit": "team", "num_envs": 64, "num_minibatches": 1,
+                                  "total_steps": 4 * STEPS}, 40),
 }
 # The same question from a start PPO can reach: 160k env steps with the own share (the pursuers
 # learn to close in), then the team reward split equally (``team_share=1``, which keeps the
