@@ -26,6 +26,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   Pursuit and Collection 2.1M env steps), or ``--steps``, into ``results/learning/budget/``.
   Those runs, and the ``compare`` ones, trained before the KL early stop was a default;
   ``budget-kl`` is the same with it, into ``results/learning/budget-kl/``.
+* ``bound``: the paper's budgets with the policy mean bounded radially into the unit ball
+  (``mean_bound="tanh"``, ``nets.api.bound_mean``), into ``results/learning/bound/``.
 """
 from __future__ import annotations
 
@@ -268,6 +270,8 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
     "compare": "the defaults before the KL early stop (`target_kl=0`), `make train` budgets",
     "budget-kl": "the defaults, the paper's budgets",
     "budget": "the defaults before the KL early stop (`target_kl=0`), the paper's budgets",
+    "bound": "the defaults with the mean bounded radially (`mean_bound=\"tanh\"`), the paper's "
+             "budgets",
     "previous-compare": "the previous defaults (64 envs per update, vectors / arena size), "
                         "`make train` budgets",
     "previous-budget": "the previous defaults, the paper's budgets",
@@ -450,7 +454,7 @@ def _time_to_scripted(stage, runs):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
-                                      "report"])
+                                      "bound", "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -465,6 +469,12 @@ def main():
         tune(a.methods, a.lrs, a.steps or 64_000)
     elif a.stage in ("compare", "budget", "budget-kl"):
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage)
+    elif a.stage == "bound":
+        for seed in range(a.seeds):
+            for task in a.tasks:
+                for method in a.methods:
+                    run_one("bound", task, method, seed, a.steps or PAPER_STEPS[task],
+                            net={"mean_bound": "tanh"})
     report()
 
 

@@ -15,7 +15,8 @@ gcs        DAG generator + sequential actor (``GCSPolicy``)    generator loss in
 
 Every method takes ``init_log_std`` (default -1.0, the shared Gaussian log-std's initial value),
 its bounds ``log_std_min`` (-3.0) and ``log_std_max`` (-0.5), ``obs_transform`` ("log"; or
-"linear") and ``obs_scale`` (1.0; the trainer sets 1 / arena_size for "linear") besides its own fields (:func:`defaults` lists them). Unknown methods, unknown fields and invalid
+"linear"), ``obs_scale`` (1.0; the trainer sets 1 / arena_size for "linear") and ``mean_bound``
+("none"; "tanh" maps the mean radially into the unit ball, ``api.bound_mean``) besides its own fields (:func:`defaults` lists them). Unknown methods, unknown fields and invalid
 values raise ``ValueError`` naming the field and the allowed values, before anything is traced.
 ``make_critic(**config)`` builds the centralised MAPPO critic shared by every method.
 HEPN/EPN/HPN are imported lazily so this module imports even while they are being edited.
@@ -26,7 +27,7 @@ import dataclasses
 import math
 from typing import Callable
 
-from hepn_jax.nets.api import OBS_TRANSFORMS, Policy
+from hepn_jax.nets.api import MEAN_BOUNDS, OBS_TRANSFORMS, Policy
 from hepn_jax.nets import esp as esp_choices   # its choice tuples validate the config
 from hepn_jax.errors import fail
 
@@ -62,7 +63,8 @@ OBS_TRANSFORM = "log"      # every actor's and the critic's default (docs/hepn.m
 # field -> (default, validator), per method family (defaults must match the classes').
 _COMMON = {"init_log_std": (-1.0, _number()), "log_std_min": (-3.0, _number()),
            "log_std_max": (-0.5, _number()), "obs_scale": (1.0, _number(1e-12)),
-           "obs_transform": (OBS_TRANSFORM, _choice(*OBS_TRANSFORMS))}
+           "obs_transform": (OBS_TRANSFORM, _choice(*OBS_TRANSFORMS)),
+           "mean_bound": ("none", _choice(*MEAN_BOUNDS))}
 _MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS))}
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
@@ -150,6 +152,7 @@ def make(method: str, **config) -> Policy:
         _fail("log_std_min", cfg["log_std_min"], f"a number <= log_std_max={cfg['log_std_max']}")
     dist = {k: float(cfg.pop(k)) for k in ("log_std_min", "log_std_max", "obs_scale")}
     dist["obs_transform"] = cfg.pop("obs_transform")
+    dist["mean_bound"] = cfg.pop("mean_bound")
     log_std = float(cfg.pop("init_log_std"))
     if method in ("hepn", "epn", "hpn"):
         from hepn_jax.nets import hepn

@@ -32,6 +32,19 @@ import jax.numpy as jnp
 from hepn_jax.envs.base import Obs
 
 Params = Any
+MEAN_BOUNDS = ("none", "tanh")
+
+
+def bound_mean(mean: jax.Array, kind: str) -> jax.Array:
+    """The policy mean as the Gaussian sees it. ``"tanh"``: m tanh(|m|) / |m|, a radial map
+    into the open unit ball (the direction kept, so it commutes with every rotation and
+    reflection); ``"none"``: m as the network gives it (the env squashes by norm)."""
+    if kind == "none":
+        return mean
+    r2 = jnp.sum(jnp.square(mean), axis=-1, keepdims=True)
+    tiny = r2 < 1e-12
+    r = jnp.sqrt(jnp.where(tiny, 1.0, r2))          # no 0/0 in the value or the gradient
+    return mean * jnp.where(tiny, 1.0 - r2 / 3.0, jnp.tanh(r) / r)
 
 
 def gaussian_log_prob(action: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
@@ -83,6 +96,7 @@ class Policy:
     log_std_max: float = 2.0
     obs_scale: float = 1.0
     obs_transform: str = "linear"
+    mean_bound: str = "none"        # :func:`bound_mean`
 
     def init(self, key: jax.Array, obs: Obs) -> Params:
         return {"net": self.module.init(key, self.scaled(obs)),
@@ -100,7 +114,8 @@ class Policy:
 
     def mean(self, params: Params, obs: Obs):
         """(mean (N, n), aux dict) for one env."""
-        return self.module.apply(params["net"], self.scaled(obs))
+        mean, aux = self.module.apply(params["net"], self.scaled(obs))
+        return bound_mean(mean, self.mean_bound), aux
 
     def sample(self, params: Params, obs: Obs, key: jax.Array):
         """(action (N, n), log_prob (N,), extras) for one env."""

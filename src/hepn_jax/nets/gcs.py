@@ -56,7 +56,7 @@ import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.init import orthogonal
-from hepn_jax.nets.api import Policy, gaussian_entropy, gaussian_log_prob
+from hepn_jax.nets.api import Policy, bound_mean, gaussian_entropy, gaussian_log_prob
 from hepn_jax.nets.mlp import HIDDEN_GAIN, MLPCore, dense
 from hepn_jax.errors import ConfigError
 
@@ -160,8 +160,8 @@ class GCSPolicy(Policy):
         gen, actor = standalone_parts(self.module)
         p = params["net"]["params"]
         gen_fn = lambda flat: gen.apply({"params": p["generator"]}, flat)
-        act_fn = lambda flat, parents: actor.apply({"params": p["actor"]}, flat, parents,
-                                                   obs.flat_vec.shape[-1])
+        act_fn = lambda flat, parents: bound_mean(actor.apply(  # noqa: E731
+            {"params": p["actor"]}, flat, parents, obs.flat_vec.shape[-1]), self.mean_bound)
         return gen_fn, act_fn
 
     def _sequential(self, params, obs: Obs, order, edges, noise):
