@@ -71,19 +71,21 @@ def test_hepn_learns_rendezvous():
     # Trained as `make train` trains (init, then update chunks; `train` composes the same two and
     # the MLP tests cover it): one init compile, not two. The chunk compiles with RUN_OPT, which
     # compiled as fast as level 0 and ran 3.7x faster (2026-12).
-    # The KL early stop is off here: this 10-epoch, one-minibatch schedule was calibrated
-    # without it, and with it the later epochs of an update are skipped (the gain after 40
-    # updates then fell just short of the margin: -25.2 -> -18.9, 2026-12-22).
+    # 80 updates with the defaults (KL early stop on). After 40 the gain sat on the margin and
+    # moved with the CPU's vector width: -25.2 -> -18.0 with the stop and -19.2 without on an
+    # AVX2 EPYC, -18.9 with it on an AVX-512 host; after 80, -16.2 and -15.0 (AVX2, 2026-12-23).
     tr = make_train(HEPN)
     for part in (tr.config.net, tr.config.critic):        # resolved: the log map, one world unit
         assert part["obs_transform"] == "log" and part["obs_scale"] == 1.0
-    hp = HParams(target_kl=0.0).as_arrays()
+    hp = HParams().as_arrays()
     initial = jax.jit(tr.init)(KEY, hp)
     chunk = optimized_jit(tr.update_chunk)
-    state, first = chunk(initial, hp)
-    state, second = chunk(state, hp)
-    metrics = jax.tree.map(lambda a, b: np.concatenate([a, b]), first, second)
-    assert len(metrics["episode_return"]) == 40
+    state, parts = initial, []
+    for _ in range(4):
+        state, m = chunk(state, hp)
+        parts.append(m)
+    metrics = jax.tree.map(lambda *a: np.concatenate(a), *parts)
+    assert len(metrics["episode_return"]) == 80
     before, after = _eval_gain(tr, hp, state, initial)
     assert after > before + 0.25 * abs(before), (before, after)
     ret = np.asarray(metrics["episode_return"])

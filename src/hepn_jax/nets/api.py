@@ -9,7 +9,8 @@ The policy distribution is a Gaussian with that mean and ONE shared, state-indep
 environment squashes by norm. The log-std is kept in ``[log_std_min, log_std_max]`` (the trainer
 projects it back after every step, :meth:`Policy.project`): with a small sigma the squash is
 rarely active, so the mean action, which evaluation applies, is the action PPO trained
-(docs/hepn.md, "Policy distribution").
+(docs/hepn.md, "Policy distribution"). That holds while the mean stays in the unit ball;
+``mean_bound="tanh"`` (:func:`bound_mean`) keeps it there.
 
 ``obs_scale`` multiplies every observation vector (``x``, ``flat_vec``, ``state_vec``) before
 the network: one scalar for all vectors, so equivariance is untouched. ``obs_transform`` then
