@@ -235,13 +235,18 @@ def tune(methods, lrs, steps):
                         tag=f"-lr{lr:g}")
 
 
+PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's budgets
+STAGE_OVERRIDES = {"bound": {"net": {"mean_bound": "tanh"}}}   # TrainConfig overrides
+
+
 def compare(methods, tasks, seeds, steps, stage="compare"):
     from hepn_jax.train.config import TASK_STEPS
-    default = PAPER_STEPS if stage.startswith("budget") else TASK_STEPS
+    default = PAPER_STEPS if stage in PAPER_STAGES else TASK_STEPS
     for seed in range(seeds):
         for task in tasks:
             for method in methods:
-                run_one(stage, task, method, seed, steps or default[task])
+                run_one(stage, task, method, seed, steps or default[task],
+                        **STAGE_OVERRIDES.get(stage, {}))
 
 
 KEYS = {"pursuit": [("captures", "eval_terminated"), ("median steps", "eval_end_step_median"),
@@ -467,14 +472,8 @@ def main():
         ladder()
     elif a.stage == "tune":
         tune(a.methods, a.lrs, a.steps or 64_000)
-    elif a.stage in ("compare", "budget", "budget-kl"):
+    elif a.stage in ("compare",) + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage)
-    elif a.stage == "bound":
-        for seed in range(a.seeds):
-            for task in a.tasks:
-                for method in a.methods:
-                    run_one("bound", task, method, seed, a.steps or PAPER_STEPS[task],
-                            net={"mean_bound": "tanh"})
     report()
 
 

@@ -198,8 +198,10 @@ def staged(name: str, seed: int = 0) -> dict:
 def main(names) -> None:
     os.makedirs(OUT, exist_ok=True)
     path = os.path.join(OUT, "summary.json")
-    rows = [r for r in (json.load(open(path)) if os.path.exists(path) else [])
-            if r["run"] not in names]
+    rows = []
+    if os.path.exists(path):
+        with open(path) as f:
+            rows = [r for r in json.load(f) if r["run"] not in names]
     for name in names:
         out = staged(name) if name in STAGED else run(name)
         with open(os.path.join(OUT, f"pursuit-mlp-s0-{name}", "eval.csv")) as f:
