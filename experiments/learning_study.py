@@ -28,6 +28,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   ``budget-kl`` is the same with it, into ``results/learning/budget-kl/``.
 * ``bound``: the paper's budgets with the policy mean bounded radially into the unit ball
   (``mean_bound="tanh"``, ``nets.api.bound_mean``), into ``results/learning/bound/``.
+* ``teacher``: PPO with the imitation of each task's observation-only reference
+  (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``.
 """
 from __future__ import annotations
 
@@ -237,14 +239,24 @@ def tune(methods, lrs, steps):
 
 PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's budgets
 STAGE_OVERRIDES = {"bound": {"net": {"mean_bound": "tanh"}}}   # TrainConfig overrides
+# ``teacher``: PPO with the imitation term (train.imitation) of each task's reference controller
+# that reads only the agents' observations; teacher_coef 1 was chosen on seed 0 (against 10),
+# so the stage reports seeds 1..3 (``--first-seed 1``)
+TEACHERS = {"rendezvous": "scripted", "pursuit": "ring", "collection": "scripted"}
+TEACHER_STEPS = 320_000
+TEACHER_COEF = 1.0
 
 
-def compare(methods, tasks, seeds, steps, stage="compare"):
+def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
     from hepn_jax.train.config import TASK_STEPS
     default = PAPER_STEPS if stage in PAPER_STAGES else TASK_STEPS
-    for seed in range(seeds):
+    for seed in range(first_seed, first_seed + seeds):
         for task in tasks:
             for method in methods:
+                if stage == "teacher":
+                    run_one(stage, task, method, seed, steps or TEACHER_STEPS,
+                            {"teacher_coef": TEACHER_COEF}, teacher=TEACHERS[task])
+                    continue
                 run_one(stage, task, method, seed, steps or default[task],
                         **STAGE_OVERRIDES.get(stage, {}))
 
@@ -277,6 +289,8 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
     "budget": "the defaults before the KL early stop (`target_kl=0`), the paper's budgets",
     "bound": "the defaults with the mean bounded radially (`mean_bound=\"tanh\"`), the paper's "
              "budgets",
+    "teacher": "the defaults with the imitation of the task's observation-only reference "
+               "(`teacher`, `teacher_coef=1`; seeds 1-3)",
     "previous-compare": "the previous defaults (64 envs per update, vectors / arena size), "
                         "`make train` budgets",
     "previous-budget": "the previous defaults, the paper's budgets",
@@ -459,11 +473,13 @@ def _time_to_scripted(stage, runs):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
-                                      "bound", "report"])
+                                      "bound", "teacher", "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=0, help="teacher: 1 (seed 0 chose its "
+                    "coefficient)")
     ap.add_argument("--steps", type=int, default=None,
                     help="env steps per run (tune: 64k; compare: the task's TASK_STEPS; "
                          "budget: PAPER_STEPS)")
@@ -472,8 +488,8 @@ def main():
         ladder()
     elif a.stage == "tune":
         tune(a.methods, a.lrs, a.steps or 64_000)
-    elif a.stage in ("compare",) + PAPER_STAGES:
-        compare(a.methods, a.tasks, a.seeds, a.steps, a.stage)
+    elif a.stage in ("compare", "teacher") + PAPER_STAGES:
+        compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
 
 

@@ -2,6 +2,7 @@
 
 * :mod:`.config`: ``TrainConfig`` (static) and ``HParams`` (traced), validated, JSON round-trip.
 * :mod:`.ppo`: GAE, value normalisation, clipped policy and value losses.
+* :mod:`.imitation`: the optional imitation of a scripted teacher (``TrainConfig.teacher``).
 * :mod:`.trainer`: ``make_train(config) -> Trainer`` with ``init``, ``update_chunk``, ``train``,
   ``evaluate``.
 * :mod:`.sweep`: vmapped (and sharded / multi-process) sweeps over seeds x coefficients.

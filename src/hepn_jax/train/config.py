@@ -66,6 +66,10 @@ class TrainConfig:
     # "agent" credit only: each agent's reward is (1 - team_share) * its own share
     # + team_share * team reward / N (0: its own share; 1: the team reward split equally)
     team_share: float = 0.0
+    # a reference controller of the task to imitate on the learner's states ("none": pure RL;
+    # train.imitation): the actor loss gains HParams.teacher_coef * |mu - a_teacher|^2
+    teacher: str = "none"
+    teacher_schedule: str = "constant"    # "constant" | "linear" (falls to 0 at num_updates)
     chunk_updates: int = 5            # updates per jitted call of the host loop
     value_norm: bool = True
     adv_norm: bool = True
@@ -140,6 +144,12 @@ class TrainConfig:
             _fail("team_share", self.team_share, "a number in [0, 1]")
         if self.team_share and self.credit != "agent":
             _fail("team_share", self.team_share, '0 unless credit="agent"')
+        from hepn_jax.train import imitation
+        if self.teacher != "none" and self.teacher not in imitation.teachers(self.task):
+            _fail("teacher", self.teacher,
+                  " | ".join(("none",) + imitation.teachers(self.task)) + f" (task {self.task!r})")
+        if self.teacher_schedule not in imitation.SCHEDULES:
+            _fail("teacher_schedule", self.teacher_schedule, " | ".join(imitation.SCHEDULES))
         if self.lr_schedule not in LR_SCHEDULES:
             _fail("lr_schedule", self.lr_schedule, " | ".join(LR_SCHEDULES))
         if self.log_std_end is not None and not (isinstance(self.log_std_end, (int, float))
@@ -198,6 +208,7 @@ class HParams:
     # policy exceeds 1.5 x target_kl, that minibatch and the rest of the update take no step
     # (0: never stop; docs/hepn.md, "Training defaults")
     target_kl: float = 0.02
+    teacher_coef: float = 0.0        # weight of the imitation loss (TrainConfig.teacher)
 
     def validate(self) -> "HParams":
         for f in dataclasses.fields(self):
@@ -254,9 +265,9 @@ def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | 
 
 
 # TrainConfig fields newer than some saved files, with the value that reproduces those files.
-ADDED_FIELDS = {"log_std_end": None}
+ADDED_FIELDS = {"log_std_end": None, "teacher": "none", "teacher_schedule": "constant"}
 # HParams fields newer than some saved files, likewise
-ADDED_HPARAMS = {"target_kl": 0.0}
+ADDED_HPARAMS = {"target_kl": 0.0, "teacher_coef": 0.0}
 
 
 def upgrade_config(saved: dict, file_format: int) -> dict:

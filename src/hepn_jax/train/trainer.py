@@ -25,7 +25,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from hepn_jax.train import ppo
+from hepn_jax.train import imitation, ppo
 from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.evaluation import evaluate_policy
 from hepn_jax.train.views import _vmap_b, make_views
@@ -59,6 +59,7 @@ class Transition:
     reward: jax.Array
     done: jax.Array
     truncation: jax.Array
+    teacher: Any = None        # the teacher's (squashed) action, with TrainConfig.teacher
 
 
 def build_env(config: TrainConfig):
@@ -93,6 +94,7 @@ class Trainer:
     policy: Any
     critic: Any
     views: Any          # train.views: how the losses see a sample (ESP: group copies)
+    teacher: Any = None  # train.imitation.make_teacher, with TrainConfig.teacher
 
     # --- setup ---------------------------------------------------------------------------------
     def init(self, key, hparams) -> RunnerState:
@@ -136,8 +138,10 @@ class Trainer:
                 n = reward.shape[-1]
                 reward = ((1.0 - c.team_share) * reward
                           + c.team_share * env_state.reward[..., None] / n)
+            teach = None if self.teacher is None else self.teacher(obs)
             tr = Transition(obs=obs, action=action, log_prob=log_prob, extras=extras, value=value,
-                            next_value=next_value, reward=reward, done=done, truncation=trunc)
+                            next_value=next_value, reward=reward, done=done, truncation=trunc,
+                            teacher=teach)
             env_means = {k: jnp.mean(v) for k, v in env_state.metrics.items()}
             return (env_state, key, ep_ret, last_ret, has_ret), (tr, env_means)
 
@@ -168,6 +172,11 @@ class Trainer:
         critic_loss = hp["vf_coef"] * vloss + critic_extra
         metrics = {"policy_loss": pg, "entropy": ent, "clip_frac": clip_frac, "approx_kl": kl,
                    "value_loss": vloss, **extra_m}
+        if self.teacher is not None:      # train.imitation: pull the mean towards the teacher
+            mean = _vmap_b(self.policy.mean, (None, 0))(actor_params, mb.obs)[0]
+            imitation_loss = imitation.imitation_loss(mean, mb.teacher)
+            actor_loss = actor_loss + hp["teacher_coef"] * imitation_loss
+            metrics["imitation_loss"] = imitation_loss
         return actor_loss + critic_loss, metrics
 
     # --- one update ----------------------------------------------------------------------------
@@ -195,6 +204,9 @@ class Trainer:
     def _sgd_step(self, state: RunnerState, stopped, mb, group, hp):
         """One optimiser step on minibatch ``mb``, or none once the KL early stop has fired
         (``stopped``, or this minibatch's KL above 1.5 x ``target_kl``): (state, stopped, metrics)."""
+        if self.teacher is not None:
+            hp = {**hp, "teacher_coef": hp["teacher_coef"] * imitation.coef_fraction(
+                self.config.teacher_schedule, state.update, self.config.num_updates)}
         grads, metrics = jax.grad(self._loss, has_aux=True)(
             (state.actor_params, state.critic_params), mb, group, hp)
         stopped = stopped | ((hp["target_kl"] > 0) & (metrics["approx_kl"] > 1.5 * hp["target_kl"]))
@@ -240,7 +252,7 @@ class Trainer:
 
         flat = lambda x: x.reshape((c.batch_steps,) + x.shape[2:])
         batch = {"obs": traj.obs, "action": traj.action, "extras": traj.extras,
-                 "adv": adv_n, "target": target}
+                 "adv": adv_n, "target": target, "teacher": traj.teacher}
         batch = jax.tree.map(flat, batch)
         if group is None:
             old_lp, old_v = flat(traj.log_prob)[None], flat(traj.value)[None]
@@ -359,6 +371,7 @@ class _MB:
     target: jax.Array
     old_log_prob: Any = None
     old_value: Any = None
+    teacher: Any = None
 
 
 def resolve(config: TrainConfig) -> TrainConfig:
@@ -392,8 +405,10 @@ def make_train(config: TrainConfig) -> Trainer:
     critic = build_critic(config)
     wrapper = TrainingWrapper(env, episode_length=config.episode_length)
     views = make_views(config.method, policy, critic, env.config.dim)
+    teacher = (None if config.teacher == "none" else
+               imitation.make_teacher(config.task, config.teacher, env.config.k_neighbours))
     return Trainer(config=config, env=env, wrapper=wrapper, policy=policy, critic=critic,
-                   views=views)
+                   views=views, teacher=teacher)
 
 
 def check_hparams(hparams) -> dict:
