@@ -13,7 +13,7 @@ from hepn_jax.train import imitation
 from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.trainer import _MB, make_train
 
-from fastjit import fast_jit
+from fastjit import fast_jit, optimized_jit
 
 CONFIG = TrainConfig(task="pursuit", method="mlp", num_agents=4, teacher="ring", num_envs=2,
                      rollout_length=6, episode_length=5, num_epochs=1, num_minibatches=1,
@@ -91,3 +91,27 @@ def test_a_zero_coefficient_changes_nothing():
         out.append(jax.device_get(state.actor_params))
     for a, b in zip(jax.tree.leaves(out[0]), jax.tree.leaves(out[1])):
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_ring_teacher_makes_the_mlp_capture():
+    """PPO with the ring teacher captures the evader within 80k env steps; PPO alone captured in
+    at most 9% of the episodes up to 2.1M (experiments/results/learning/). Measured with seed 0:
+    59% after 100 updates, 91-94% after 400 (AVX2 EPYC, 2026-12-23)."""
+    config = TrainConfig(task="pursuit", method="mlp", num_agents=10, teacher="ring",
+                         total_steps=100 * 800, chunk_updates=25, eval_envs=32)
+    tr = make_train(config)
+    hp = HParams(teacher_coef=1.0).as_arrays()
+    state = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
+    evaluate = jax.jit(tr.evaluate)
+    before = jax.device_get(evaluate(state.actor_params, jax.random.PRNGKey(1)))
+    chunk, losses = optimized_jit(tr.update_chunk), []
+    for _ in range(4):
+        state, m = chunk(state, hp)
+        losses.append(np.asarray(m["imitation_loss"]))
+    after = jax.device_get(evaluate(state.actor_params, jax.random.PRNGKey(1)))
+    assert before["eval_terminated"] == 0.0
+    assert after["eval_terminated"] >= 0.25, after["eval_terminated"]
+    assert after["eval_return"] > before["eval_return"] + 60.0, (before["eval_return"],
+                                                                 after["eval_return"])
+    losses = np.concatenate(losses)
+    assert losses[-10:].mean() < 0.7 * losses[:5].mean(), losses
