@@ -11,6 +11,7 @@ STEPS  ?=
 SEEDS  ?= 1
 COEFS  ?= 0 0.01 0.05 0.1 0.5 1
 SWEEP  ?=
+TEACHER ?=
 STUDY  ?= main
 ARGS   ?=
 # pytest-xdist worker processes for `make test` (0: one process); whole files go to one worker,
@@ -32,7 +33,7 @@ test: $(STAMP)
 	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile
 
 train: $(STAMP)
-	$(VENV)/bin/hepn-train --task $(TASK) --method $(METHOD) --num-agents $(N) --seeds $(SEEDS) $(if $(STEPS),--total-steps $(STEPS)) $(ARGS)
+	$(VENV)/bin/hepn-train --task $(TASK) --method $(METHOD) --num-agents $(N) --seeds $(SEEDS) $(if $(STEPS),--total-steps $(STEPS)) $(if $(TEACHER),--teacher $(TEACHER)) $(ARGS)
 
 sweep: $(STAMP)
 	$(VENV)/bin/hepn-train sweep --task $(TASK) --method $(METHOD) --num-agents $(N) --seeds $(SEEDS) $(if $(SWEEP),--sweep $(SWEEP),--coefs $(COEFS)) $(if $(STEPS),--total-steps $(STEPS)) $(ARGS)

@@ -82,7 +82,7 @@ def test_linear_schedule_falls_to_zero():
 
 def test_a_zero_coefficient_changes_nothing():
     """With ``teacher_coef=0`` a run with a teacher takes exactly the steps of one without."""
-    hp = HParams().as_arrays()
+    hp = HParams(teacher_coef=0.0).as_arrays()
     out = []
     for teacher in ("none", "ring"):
         tr = make_train(dataclasses.replace(CONFIG, teacher=teacher))

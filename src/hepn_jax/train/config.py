@@ -208,7 +208,7 @@ class HParams:
     # policy exceeds 1.5 x target_kl, that minibatch and the rest of the update take no step
     # (0: never stop; docs/hepn.md, "Training defaults")
     target_kl: float = 0.02
-    teacher_coef: float = 0.0        # weight of the imitation loss (TrainConfig.teacher)
+    teacher_coef: float = 1.0        # weight of the imitation loss (only with TrainConfig.teacher)
 
     def validate(self) -> "HParams":
         for f in dataclasses.fields(self):
@@ -267,7 +267,7 @@ def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | 
 # TrainConfig fields newer than some saved files, with the value that reproduces those files.
 ADDED_FIELDS = {"log_std_end": None, "teacher": "none", "teacher_schedule": "constant"}
 # HParams fields newer than some saved files, likewise
-ADDED_HPARAMS = {"target_kl": 0.0, "teacher_coef": 0.0}
+ADDED_HPARAMS = {"target_kl": 0.0, "teacher_coef": 1.0}   # no teacher: any coefficient
 
 
 def upgrade_config(saved: dict, file_format: int) -> dict:

@@ -8,7 +8,7 @@ as the environment applies it. The actor loss then gains
 
     teacher_coef * mean_{b, i} |mu_theta(o_{b,i}) - squash(a_teacher(o_{b,i}))|^2
 
-(``HParams.teacher_coef``, traced, so a sweep can vary it; ``TrainConfig.teacher_schedule``
+(``HParams.teacher_coef``, default 1, traced, so a sweep can vary it; ``TrainConfig.teacher_schedule``
 keeps it constant or lets it fall linearly to 0 at the last update). It acts on the mean only,
 so the noise PPO explores with is left to PPO. This is learning from demonstrations, not from
 the reward alone: runs that use it say so (docs/hepn.md, "Learning from a teacher").

@@ -70,7 +70,8 @@ def write_outcome(runner) -> str:
                "env_steps": runner.update * c.batch_steps, "policy_eval_return": policy,
                "policy_noisy_eval_return": float(np.mean(noisy)) if noisy else None,
                "no_action_eval_return": refs["zero"]["eval_return"],
-               "gain_over_no_action": gain, "members": rows, "references": refs}
+               "gain_over_no_action": gain, "teacher": c.teacher, "members": rows,
+               "references": refs}
     with open(os.path.join(runner.run_dir, "outcome.json"), "w") as f:
         json.dump(summary, f, indent=2)
     head = "| policy | return | " + " | ".join(lab for lab, _ in keys) + " |"
@@ -78,6 +79,10 @@ def write_outcome(runner) -> str:
              f"{summary['env_steps']:,} env steps", "",
              f"Evaluation: {c.eval_envs} episodes of {c.eval_length} steps (return summed over "
              f"the first {c.episode_length}); the references start where seed {seed} does.", "",
+             *([f"Trained with the imitation of the `{c.teacher}` reference "
+                f"(`teacher`, {c.teacher_schedule} coefficient "
+                f"{runner.members[0][1].teacher_coef:g}): learnt from demonstrations as well as "
+                "from the reward.", ""] if c.teacher != "none" else []),
              f"**The policy beats no action by {gain:+.1f}** "
              f"({policy:.1f} against {refs['zero']['eval_return']:.1f}).", "", head,
              "|" + "---|" * (len(keys) + 2)]
