@@ -245,6 +245,14 @@ STAGE_OVERRIDES = {"bound": {"net": {"mean_bound": "tanh"}}}   # TrainConfig ove
 TEACHERS = {"rendezvous": "scripted", "pursuit": "ring", "collection": "scripted"}
 TEACHER_STEPS = 320_000
 TEACHER_COEF = 1.0
+TEACHER_GRID = (1.0, 10.0)     # ``teacher-select``: the MLP on seed 0, every task it serves
+
+
+def teacher_select(tasks):
+    for task in tasks:
+        for coef in TEACHER_GRID:
+            run_one("teacher-select", task, "mlp", 0, TEACHER_STEPS, {"teacher_coef": coef},
+                    tag=f"-coef{coef:g}", teacher=TEACHERS[task])
 
 
 def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
@@ -419,17 +427,16 @@ def _stage_tables(stage):
         if not sub:
             continue
         keys = KEYS[task]
-        extra = ["first above scripted"] if task == "rendezvous" else []
+        extra = [TARGETS[task][0]]
         lines += [f"## {task}: {STAGES[stage]} (N = 10, {sub[0]['env_steps']:,} env steps per seed;"
                   f" `{stage}`)", "",
                   "| policy | seeds | deterministic return | noisy return | "
                   + " | ".join([k for k, _ in keys] + extra) + " | env-steps/s | wall s |",
                   "|---|---|---|---|" + "---|" * (len(keys) + len(extra)) + "---|---|"]
-        if extra:
-            lines[-2:-2] = ["First above scripted: the first evaluation during training (every 40 "
-                            "updates, mean actions) whose return beats the scripted reference's, "
-                            "as env steps and the wall time to it (the run's wall time pro rata), "
-                            "with the seeds that got there.", ""]
+        lines[-2:-2] = [f"{TARGETS[task][0].capitalize()}: the first evaluation during training "
+                        f"(every 40 updates, mean actions) {TARGETS[task][1]}, as env steps and the "
+                        "wall time to it (the run's wall time pro rata), with the seeds that got "
+                        "there.", ""]
         for method in sorted({r["method"] for r in sub}):
             rs = [r for r in sub if r["method"] == method]
             det = [r["policy_eval_return"] for r in rs]
@@ -439,8 +446,7 @@ def _stage_tables(stage):
                 vals = [r["members"][0].get(k, float("nan")) for r in rs]
                 cells.append(_fmt(float(np.nanmean(vals)) if np.isfinite(vals).any() else None))
             rate = np.mean([r["steps_per_s"] for r in rs])
-            if task == "rendezvous":
-                cells.append(_time_to_scripted(stage, rs))
+            cells.append(_time_to_target(stage, rs, task))
             lines.append(f"| {method} | {len(rs)} | " + " | ".join(cells)
                          + f" | {rate:.0f} | {np.mean([r['wall_s'] for r in rs]):.0f} |")
         refs = sub[0]["references"]
@@ -452,16 +458,27 @@ def _stage_tables(stage):
     return lines
 
 
-def _time_to_scripted(stage, runs):
+TARGETS = {   # task -> (column, what the first evaluation reaches, test(eval row, references))
+    "rendezvous": ("first above scripted", "whose return beats the scripted reference's",
+                   lambda row, refs: float(row["eval_return"]) > refs["scripted"]["eval_return"]),
+    "pursuit": ("first 50% captures", "that captures in at least half of its episodes",
+                lambda row, refs: float(row["eval_terminated"]) >= 0.5),
+    "collection": ("first mining as scripted", "that mines at least as much per step as the "
+                   "scripted controller (collisions aside)",
+                   lambda row, refs: float(row["eval/mined_mean"])
+                   >= refs["scripted"]["eval/mined_mean"]),
+}
+
+
+def _time_to_target(stage, runs, task):
     """'<env steps> (<seeds>/<runs>), ~<s> s': the mean over the seeds that got there of the
-    first training evaluation that beats the scripted reference's return."""
+    first training evaluation that reaches ``TARGETS[task]``."""
     import csv
-    hits = []
+    hits, reached = [], TARGETS[task][2]
     for r in runs:
-        target = r["references"]["scripted"]["eval_return"]
         with open(os.path.join(OUT, stage, r["name"], "eval.csv")) as f:
             steps = [int(float(row["env_steps"])) for row in csv.DictReader(f)
-                     if float(row["eval_return"]) > target]
+                     if reached(row, r["references"])]
         if steps:
             hits.append((steps[0], r["wall_s"] * steps[0] / r["env_steps"]))
     if not hits:
@@ -473,7 +490,7 @@ def _time_to_scripted(stage, runs):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
-                                      "bound", "teacher", "report"])
+                                      "bound", "teacher", "teacher-select", "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -488,6 +505,8 @@ def main():
         ladder()
     elif a.stage == "tune":
         tune(a.methods, a.lrs, a.steps or 64_000)
+    elif a.stage == "teacher-select":
+        teacher_select(a.tasks)
     elif a.stage in ("compare", "teacher") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()

@@ -115,6 +115,26 @@ def test_esp_old_log_prob_choices_and_ratio_bound(esp):
         nets.make("esp", old_log_prob="fresh")
 
 
+def test_esp_kl_early_stop_reads_the_policy_change(esp):
+    """At the rollout's own parameters the KL the early stop reads is 0 for ESP too: it is the
+    as-collected copy's. The other copies share the behaviour log-prob, so their 'KL' measures
+    how far the network is from equivariant (here a scaled-up, non-equivariant MLP: > 0.03, which
+    stopped every update of ESP on Pursuit when it was averaged in)."""
+    params, mb = _minibatch(esp, jax.random.PRNGKey(7))
+    big = {**jax.tree.map(lambda x: x * 4.0, params), "log_std": params["log_std"]}
+    action, behaviour, _ = jax.vmap(esp.policy.sample, (None, 0, 0))(
+        big, mb.obs, jax.random.split(jax.random.PRNGKey(8), mb.action.shape[0]))
+    mb = mb.replace(action=action, old_log_prob=behaviour[None])
+    group = jax.jit(esp.views.group)(jax.random.PRNGKey(0))
+    mb = mb.replace(old_log_prob=jax.jit(esp.views.old_log_probs)(big, mb, behaviour, group))
+    critic = jax.jit(esp.critic.init)(jax.random.PRNGKey(2), jax.tree.map(lambda x: x[0], mb.obs))
+    _, metrics = jax.jit(esp._loss)((big, critic), mb, group, HParams().as_arrays())
+    assert abs(float(metrics["approx_kl"])) < 1e-6
+    lp, _, _ = jax.jit(esp.views.actor)(big, mb, group)
+    from hepn_jax.train import ppo
+    assert float(ppo.approx_kl(lp, mb.old_log_prob)) > 0.03        # all copies: what it read
+
+
 def test_esp_trains_finite(esp):
     hp = HParams().as_arrays()
     state, metrics = jax.jit(esp.update_chunk)(jax.jit(esp.init)(jax.random.PRNGKey(0), hp), hp)

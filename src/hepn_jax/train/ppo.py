@@ -93,8 +93,13 @@ def policy_loss(log_prob, old_log_prob, adv, clip_eps):
     ratio = jnp.exp(log_prob - old_log_prob)
     surr = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * adv)
     clipped = jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32))
-    approx_kl = jnp.mean((ratio - 1.0) - (log_prob - old_log_prob))
-    return -jnp.mean(surr), clipped, approx_kl
+    return -jnp.mean(surr), clipped, approx_kl(log_prob, old_log_prob)
+
+
+def approx_kl(log_prob, old_log_prob):
+    """The k3 estimate of KL(old || new), mean of (r - 1) - log r with r the probability ratio."""
+    log_ratio = log_prob - old_log_prob
+    return jnp.mean((jnp.exp(log_ratio) - 1.0) - log_ratio)
 
 
 def value_loss(value, old_value, target, clip_eps, delta):
