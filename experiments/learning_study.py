@@ -29,7 +29,10 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
 * ``bound``: the paper's budgets with the policy mean bounded radially into the unit ball
   (``mean_bound="tanh"``, ``nets.api.bound_mean``), into ``results/learning/bound/``.
 * ``teacher``: PPO with the imitation of each task's observation-only reference
-  (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``.
+  (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
+  ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
+  ``TEACHER_GRID`` (MLP, seed 0), which chose ``TEACHER_COEF`` (the best mean rank of the
+  deterministic return over Pursuit and Collection; a tie goes to the smaller coefficient).
 """
 from __future__ import annotations
 
@@ -261,8 +264,9 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
     for seed in range(first_seed, first_seed + seeds):
         for task in tasks:
             for method in methods:
-                if stage == "teacher":
-                    run_one(stage, task, method, seed, steps or TEACHER_STEPS,
+                if stage.startswith("teacher"):
+                    budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
+                    run_one(stage, task, method, seed, steps or budget,
                             {"teacher_coef": TEACHER_COEF}, teacher=TEACHERS[task])
                     continue
                 run_one(stage, task, method, seed, steps or default[task],
@@ -299,6 +303,7 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
              "budgets",
     "teacher": "the defaults with the imitation of the task's observation-only reference "
                "(`teacher`, `teacher_coef=1`; seeds 1-3)",
+    "teacher-budget": "the same imitation at the paper's budget",
     "previous-compare": "the previous defaults (64 envs per update, vectors / arena size), "
                         "`make train` budgets",
     "previous-budget": "the previous defaults, the paper's budgets",
@@ -490,7 +495,8 @@ def _time_to_target(stage, runs, task):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
-                                      "bound", "teacher", "teacher-select", "report"])
+                                      "bound", "teacher", "teacher-budget", "teacher-select",
+                                      "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -507,7 +513,7 @@ def main():
         tune(a.methods, a.lrs, a.steps or 64_000)
     elif a.stage == "teacher-select":
         teacher_select(a.tasks)
-    elif a.stage in ("compare", "teacher") + PAPER_STAGES:
+    elif a.stage in ("compare", "teacher", "teacher-budget") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
 

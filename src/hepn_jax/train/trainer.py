@@ -7,7 +7,9 @@ in ``lax.scan``; ``update_chunk`` scans ``chunk`` updates, ``train`` scans every
 jitted call runs many updates with no host round-trip. Every method goes through the same code:
 a method is its network (``nets.make``) plus the policy's ``extra_loss`` (partition loss, GCS
 score function) plus how the losses see a sample (:mod:`hepn_jax.train.views`: as collected, or
-for ESP through every element of its symmetry group, with the consistency losses).
+for ESP through every element of its symmetry group, with the consistency losses). With
+``TrainConfig.teacher`` the rollout also records a scripted teacher's actions and the actor loss
+gains their imitation (:mod:`hepn_jax.train.imitation`).
 
 Choices made where the reference is silent: a minibatch is a set of env steps (each with all N
 agents, so graph networks see whole graphs); with one minibatch the batch is not shuffled; the
