@@ -108,7 +108,7 @@ def test_value_loss_huber_and_clipping():
 def test_policy_loss_clips_ratio():
     lp_old = jnp.zeros(4)
     lp = jnp.log(jnp.asarray([0.5, 1.0, 1.5, 2.0]))
-    loss, frac, _ = ppo.policy_loss(lp, lp_old, jnp.ones(4), 0.2)
+    loss, frac = ppo.policy_loss(lp, lp_old, jnp.ones(4), 0.2)
     assert float(loss) == pytest.approx(-(0.5 + 1.0 + 1.2 + 1.2) / 4)
     assert float(frac) == pytest.approx(0.75)
 

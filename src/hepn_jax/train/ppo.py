@@ -93,7 +93,7 @@ def policy_loss(log_prob, old_log_prob, adv, clip_eps):
     ratio = jnp.exp(log_prob - old_log_prob)
     surr = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * adv)
     clipped = jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32))
-    return -jnp.mean(surr), clipped, approx_kl(log_prob, old_log_prob)
+    return -jnp.mean(surr), clipped
 
 
 def approx_kl(log_prob, old_log_prob):

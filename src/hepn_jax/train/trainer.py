@@ -163,8 +163,7 @@ class Trainer:
         n_agents = mb.action.shape[-2]
         adv_agents = jnp.broadcast_to(mb.adv.reshape(mb.adv.shape[:1] + (-1,)),
                                       mb.adv.shape[:1] + (n_agents,))   # (b, N) either credit
-        pg, clip_frac, _ = ppo.policy_loss(lp, mb.old_log_prob, adv_agents[None],
-                                           hp["clip_eps"])
+        pg, clip_frac = ppo.policy_loss(lp, mb.old_log_prob, adv_agents[None], hp["clip_eps"])
         # the policy's change since the rollout: the as-collected copy's KL (element 0 is the
         # identity; ESP's other copies share the behaviour log-prob, so theirs would also measure
         # how far the network is from equivariant, and stop every update once that passes 0.03)
