@@ -1,5 +1,6 @@
 """Rendering: a tiny rollout of every task becomes a valid animated GIF and a PNG."""
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from PIL import Image
@@ -38,3 +39,16 @@ def test_draw_world_elements():
         assert len(ax.patches) >= artists, task
     with pytest.raises(ValueError, match="stride"):
         render.save_gif(world, env, "x.gif", stride=0)
+
+
+def test_the_episode_shown_ends_at_the_termination():
+    """A rollout keeps simulating after a capture; the GIF shows the worlds up to it only."""
+    env = envs.make("pursuit", num_agents=3, capture_radius=1000.0)      # captured at step 1
+    traj = jax.jit(lambda k: envs.rollout(env, lambda o, key: jnp.zeros((3, 2)), k,
+                                          num_steps=5))(jax.random.PRNGKey(0))
+    assert np.asarray(traj.done)[0] == 1.0
+    shown = traj.episode_worlds()
+    assert jax.tree.leaves(shown)[0].shape[0] == 2                      # the start and step 1
+    np.testing.assert_array_equal(shown.pos, np.asarray(traj.worlds.pos)[:2])
+    never = traj._replace(alive=np.ones(5, np.float32))                  # no termination
+    assert jax.tree.leaves(never.episode_worlds())[0].shape[0] == 6

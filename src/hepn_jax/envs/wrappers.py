@@ -29,6 +29,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import Env, State, Wrapper
 from hepn_jax.errors import ConfigError
 
@@ -124,6 +125,12 @@ class Rollout(NamedTuple):
     done: jax.Array
     alive: jax.Array
     metrics: dict
+
+    def episode_worlds(self):
+        """The worlds up to and including the first termination (every world if none): the
+        states a viewer of the episode should see, without the steps simulated after it."""
+        count = int(np.sum(np.asarray(self.alive))) + 1
+        return jax.tree.map(lambda w: w[:count], self.worlds)
 
 
 def rollout(env: Env, policy: Callable[[object, jax.Array], jax.Array], key: jax.Array,

@@ -73,12 +73,13 @@ def rollout(actor: Actor, env, key, steps: int):
 
 def render_gif(actor: Actor, path: str, steps: int = 200, seed: int = 0, env=None,
                stride: int = 2) -> str:
-    """Roll ``actor`` out deterministically and write an animated GIF (and a last-frame PNG)."""
+    """Roll ``actor`` out deterministically and write an animated GIF (and a last-frame PNG) of
+    its first ``steps`` steps, ending at the task's termination (a capture, every pool empty)."""
     from hepn_jax.envs import render
     env = env or actor.make_env()
     traj = rollout(actor, env, jax.random.PRNGKey(seed), steps)
     title = f"{actor.spec['method']} on {actor.spec['task']}, N={env.config.num_agents}"
-    out = render.render_rollout(traj.worlds, env, gif_path=path,
+    out = render.render_rollout(traj.episode_worlds(), env, gif_path=path,
                                 png_path=os.path.splitext(path)[0] + ".png", title=title,
                                 stride=stride)
     return str(out["gif"])
