@@ -32,7 +32,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
   ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
   ``TEACHER_GRID`` (MLP, seed 0), which chose ``TEACHER_COEF`` (the best mean rank of the
-  deterministic return over Pursuit and Collection; a tie goes to the smaller coefficient).
+  deterministic return over Pursuit and Collection; a tie goes to the smaller coefficient),
+  then, outside the selection, ``COLLISION_PROBES`` against Collection's colliding pairs.
 """
 from __future__ import annotations
 
@@ -249,6 +250,14 @@ TEACHERS = {"rendezvous": "scripted", "pursuit": "ring", "collection": "scripted
 TEACHER_STEPS = 320_000
 TEACHER_COEF = 1.0
 TEACHER_GRID = (1.0, 10.0)     # ``teacher-select``: the MLP on seed 0, every task it serves
+# and, outside the selection, what was tried on seed 0 against Collection's colliding pairs:
+# (tag, HParams overrides, TrainConfig overrides)
+COLLISION_PROBES = [
+    ("-coef30", {"teacher_coef": 30.0}, {}),
+    ("-coef100", {"teacher_coef": 100.0}, {}),
+    ("-coef1-penalty10", {"teacher_coef": 1.0}, {"env": {"collision_penalty": 10.0}}),
+    ("-coef1-depth4", {"teacher_coef": 1.0}, {"env": {"collision_depth": 4.0}}),
+]
 
 
 def teacher_select(tasks):
@@ -256,6 +265,9 @@ def teacher_select(tasks):
         for coef in TEACHER_GRID:
             run_one("teacher-select", task, "mlp", 0, TEACHER_STEPS, {"teacher_coef": coef},
                     tag=f"-coef{coef:g}", teacher=TEACHERS[task])
+    for tag, hparams, overrides in COLLISION_PROBES if "collection" in tasks else []:
+        run_one("teacher-select", "collection", "mlp", 0, TEACHER_STEPS, hparams, tag=tag,
+                teacher=TEACHERS["collection"], **overrides)
 
 
 def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
