@@ -288,7 +288,8 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
 KEYS = {"pursuit": [("captures", "eval_terminated"), ("median steps", "eval_end_step_median"),
                     ("mean distance", "eval/d_mean_mean")],
         "collection": [("mined/step", "eval/mined_mean"),
-                       ("pairs/step", "eval/agent_collisions_mean")],
+                       ("pairs/step", "eval/agent_collisions_mean"),
+                       ("agents on obstacles/step", "eval/obstacle_collisions_mean")],
         "rendezvous": [("pair-dist sum @200", "eval/pairwise_distance_sum@200")]}
 
 
@@ -348,6 +349,7 @@ def report():
         lines.append("")
     for stage in STAGES:
         lines += _stage_tables(stage)
+    lines += _selection_table()
     os.makedirs(OUT, exist_ok=True)
     with open(os.path.join(OUT, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -432,6 +434,24 @@ def _ladder_rows(stage, entries, heading, against, base_stage):
                      f"{_fmt(r['policy_eval_return'])} | {_fmt(r['policy_noisy_eval_return'])} | "
                      f"{'-' if capt is None else f'{capt:.0%}'} | {_fmt(pairs)} | {ref_cell} | "
                      f"{_fmt(r['no_action_eval_return'])} |")
+    return lines + [""]
+
+
+def _selection_table():
+    """One row per ``teacher-select`` run: the coefficient grid and the collision probes."""
+    rows = _load("teacher-select")
+    if not rows:
+        return []
+    keys = {t: KEYS[t][:1] if t == "pursuit" else KEYS[t] for t in KEYS}
+    lines = ["## The imitation weight (`teacher-select`, MLP, seed 0, N = 10, "
+             f"{TEACHER_STEPS:,} env steps)", "",
+             f"The grid {', '.join(f'{c:g}' for c in TEACHER_GRID)} chose `teacher_coef`; the other "
+             "rows (`COLLISION_PROBES`) are outside the selection. Mean actions.", "",
+             "| run | deterministic return | measures |", "|---|---|---|"]
+    for r in rows:
+        m = r["members"][0]
+        measures = ", ".join(f"{k} {_fmt(m.get(v))}" for k, v in keys[r["task"]])
+        lines.append(f"| `{r['name']}` | {_fmt(r['policy_eval_return'])} | {measures} |")
     return lines + [""]
 
 
