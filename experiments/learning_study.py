@@ -33,7 +33,7 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
   ``TEACHER_GRID`` (MLP, seed 0), which chose ``TEACHER_COEF`` (the best mean rank of the
   deterministic return over Pursuit and Collection; a tie goes to the smaller coefficient),
-  then, outside the selection, ``COLLISION_PROBES`` against Collection's colliding pairs.
+  then, outside the selection, the seed-0 ``PROBES``.
 """
 from __future__ import annotations
 
@@ -250,13 +250,15 @@ TEACHERS = {"rendezvous": "scripted", "pursuit": "ring", "collection": "scripted
 TEACHER_STEPS = 320_000
 TEACHER_COEF = 1.0
 TEACHER_GRID = (1.0, 10.0)     # ``teacher-select``: the MLP on seed 0, every task it serves
-# and, outside the selection, what was tried on seed 0 against Collection's colliding pairs:
-# (tag, HParams overrides, TrainConfig overrides)
-COLLISION_PROBES = [
-    ("-coef30", {"teacher_coef": 30.0}, {}),
-    ("-coef100", {"teacher_coef": 100.0}, {}),
-    ("-coef1-penalty10", {"teacher_coef": 1.0}, {"env": {"collision_penalty": 10.0}}),
-    ("-coef1-depth4", {"teacher_coef": 1.0}, {"env": {"collision_depth": 4.0}}),
+# and, outside the selection, probes on seed 0: against Collection's colliding pairs, and whether
+# Pursuit's captures survive the imitation weight falling to 0 (task, tag, HParams overrides,
+# TrainConfig overrides)
+PROBES = [
+    ("collection", "-coef30", {"teacher_coef": 30.0}, {}),
+    ("collection", "-coef100", {"teacher_coef": 100.0}, {}),
+    ("collection", "-coef1-penalty10", {"teacher_coef": 1.0}, {"env": {"collision_penalty": 10.0}}),
+    ("collection", "-coef1-depth4", {"teacher_coef": 1.0}, {"env": {"collision_depth": 4.0}}),
+    ("pursuit", "-coef1-linear", {"teacher_coef": 1.0}, {"teacher_schedule": "linear"}),
 ]
 
 
@@ -265,9 +267,10 @@ def teacher_select(tasks):
         for coef in TEACHER_GRID:
             run_one("teacher-select", task, "mlp", 0, TEACHER_STEPS, {"teacher_coef": coef},
                     tag=f"-coef{coef:g}", teacher=TEACHERS[task])
-    for tag, hparams, overrides in COLLISION_PROBES if "collection" in tasks else []:
-        run_one("teacher-select", "collection", "mlp", 0, TEACHER_STEPS, hparams, tag=tag,
-                teacher=TEACHERS["collection"], **overrides)
+    for task, tag, hparams, overrides in PROBES:
+        if task in tasks:
+            run_one("teacher-select", task, "mlp", 0, TEACHER_STEPS, hparams, tag=tag,
+                    teacher=TEACHERS[task], **overrides)
 
 
 def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
@@ -446,7 +449,7 @@ def _selection_table():
     lines = ["## The imitation weight (`teacher-select`, MLP, seed 0, N = 10, "
              f"{TEACHER_STEPS:,} env steps)", "",
              f"The grid {', '.join(f'{c:g}' for c in TEACHER_GRID)} chose `teacher_coef`; the other "
-             "rows (`COLLISION_PROBES`) are outside the selection. Mean actions.", "",
+             "rows (`PROBES`) are outside the selection. Mean actions.", "",
              "| run | deterministic return | measures |", "|---|---|---|"]
     for r in rows:
         m = r["members"][0]
