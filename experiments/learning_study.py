@@ -441,7 +441,7 @@ def _ladder_rows(stage, entries, heading, against, base_stage):
 
 
 def _selection_table():
-    """One row per ``teacher-select`` run: the coefficient grid and the collision probes."""
+    """One row per ``teacher-select`` run: the coefficient grid and the seed-0 ``PROBES``."""
     rows = _load("teacher-select")
     if not rows:
         return []
