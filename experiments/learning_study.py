@@ -242,7 +242,8 @@ def tune(methods, lrs, steps):
 
 
 PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's budgets
-STAGE_OVERRIDES = {"bound": {"net": {"mean_bound": "tanh"}}}   # TrainConfig overrides
+BOUND = {"net": {"mean_bound": "tanh"}}
+STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND}   # TrainConfig overrides
 # ``teacher``: PPO with the imitation term (train.imitation) of each task's reference controller
 # that reads only the agents' observations; teacher_coef 1 was chosen on seed 0 (against 10),
 # so the stage reports seeds 1..3 (``--first-seed 1``)
@@ -282,7 +283,8 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                 if stage.startswith("teacher"):
                     budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
                     run_one(stage, task, method, seed, steps or budget,
-                            {"teacher_coef": TEACHER_COEF}, teacher=TEACHERS[task])
+                            {"teacher_coef": TEACHER_COEF}, teacher=TEACHERS[task],
+                            **STAGE_OVERRIDES.get(stage, {}))
                     continue
                 run_one(stage, task, method, seed, steps or default[task],
                         **STAGE_OVERRIDES.get(stage, {}))
@@ -294,6 +296,10 @@ KEYS = {"pursuit": [("captures", "eval_terminated"), ("median steps", "eval_end_
                        ("pairs/step", "eval/agent_collisions_mean"),
                        ("agents on obstacles/step", "eval/obstacle_collisions_mean")],
         "rendezvous": [("pair-dist sum @200", "eval/pairwise_distance_sum@200")]}
+# columns averaged over a run's last TAIL training evaluations (40 updates apart), where one final
+# evaluation ranks runs poorly: Collection's colliding pairs swing 0.04-0.8 between evaluations
+TAIL = 5
+TAIL_KEYS = {"collection": [(f"pairs/step (last {TAIL} evals)", "eval/agent_collisions_mean")]}
 
 
 def _load(stage):
@@ -320,6 +326,8 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
     "teacher": "the defaults with the imitation of the task's observation-only reference "
                "(`teacher`, `teacher_coef=1`; seeds 1-3)",
     "teacher-budget": "the same imitation at the paper's budget",
+    "teacher-bound": "the same imitation with the mean bounded radially (`mean_bound=\"tanh\"`; "
+                     "seeds 1-3)",
     "previous-compare": "the previous defaults (64 envs per update, vectors / arena size), "
                         "`make train` budgets",
     "previous-budget": "the previous defaults, the paper's budgets",
@@ -453,7 +461,9 @@ def _selection_table():
              "| run | deterministic return | measures |", "|---|---|---|"]
     for r in rows:
         m = r["members"][0]
-        measures = ", ".join(f"{k} {_fmt(m.get(v))}" for k, v in keys[r["task"]])
+        measures = ", ".join([f"{k} {_fmt(m.get(v))}" for k, v in keys[r["task"]]]
+                             + [f"{k} {_fmt(_tail_mean('teacher-select', r, v))}"
+                                for k, v in TAIL_KEYS.get(r["task"], [])])
         lines.append(f"| `{r['name']}` | {_fmt(r['policy_eval_return'])} | {measures} |")
     return lines + [""]
 
@@ -466,8 +476,8 @@ def _stage_tables(stage):
         sub = [r for r in rows if r["task"] == task]
         if not sub:
             continue
-        keys = KEYS[task]
-        extra = [TARGETS[task][0]]
+        keys, tail = KEYS[task], TAIL_KEYS.get(task, [])
+        extra = [k for k, _ in tail] + [TARGETS[task][0]]
         lines += [f"## {task}: {STAGES[stage]} (N = 10, {sub[0]['env_steps']:,} env steps per seed;"
                   f" `{stage}`)", "",
                   "| policy | seeds | deterministic return | noisy return | "
@@ -485,6 +495,7 @@ def _stage_tables(stage):
             for _, k in keys:
                 vals = [r["members"][0].get(k, float("nan")) for r in rs]
                 cells.append(_fmt(float(np.nanmean(vals)) if np.isfinite(vals).any() else None))
+            cells += [_fmt(float(np.mean([_tail_mean(stage, r, k) for r in rs]))) for _, k in tail]
             rate = np.mean([r["steps_per_s"] for r in rs])
             cells.append(_time_to_target(stage, rs, task))
             lines.append(f"| {method} | {len(rs)} | " + " | ".join(cells)
@@ -496,6 +507,14 @@ def _stage_tables(stage):
             lines.append(f"| {name} (reference) | - | " + " | ".join(cells) + " | - | - |")
         lines.append("")
     return lines
+
+
+def _tail_mean(stage, run, key):
+    """The mean of ``key`` over the run's last TAIL training evaluations."""
+    import csv
+    with open(os.path.join(OUT, stage, run["name"], "eval.csv")) as f:
+        values = [float(row.get(key) or "nan") for row in csv.DictReader(f)][-TAIL:]
+    return sum(values) / len(values) if values else float("nan")
 
 
 TARGETS = {   # task -> (column, what the first evaluation reaches, test(eval row, references))
@@ -530,7 +549,8 @@ def _time_to_target(stage, runs, task):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
-                                      "bound", "teacher", "teacher-budget", "teacher-select",
+                                      "bound", "teacher", "teacher-budget", "teacher-bound",
+                                      "teacher-select",
                                       "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
@@ -548,7 +568,7 @@ def main():
         tune(a.methods, a.lrs, a.steps or 64_000)
     elif a.stage == "teacher-select":
         teacher_select(a.tasks)
-    elif a.stage in ("compare", "teacher", "teacher-budget") + PAPER_STAGES:
+    elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
 
