@@ -260,6 +260,7 @@ PROBES = [
     ("collection", "-coef1-penalty10", {"teacher_coef": 1.0}, {"env": {"collision_penalty": 10.0}}),
     ("collection", "-coef1-depth4", {"teacher_coef": 1.0}, {"env": {"collision_depth": 4.0}}),
     ("pursuit", "-coef1-linear", {"teacher_coef": 1.0}, {"teacher_schedule": "linear"}),
+    ("collection", "-coef1-ramp", {"teacher_coef": 1.0}, {"teacher": "ramp"}),
 ]
 
 
@@ -271,7 +272,7 @@ def teacher_select(tasks):
     for task, tag, hparams, overrides in PROBES:
         if task in tasks:
             run_one("teacher-select", task, "mlp", 0, TEACHER_STEPS, hparams, tag=tag,
-                    teacher=TEACHERS[task], **overrides)
+                    **{"teacher": TEACHERS[task], **overrides})
 
 
 def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):

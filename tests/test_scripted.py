@@ -11,7 +11,7 @@ from hepn_jax.train.evaluation import evaluate_policy
 
 
 @pytest.mark.parametrize("task,name", [(t, "scripted") for t in envs.TASKS]
-                         + [("pursuit", "ring")])
+                         + [("pursuit", "ring"), ("collection", "ramp")])
 @pytest.mark.parametrize("det", [1, -1])
 def test_scripted_policies_are_equivariant(task, name, det):
     env = envs.make(task, num_agents=6)
@@ -57,6 +57,28 @@ def test_ring_controller_captures_where_the_chase_does_not():
             env, act, key, num_envs=32, length=300, horizon=200))(jax.random.PRNGKey(0))
     assert float(out["ring"]["eval_terminated"]) >= 0.8           # 94-100% on 64 episodes
     assert float(out["scripted"]["eval_terminated"]) <= 0.2       # the chase: 3%
+
+
+def test_the_ramp_push_matches_numpy():
+    """Collection's 'ramp' = the PD pool control of 'scripted' minus, for each visible neighbour
+    at distance d, unit(rel) * clip((4 - d) / (4 - 2), 0, 1)."""
+    env = envs.make("collection", num_agents=10)
+    k = env.config.k_neighbours
+    state = jax.jit(env.reset)(jax.random.PRNGKey(4))
+    step = jax.jit(lambda s: env.step(s, scripted.collection(s.obs, k)))
+    for _ in range(60):                                   # agents crowd at the pools
+        state = step(state)
+    obs = state.obs
+    rel = np.asarray(obs.flat_vec[:, 2:2 + k], np.float64)
+    valid = np.asarray(obs.flat_scalar[:, -k:], np.float64)
+    d = np.linalg.norm(rel, axis=-1)
+    strength = np.clip((4.0 - d) / 2.0, 0.0, 1.0) * (valid > 0)
+    assert strength.max() > 0                             # someone is inside the ramp
+    push = -np.sum(rel / np.maximum(d, 1e-9)[..., None] * strength[..., None], axis=1)
+    close = (valid > 0) & (d < 3.0)
+    step_push = -np.sum(rel / np.maximum(d, 1e-9)[..., None] * close[..., None], axis=1)
+    pd = np.asarray(scripted.collection(obs, k)) - step_push
+    np.testing.assert_allclose(np.asarray(scripted.collection_ramp(obs, k)), pd + push, atol=1e-5)
 
 
 def test_scripted_make_rejects_unknown_names():

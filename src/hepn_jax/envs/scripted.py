@@ -61,16 +61,29 @@ def collection(obs, num_neighbours: int, kp: float = 0.1, kd: float = 0.2,
                keep_out: float = 3.0):
     """PD control towards the nearest pool that still holds resource, and a unit push away from
     every neighbour closer than ``keep_out`` (agents touch at 2)."""
+    rel, valid = _neighbours(obs, num_neighbours)
+    close = (valid > 0) & (geo.safe_norm(rel) < keep_out)
+    return _to_pool(obs, kp, kd) - jnp.sum(_unit(rel) * close[..., None], 1)
+
+
+def _to_pool(obs, kp: float, kd: float):
+    """PD control towards the nearest pool that still holds resource (none left: brake)."""
     num_pools = obs.x.shape[-1] - 3                                    # pos, vel, pools, obstacle
     to_pool = jnp.swapaxes(obs.x[:, :, 2:2 + num_pools], 1, 2)         # (N, P, n)
     full = obs.h[:, :num_pools] > 0                                    # remaining fraction
     dist = jnp.where(full, geo.safe_norm(to_pool), jnp.inf)
     target = jnp.take_along_axis(to_pool, jnp.argmin(dist, 1)[:, None, None], 1)[:, 0]
     target = jnp.where(jnp.any(full, 1, keepdims=True), target, 0.0)
+    return kp * target - kd * obs.x[:, :, 1]
+
+
+def collection_ramp(obs, num_neighbours: int, kp: float = 0.1, kd: float = 0.2,
+                    keep_out: float = 4.0, contact: float = 2.0):
+    """:func:`collection` with a continuous push: away from each neighbour closer than
+    ``keep_out``, growing linearly from 0 there to 1 at ``contact`` (agents touch at 2)."""
     rel, valid = _neighbours(obs, num_neighbours)
-    close = (valid > 0) & (geo.safe_norm(rel) < keep_out)
-    push = -jnp.sum(_unit(rel) * close[..., None], 1)
-    return kp * target - kd * obs.x[:, :, 1] + push
+    strength = jnp.clip((keep_out - geo.safe_norm(rel)) / (keep_out - contact), 0.0, 1.0)
+    return _to_pool(obs, kp, kd) - jnp.sum(_unit(rel) * (strength * (valid > 0))[..., None], 1)
 
 
 def pursuit_ring(obs, num_neighbours: int, shrink: float = 0.7, kp: float = 0.3,
@@ -118,7 +131,7 @@ def pursuit_encircle(obs, num_neighbours: int = 0, shrink: float = 0.5, min_radi
 
 
 POLICIES = {"rendezvous": rendezvous, "pursuit": pursuit, "collection": collection}
-OTHERS = {"pursuit": {"ring": pursuit_ring}}            # further controllers on the observation
+OTHERS = {"pursuit": {"ring": pursuit_ring}, "collection": {"ramp": collection_ramp}}            # further controllers on the observation
 PRIVILEGED = {"pursuit": {"encircle": pursuit_encircle}}
 
 
