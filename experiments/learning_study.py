@@ -27,7 +27,9 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   Those runs, and the ``compare`` ones, trained before the KL early stop was a default;
   ``budget-kl`` is the same with it, into ``results/learning/budget-kl/``.
 * ``bound``: the paper's budgets with the policy mean bounded radially into the unit ball
-  (``mean_bound="tanh"``, ``nets.api.bound_mean``), into ``results/learning/bound/``.
+  (``mean_bound="tanh"``, ``nets.api.bound_mean``; the default since 2026-12-23, and the other
+  stages keep their runs' ``"none"`` through ``STAGE_OVERRIDES``), into
+  ``results/learning/bound/``; ``teacher-bound`` is ``teacher`` with it.
 * ``teacher``: PPO with the imitation of each task's observation-only reference
   (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
   ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
@@ -242,8 +244,13 @@ def tune(methods, lrs, steps):
 
 
 PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's budgets
-BOUND = {"net": {"mean_bound": "tanh"}}
-STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND}   # TrainConfig overrides
+# TrainConfig and HParams overrides that keep each stage's runs what they were when the defaults
+# moved on: the mean bound became the default on 2026-12-23, the KL early stop on 2026-12-22
+BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
+STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "budget-kl": UNBOUNDED,
+                   "teacher": UNBOUNDED, "teacher-budget": UNBOUNDED, "compare": UNBOUNDED,
+                   "budget": UNBOUNDED}
+STAGE_HPARAMS = {"compare": {"target_kl": 0.0}, "budget": {"target_kl": 0.0}}
 # ``teacher``: PPO with the imitation term (train.imitation) of each task's reference controller
 # that reads only the agents' observations; teacher_coef 1 was chosen on seed 0 (against 10),
 # so the stage reports seeds 1..3 (``--first-seed 1``)
@@ -268,11 +275,11 @@ def teacher_select(tasks):
     for task in tasks:
         for coef in TEACHER_GRID:
             run_one("teacher-select", task, "mlp", 0, TEACHER_STEPS, {"teacher_coef": coef},
-                    tag=f"-coef{coef:g}", teacher=TEACHERS[task])
+                    tag=f"-coef{coef:g}", teacher=TEACHERS[task], **UNBOUNDED)
     for task, tag, hparams, overrides in PROBES:
         if task in tasks:
             run_one("teacher-select", task, "mlp", 0, TEACHER_STEPS, hparams, tag=tag,
-                    **{"teacher": TEACHERS[task], **overrides})
+                    **{"teacher": TEACHERS[task], **UNBOUNDED, **overrides})
 
 
 def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
@@ -288,7 +295,7 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                             **STAGE_OVERRIDES.get(stage, {}))
                     continue
                 run_one(stage, task, method, seed, steps or default[task],
-                        **STAGE_OVERRIDES.get(stage, {}))
+                        STAGE_HPARAMS.get(stage), **STAGE_OVERRIDES.get(stage, {}))
 
 
 KEYS = {"pursuit": [("captures", "eval_terminated"), ("median steps", "eval_end_step_median"),
@@ -319,16 +326,15 @@ def _fmt(v):
 
 
 STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous defaults
-    "compare": "the defaults before the KL early stop (`target_kl=0`), `make train` budgets",
-    "budget-kl": "the defaults, the paper's budgets",
-    "budget": "the defaults before the KL early stop (`target_kl=0`), the paper's budgets",
-    "bound": "the defaults with the mean bounded radially (`mean_bound=\"tanh\"`), the paper's "
-             "budgets",
-    "teacher": "the defaults with the imitation of the task's observation-only reference "
-               "(`teacher`, `teacher_coef=1`; seeds 1-3)",
-    "teacher-budget": "the same imitation at the paper's budget",
-    "teacher-bound": "the same imitation with the mean bounded radially (`mean_bound=\"tanh\"`; "
-                     "seeds 1-3)",
+    "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`), the paper's budgets",
+    "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
+                     "(`teacher`, `teacher_coef=1`; seeds 1-3)",
+    "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
+    "teacher": "the same imitation before the mean bound (`mean_bound=\"none\"`; seeds 1-3)",
+    "teacher-budget": "that imitation at the paper's budget (`mean_bound=\"none\"`)",
+    "compare": "the defaults before the mean bound and the KL early stop (`mean_bound=\"none\"`, "
+               "`target_kl=0`), `make train` budgets",
+    "budget": "the defaults before the mean bound and the KL early stop, the paper's budgets",
     "previous-compare": "the previous defaults (64 envs per update, vectors / arena size), "
                         "`make train` budgets",
     "previous-budget": "the previous defaults, the paper's budgets",

@@ -47,7 +47,8 @@ def test_hepn_with_the_mean_bound_stays_equivariant_and_bounded():
 def test_every_method_takes_the_bound(method):
     policy = nets.make(method, mean_bound="tanh")
     assert policy.mean_bound == "tanh"
-    assert nets.make(method).mean_bound == "none"
+    assert nets.make(method).mean_bound == "tanh"                 # the default
+    assert nets.make(method, mean_bound="none").mean_bound == "none"
 
 
 def test_a_bad_mean_bound_is_refused_by_name():

@@ -83,7 +83,9 @@ def test_esp_group_and_augmented_batch(esp):
 def test_esp_old_log_prob_choices_and_ratio_bound(esp):
     """'behaviour': every copy's PPO denominator is the sampled action's log-prob, so the ratio
     pi(g a | g o) / pi_old(a | o) <= exp(|eps|^2 / 2) even for a far-from-equivariant actor with
-    huge means, where 'recomputed' makes a copy's ratio overflow after a small parameter change."""
+    huge means, where 'recomputed' makes a copy's ratio overflow after a small parameter change.
+    The mean is left unbounded (``mean_bound="none"``) so that it can grow that large."""
+    esp = dataclasses.replace(esp, policy=dataclasses.replace(esp.policy, mean_bound="none"))
     params, mb = _minibatch(esp, jax.random.PRNGKey(5))
     from hepn_jax.nets.api import gaussian_log_prob
     group = jax.jit(esp.views.group)(jax.random.PRNGKey(0))

@@ -148,9 +148,9 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     from hepn_jax.train import export
     from hepn_jax.train.config import load_json, save_json
     from hepn_jax.train.runner import upgrade_meta
-    assert nets.defaults("hepn")["edge_width"] == 16 and nets.NET_FORMAT == 4
+    assert nets.defaults("hepn")["edge_width"] == 16 and nets.NET_FORMAT == 5
     fmt2 = {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0, "obs_scale": 1.0,
-            "obs_transform": "linear"}
+            "obs_transform": "linear", "mean_bound": "none"}
     cfg = dataclasses.replace(TINY, method="hepn", net={"x_scale": 0.02, "num_clusters": 2})
     path = str(tmp_path / "config.json")
     save_json(path, cfg, [HParams()], {"seeds": [0]})
@@ -193,12 +193,12 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     # an actor exported in format 1 with edge-32 parameters loads and acts like the edge-32 net
     env = make_env("rendezvous", num_agents=3)
     obs = jax.jit(env.reset)(jax.random.PRNGKey(0)).obs
-    old = nets.make("hepn", edge_width=32, obs_transform="linear", **cfg.net)
+    old = nets.make("hepn", edge_width=32, obs_transform="linear", mean_bound="none", **cfg.net)
     params = jax.jit(old.init)(jax.random.PRNGKey(1), obs)
     folder = export.export_actor(str(tmp_path / "actor"), cfg, params)
     with open(os.path.join(folder, "actor.json")) as f:
         spec = json.load(f)
-    assert spec["format"] == 4
+    assert spec["format"] == 5
     spec["format"] = 1
     with open(os.path.join(folder, "actor.json"), "w") as f:
         json.dump(spec, f)
@@ -211,12 +211,16 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     assert upgrade_meta(meta)["config_shapes"]["net"] == {"x_scale": 0.02, "edge_width": 32,
                                                            **fmt2}
     from hepn_jax.train.config import ADDED_FIELDS
-    assert upgrade_meta({**meta, "format": 4}) == {
-        **meta, "format": 4, "config_shapes": {**meta["config_shapes"], **ADDED_FIELDS}}
+    assert upgrade_meta({**meta, "format": 5}) == {
+        **meta, "format": 5, "config_shapes": {**meta["config_shapes"], **ADDED_FIELDS}}
+    unbounded = {"mean_bound": "none"}            # format 4: the policy mean was unbounded
+    assert upgrade_meta({**meta, "format": 4})["config_shapes"]["net"] == {"x_scale": 0.02,
+                                                                           **unbounded}
     linear = {"obs_transform": "linear"}          # format 3: the vectors were scaled linearly
     assert upgrade_meta({**meta, "format": 3})["config_shapes"] == {
-        "method": "hepn", "net": {"x_scale": 0.02, **linear}, "critic": linear, **ADDED_FIELDS}
-    mlp_meta = {"config_shapes": {"method": "mlp", "net": {}, **ADDED_FIELDS}, "format": 4}
+        "method": "hepn", "net": {"x_scale": 0.02, **linear, **unbounded}, "critic": linear,
+        **ADDED_FIELDS}
+    mlp_meta = {"config_shapes": {"method": "mlp", "net": {}, **ADDED_FIELDS}, "format": 5}
     assert upgrade_meta(mlp_meta) == mlp_meta
     # hyper-parameters added since a checkpoint was saved take the values it trained with
     from hepn_jax.train.config import ADDED_HPARAMS

@@ -178,7 +178,8 @@ def test_fields_newer_than_a_saved_config_take_their_defaults():
     from hepn_jax.train.runner import upgrade_meta
     saved = SMALL.to_dict()
     del saved["log_std_end"]
-    assert TrainConfig.from_dict(upgrade_config(saved, 4)) == SMALL
+    from hepn_jax.nets import NET_FORMAT
+    assert TrainConfig.from_dict(upgrade_config(saved, NET_FORMAT)) == SMALL
     shapes = {k: v for k, v in saved.items() if k != "total_steps"}
-    meta = upgrade_meta({"config_shapes": shapes, "format": 4})["config_shapes"]
+    meta = upgrade_meta({"config_shapes": shapes, "format": NET_FORMAT})["config_shapes"]
     assert "total_steps" not in meta and meta["log_std_end"] is None

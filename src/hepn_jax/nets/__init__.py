@@ -16,7 +16,8 @@ gcs        DAG generator + sequential actor (``GCSPolicy``)    generator loss in
 Every method takes ``init_log_std`` (default -1.0, the shared Gaussian log-std's initial value),
 its bounds ``log_std_min`` (-3.0) and ``log_std_max`` (-0.5), ``obs_transform`` ("log"; or
 "linear"), ``obs_scale`` (1.0; the trainer sets 1 / arena_size for "linear") and ``mean_bound``
-("none"; "tanh" maps the mean radially into the unit ball, ``api.bound_mean``) besides its own fields (:func:`defaults` lists them). Unknown methods, unknown fields and invalid
+("tanh" maps the mean radially into the unit ball, ``api.bound_mean``; "none") besides its own
+fields (:func:`defaults` lists them). Unknown methods, unknown fields and invalid
 values raise ``ValueError`` naming the field and the allowed values, before anything is traced.
 ``make_critic(**config)`` builds the centralised MAPPO critic shared by every method.
 HEPN/EPN/HPN are imported lazily so this module imports even while they are being edited.
@@ -64,7 +65,7 @@ OBS_TRANSFORM = "log"      # every actor's and the critic's default (docs/hepn.m
 _COMMON = {"init_log_std": (-1.0, _number()), "log_std_min": (-3.0, _number()),
            "log_std_max": (-0.5, _number()), "obs_scale": (1.0, _number(1e-12)),
            "obs_transform": (OBS_TRANSFORM, _choice(*OBS_TRANSFORMS)),
-           "mean_bound": ("none", _choice(*MEAN_BOUNDS))}
+           "mean_bound": ("tanh", _choice(*MEAN_BOUNDS))}
 _MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS))}
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
@@ -104,12 +105,14 @@ def defaults(method: str) -> dict:
 # fields that were set, so a default that changes would silently change an old file's network. The
 # files carry a ``format``; loading one of an older format first fills the defaults it was saved
 # under. Format 1 -> 2: HEPN's and EPN's ``edge_width`` default went from 32 to 16. Format 2 -> 3:
-# every method's log-std got bounds and a smaller initial value ("*": every method).
-NET_FORMAT = 4
+# every method's log-std got bounds and a smaller initial value ("*": every method). Format 3 -> 4:
+# the log-radial observation map. Format 4 -> 5: the policy mean bounded radially.
+NET_FORMAT = 5
 LEGACY_DEFAULTS = {1: {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}},
                    2: {"*": {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0,
                          "obs_scale": 1.0}},
-                   3: {"*": {"obs_transform": "linear"}}}
+                   3: {"*": {"obs_transform": "linear"}},
+                   4: {"*": {"mean_bound": "none"}}}
 
 
 def legacy_defaults(method: str, file_format: int) -> dict:

@@ -9,8 +9,8 @@ The policy distribution is a Gaussian with that mean and ONE shared, state-indep
 environment squashes by norm. The log-std is kept in ``[log_std_min, log_std_max]`` (the trainer
 projects it back after every step, :meth:`Policy.project`): with a small sigma the squash is
 rarely active, so the mean action, which evaluation applies, is the action PPO trained
-(docs/hepn.md, "Policy distribution"). That holds while the mean stays in the unit ball;
-``mean_bound="tanh"`` (:func:`bound_mean`) keeps it there.
+(docs/hepn.md, "Policy distribution"). That holds while the mean stays in the unit ball, which
+``mean_bound="tanh"`` (the default, :func:`bound_mean`) ensures; ``"none"`` leaves it unbounded.
 
 ``obs_scale`` multiplies every observation vector (``x``, ``flat_vec``, ``state_vec``) before
 the network: one scalar for all vectors, so equivariance is untouched. ``obs_transform`` then
@@ -97,7 +97,7 @@ class Policy:
     log_std_max: float = 2.0
     obs_scale: float = 1.0
     obs_transform: str = "linear"
-    mean_bound: str = "none"        # :func:`bound_mean`
+    mean_bound: str = "tanh"        # :func:`bound_mean`
 
     def init(self, key: jax.Array, obs: Obs) -> Params:
         return {"net": self.module.init(key, self.scaled(obs)),
