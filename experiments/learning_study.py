@@ -328,7 +328,7 @@ def _fmt(v):
 STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous defaults
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
-                     "(`teacher`, `teacher_coef=1`; seeds 1-3)",
+                     "(`teacher`, `teacher_coef=1`; seeds from 1, counted in the table)",
     "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
     "teacher": "the same imitation before the mean bound (`mean_bound=\"none\"`; seeds 1-3)",
     "teacher-budget": "that imitation at the paper's budget (`mean_bound=\"none\"`)",

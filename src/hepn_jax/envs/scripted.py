@@ -15,7 +15,8 @@ deterministic evaluation: its Gaussian head starts with means of ~0.
   ``pursuit_encircle`` (name 'encircle') is PRIVILEGED: it reads every pursuer's position from
   the global state to close a ring around the evader.
 * ``collection``: PD control towards the nearest non-empty pool, pushed away from neighbours
-  closer than 3 (obstacles ignored).
+  closer than 3 (obstacles ignored). ``collection_ramp`` (name 'ramp') grows that push
+  continuously, from 0 at distance 4 to 1 at contact.
 
 Gains: kp = 0.1, kd = 0.2 make the PD loop of the default dynamics (10 sub-steps of dt = 0.01,
 acceleration 10) critically damped before the action's norm saturates at 1.
@@ -131,7 +132,8 @@ def pursuit_encircle(obs, num_neighbours: int = 0, shrink: float = 0.5, min_radi
 
 
 POLICIES = {"rendezvous": rendezvous, "pursuit": pursuit, "collection": collection}
-OTHERS = {"pursuit": {"ring": pursuit_ring}, "collection": {"ramp": collection_ramp}}            # further controllers on the observation
+# further controllers on the observation
+OTHERS = {"pursuit": {"ring": pursuit_ring}, "collection": {"ramp": collection_ramp}}
 PRIVILEGED = {"pursuit": {"encircle": pursuit_encircle}}
 
 
