@@ -28,10 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from hepn_jax import nets
 from hepn_jax.envs import geometry as geo
 from hepn_jax.envs import scripted
 from hepn_jax.train import export
+from hepn_jax.train import imitation
 from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.runner import Runner
 
@@ -88,8 +88,7 @@ def by_bin(d, **columns):
 
 def clone(actor, data, target, key):
     """Held-out squared error per agent-step of an MLP fitted offline to ``target``."""
-    policy = nets.make("mlp", **nets.with_legacy_defaults("mlp", actor.spec["net"],
-                                                          actor.spec["format"]))
+    policy = actor.policy                  # the same network, trained afresh from new parameters
     split = int(0.8 * target.shape[0])
     all_obs = jax.tree.map(jnp.asarray, data["obs"])
     one = jax.tree.map(lambda x: x[0], all_obs)
@@ -99,7 +98,7 @@ def clone(actor, data, target, key):
 
     def loss(p, idx):
         obs = jax.tree.map(lambda x: x[idx], all_obs)
-        return jnp.mean(jnp.sum((mean(obs, p) - target[idx]) ** 2, -1))
+        return imitation.imitation_loss(mean(obs, p), target[idx])
 
     @jax.jit
     def step(carry, key):

@@ -516,11 +516,16 @@ def _stage_tables(stage):
     return lines
 
 
-def _tail_mean(stage, run, key):
-    """The mean of ``key`` over the run's last TAIL training evaluations."""
+def _eval_rows(stage, run):
+    """The rows of a run's ``eval.csv``: one per training evaluation."""
     import csv
     with open(os.path.join(OUT, stage, run["name"], "eval.csv")) as f:
-        values = [float(row.get(key) or "nan") for row in csv.DictReader(f)][-TAIL:]
+        return list(csv.DictReader(f))
+
+
+def _tail_mean(stage, run, key):
+    """The mean of ``key`` over the run's last TAIL training evaluations."""
+    values = [float(row.get(key) or "nan") for row in _eval_rows(stage, run)][-TAIL:]
     return sum(values) / len(values) if values else float("nan")
 
 
@@ -539,12 +544,10 @@ TARGETS = {   # task -> (column, what the first evaluation reaches, test(eval ro
 def _time_to_target(stage, runs, task):
     """'<env steps> (<seeds>/<runs>), ~<s> s': the mean over the seeds that got there of the
     first training evaluation that reaches ``TARGETS[task]``."""
-    import csv
     hits, reached = [], TARGETS[task][2]
     for r in runs:
-        with open(os.path.join(OUT, stage, r["name"], "eval.csv")) as f:
-            steps = [int(float(row["env_steps"])) for row in csv.DictReader(f)
-                     if reached(row, r["references"])]
+        steps = [int(float(row["env_steps"])) for row in _eval_rows(stage, r)
+                 if reached(row, r["references"])]
         if steps:
             hits.append((steps[0], r["wall_s"] * steps[0] / r["env_steps"]))
     if not hits:
