@@ -268,6 +268,8 @@ PROBES = [
     ("collection", "-coef1-depth4", {"teacher_coef": 1.0}, {"env": {"collision_depth": 4.0}}),
     ("pursuit", "-coef1-linear", {"teacher_coef": 1.0}, {"teacher_schedule": "linear"}),
     ("collection", "-coef1-ramp", {"teacher_coef": 1.0}, {"teacher": "ramp"}),
+    ("collection", "-coef1-pairs", {"teacher_coef": 1.0},
+     {"net": {**UNBOUNDED["net"], "pair_term": "radial"}}),
 ]
 
 

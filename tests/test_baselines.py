@@ -433,3 +433,85 @@ def test_make_rejects_bad_methods_and_configs():
     assert nets.defaults("gcs")["gcs_coef"] == nets.make("gcs").gcs_coef
     assert nets.defaults("esp")["group"] == nets.make("esp").group == "c4"
     assert nets.make("mlp", init_log_std=0.0).init_log_std == 0.0
+
+
+# --- the MLP's radial pair term ------------------------------------------------------------------
+@pytest.mark.parametrize("task", ("rendezvous", "pursuit", "collection"))
+def test_obs_neighbours_is_the_k_nearest_visible_agents(task):
+    """``Obs.neighbours`` finds every task's neighbour block: the valid rows are the relative
+    positions of the k nearest agents in the communication graph (NumPy), nearest first."""
+    from hepn_jax import envs
+    env = envs.make(task, num_agents=7, comm_radius=40.0)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    rel, valid = (np.asarray(a) for a in state.obs.neighbours())
+    pos, adj = np.asarray(state.pipeline_state.pos), np.asarray(state.obs.adj)
+    k = env.config.k_neighbours
+    assert rel.shape == (7, k, 2) and valid.shape == (7, k)
+    for i in range(7):
+        others = [j for j in np.argsort(np.linalg.norm(pos - pos[i], axis=1)) if adj[i, j]][:k]
+        assert valid[i].sum() == len(others)
+        np.testing.assert_allclose(rel[i, :len(others)], pos[others] - pos[i], atol=1e-4)
+
+
+def _pairs(key, dim, det):
+    from hepn_jax.nets.mlp import RadialPairs
+    ks = jax.random.split(key, 3)
+    rel = 3.0 * jax.random.normal(ks[0], (5, 4, dim))
+    valid = (jax.random.uniform(ks[1], (5, 4)) < 0.7).astype(jnp.float32)
+    module = RadialPairs()
+    return module, module.init(ks[2], rel, valid), rel, valid
+
+
+@pytest.mark.parametrize("dim,det", [(2, 1), (2, -1), (3, 1), (3, -1)])
+def test_radial_pair_term_is_equivariant_and_ignores_invalid_rows(dim, det):
+    module, params, rel, valid = _pairs(jax.random.PRNGKey(dim + det), dim, det)
+    params = jax.tree.map(lambda p: p + jax.random.normal(jax.random.PRNGKey(8), p.shape),
+                          params)                                       # away from the 0 init
+    q = orthogonal(jax.random.PRNGKey(9), dim, det)
+    out, out_q = module.apply(params, rel, valid), module.apply(params, rel @ q.T, valid)
+    assert float(jnp.linalg.norm(out)) > 1e-2
+    assert rotation_error(out, out_q, q) < 1e-5
+    junk = jnp.where(valid[..., None] > 0, rel, 100.0)                 # invalid rows changed
+    np.testing.assert_allclose(module.apply(params, junk, valid), out, rtol=1e-6)
+
+
+def test_radial_pair_term_is_the_weighted_sum_of_unit_vectors():
+    """sum_j w(|r_j|) valid_j r_j / |r_j| with w = tanh-MLP(|r_j|), all in NumPy; the term
+    starts at exactly 0."""
+    module, params, rel, valid = _pairs(jax.random.PRNGKey(4), 2, 1)
+    assert float(jnp.abs(module.apply(params, rel, valid)).max()) == 0.0
+    params = jax.tree.map(lambda p: p + jax.random.normal(jax.random.PRNGKey(8), p.shape), params)
+    p = jax.tree.map(np.asarray, params["params"])
+    dist = np.linalg.norm(np.asarray(rel), axis=-1, keepdims=True)
+    z = np.tanh(dist @ p["dense_0"]["kernel"] + p["dense_0"]["bias"])
+    z = np.tanh(z @ p["dense_1"]["kernel"] + p["dense_1"]["bias"])
+    w = z @ p["out"]["kernel"] + p["out"]["bias"]
+    expected = np.sum(w * np.asarray(valid)[..., None] * np.asarray(rel) / dist, axis=-2)
+    np.testing.assert_allclose(module.apply(params, rel, valid), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_pair_term_adds_to_the_mlp_mean_and_is_validated():
+    """The actor's mean with ``pair_term="radial"`` is the plain MLP's (same weights) plus the
+    radial term on the scaled observation's neighbour block."""
+    from hepn_jax import envs
+    from hepn_jax.nets.mlp import RadialPairs
+    obs = jax.jit(envs.make("collection").reset)(jax.random.PRNGKey(0)).obs
+    plain, paired = nets.make("mlp"), nets.make("mlp", pair_term="radial")
+    params = fast_jit(paired.init)(jax.random.PRNGKey(1), obs)["net"]
+    params = jax.tree.map(lambda p: p + jax.random.normal(jax.random.PRNGKey(8), p.shape), params)
+
+    @fast_jit
+    def parts(params, obs):
+        scaled = paired.scaled(obs)
+        return (paired.module.apply(params, scaled)[0],
+                plain.module.apply({"params": {"mlp": params["params"]["mlp"]}}, scaled)[0],
+                RadialPairs().apply({"params": params["params"]["pairs"]}, *scaled.neighbours()))
+
+    both, mlp, term = parts(params, obs)
+    assert float(jnp.abs(term).max()) > 1e-2
+    np.testing.assert_allclose(both, mlp + term, rtol=1e-5, atol=1e-6)
+    assert nets.make("esp", pair_term="radial").module.pair_term == "radial"
+    with pytest.raises(ValueError, match="pair_term.*none.*radial"):
+        nets.make("mlp", pair_term="message")
+    with pytest.raises(ValueError, match="pair_term"):
+        nets.make("graphsage", pair_term="radial")

@@ -116,6 +116,14 @@ class Obs:
         v = self.state_vec
         return jnp.concatenate([v.reshape(v.shape[:-2] + (-1,)), self.state_scalar], axis=-1)
 
+    def neighbours(self) -> tuple[jax.Array, jax.Array]:
+        """The flat observation's k-nearest-neighbour block: relative positions (..., N, k, n) and
+        valid flags (..., N, k). Every task lays the flat observation out as [pos, vel, the k
+        relative positions, ...] and [h, the k valid flags], so k is ``flat_scalar``'s width less
+        ``h``'s."""
+        k = self.flat_scalar.shape[-1] - self.h.shape[-1]
+        return self.flat_vec[..., 2:2 + k, :], self.flat_scalar[..., self.h.shape[-1]:]
+
     def transform(self, q: jax.Array) -> "Obs":
         """Apply the orthogonal world transform ``q`` (n, n) to every vector, scalars unchanged."""
         return self.replace(

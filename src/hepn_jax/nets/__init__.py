@@ -29,6 +29,7 @@ import math
 from typing import Callable
 
 from hepn_jax.nets.api import MEAN_BOUNDS, OBS_TRANSFORMS, Policy
+from hepn_jax.nets.mlp import PAIR_TERMS
 from hepn_jax.nets import esp as esp_choices   # its choice tuples validate the config
 from hepn_jax.errors import fail
 
@@ -67,10 +68,11 @@ _COMMON = {"init_log_std": (-1.0, _number()), "log_std_min": (-3.0, _number()),
            "obs_transform": (OBS_TRANSFORM, _choice(*OBS_TRANSFORMS)),
            "mean_bound": ("tanh", _choice(*MEAN_BOUNDS))}
 _MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS))}
+_MLP_ACTOR = {**_MLP, "pair_term": ("none", _choice(*PAIR_TERMS))}
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
          "normalise": (True, _choice(True, False))}
-_ESP = {**_MLP, "group": ("c4", _choice(*esp_choices.GROUP_KINDS)), "group_size": (4, _int(1)),
+_ESP = {**_MLP_ACTOR, "group": ("c4", _choice(*esp_choices.GROUP_KINDS)), "group_size": (4, _int(1)),
         "consistency_coef": (0.1, _number(0.0)),
         "old_log_prob": ("behaviour", _choice(*esp_choices.OLD_LOG_PROBS))}
 _GCS = {**_MLP, "gen_hidden": (64, _int(1)), "gcs_coef": (1.0, _number(0.0)),
@@ -91,7 +93,7 @@ def _core_fields(method: str) -> dict:
 
 
 def _fields(method: str) -> dict:
-    own = {"mlp": _MLP, "esp": _ESP, "graphsage": _SAGE, "gpn": _SAGE, "gcs": _GCS}
+    own = {"mlp": _MLP_ACTOR, "esp": _ESP, "graphsage": _SAGE, "gpn": _SAGE, "gcs": _GCS}
     return {**_COMMON, **(own[method] if method in own else _core_fields(method))}
 
 
@@ -162,7 +164,8 @@ def make(method: str, **config) -> Policy:
         return Policy(method, hepn.build(method, **cfg), log_std, **dist)
     if method in ("mlp", "esp"):
         from hepn_jax.nets.mlp import MLPActor
-        module = MLPActor(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"))
+        module = MLPActor(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"),
+                          cfg.pop("pair_term"))
         if method == "mlp":
             return Policy(method, module, log_std, **dist)
         from hepn_jax.nets.esp import ESPPolicy

@@ -10,6 +10,13 @@ agents but, acting on raw world-frame coordinates, not rotation-equivariant.
 The LayerNorms are flax's, differentiated by plain autodiff (a hand-written LayerNorm VJP with
 saved forward values measured 1.1x or less on the whole MAPPO update: docs/benchmarks.md).
 
+``pair_term="radial"`` adds, to the MLP's mean, a term along each neighbour's direction:
+sum_j w(|r_j|) r_j / |r_j| over the k nearest valid neighbours' relative positions r_j, with w a
+small MLP of the (transformed) distance, the form of the EGN layer's coordinate update. A plain
+MLP cannot fit the push-off from close neighbours that avoids collisions on Collection, fed the
+neighbours as flat coordinates (docs/hepn.md, "Collection's push-off"); ``"none"`` (the default)
+is the reference MLP.
+
 The flat observation's length depends on the neighbour table size k = min(N - 1, 10), so an MLP
 trained at one N applies at another only when k is the same (N >= 11 everywhere).
 """
@@ -22,6 +29,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
+from hepn_jax.envs.geometry import safe_norm
 from hepn_jax.nets.init import orthogonal
 
 ACTIVATIONS: dict[str, Callable] = {"relu": nn.relu, "tanh": jnp.tanh, "silu": nn.silu}
@@ -62,16 +70,42 @@ class MLPCore(nn.Module):
         return dense(self.out, self.out_gain, name="out")(z)
 
 
+PAIR_TERMS = ("none", "radial")
+
+
+class RadialPairs(nn.Module):
+    """sum_j w(|r_j|) r_j / |r_j| for relative positions r (..., k, n) and valid flags (..., k):
+    one weight per neighbour from its distance alone, so the term rotates with the world.
+
+    w is [Dense(hidden), tanh] x 2 -> Dense(1) on the distance, flax's default (LeCun) kernels,
+    so the first layer's slopes vary across units (no LayerNorm: on a one-number input it would
+    divide the distance out), and a zero read-out, so the term starts at exactly 0.
+    """
+
+    hidden: int = 32
+
+    @nn.compact
+    def __call__(self, rel, valid):
+        dist = safe_norm(rel, keepdims=True)
+        z = jnp.tanh(nn.Dense(self.hidden, name="dense_0")(dist))
+        z = jnp.tanh(nn.Dense(self.hidden, name="dense_1")(z))
+        w = nn.Dense(1, kernel_init=nn.initializers.zeros, name="out")(z)
+        return jnp.sum(w * valid[..., None] * rel / jnp.maximum(dist, 1e-6), axis=-2)
+
+
 class MLPActor(nn.Module):
     """MAPPO actor on ``obs.flat`` (N, F) -> mean (N, n); no auxiliary losses."""
 
     hidden: int = 64
     layers: int = 2
     activation: str = "relu"
+    pair_term: str = "none"          # PAIR_TERMS (module docstring)
 
     @nn.compact
     def __call__(self, obs: Obs):
         n = obs.flat_vec.shape[-1]
         mean = MLPCore(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
                        name="mlp")(obs.flat)
+        if self.pair_term == "radial":
+            mean = mean + RadialPairs(name="pairs")(*obs.neighbours())
         return mean, {}
