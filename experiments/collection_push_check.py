@@ -14,12 +14,15 @@ own mean actions:
 2. fits a fresh MLP actor of the same shape offline to each controller's actions on the first
    80% of those states (behaviour cloning, ``BC_STEPS`` Adam steps of 256 states) and reports
    its squared error on the held-out 20% per bin. If the offline fit also misses the push-off,
-   the network, not PPO, is what misses it.
+   the network, not PPO, is what misses it;
+3. fits the same MLP with the radial pair term (``pair_term="radial"``, ``nets.mlp``) the same
+   way, to see whether a term along each neighbour's direction represents the push-off.
 
     .venv/bin/python experiments/collection_push_check.py    # -> results/push_check/check.json
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -86,9 +89,9 @@ def by_bin(d, **columns):
     return rows
 
 
-def clone(actor, data, target, key):
-    """Held-out squared error per agent-step of an MLP fitted offline to ``target``."""
-    policy = actor.policy                  # the same network, trained afresh from new parameters
+def clone(policy, data, target, key):
+    """Held-out squared error per agent-step of ``policy``'s network fitted offline to
+    ``target`` from fresh parameters."""
     split = int(0.8 * target.shape[0])
     all_obs = jax.tree.map(jnp.asarray, data["obs"])
     one = jax.tree.map(lambda x: x[0], all_obs)
@@ -122,8 +125,12 @@ def main():
         d, squared_error=np.sum((data["learner"] - data["scripted"]) ** 2, -1),
         learner_towards_nearest=towards(data["learner"]),
         scripted_towards_nearest=towards(data["scripted"]))}
-    for name in ("scripted", "ramp"):
-        err, split = clone(actor, data, jnp.asarray(data[name]), jax.random.PRNGKey(1))
+    paired = dataclasses.replace(actor.policy, module=dataclasses.replace(
+        actor.policy.module, pair_term="radial"))
+    for name, policy, target in (("scripted", actor.policy, "scripted"),
+                                 ("ramp", actor.policy, "ramp"),
+                                 ("scripted_with_the_pair_term", paired, "scripted")):
+        err, split = clone(policy, data, jnp.asarray(data[target]), jax.random.PRNGKey(1))
         result[f"offline_clone_of_{name}"] = by_bin(d[split:], held_out_squared_error=err)
     os.makedirs(OUT, exist_ok=True)
     with open(os.path.join(OUT, "check.json"), "w") as f:

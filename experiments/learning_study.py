@@ -29,7 +29,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
 * ``bound``: the paper's budgets with the policy mean bounded radially into the unit ball
   (``mean_bound="tanh"``, ``nets.api.bound_mean``; the default since 2026-12-23, and the other
   stages keep their runs' ``"none"`` through ``STAGE_OVERRIDES``), into
-  ``results/learning/bound/``; ``teacher-bound`` is ``teacher`` with it.
+  ``results/learning/bound/``; ``teacher-bound`` is ``teacher`` with it, and ``teacher-pairs``
+  that with the MLP actor's radial pair term (``pair_term="radial"``, ``nets.mlp``; MLP, ESP).
 * ``teacher``: PPO with the imitation of each task's observation-only reference
   (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
   ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
@@ -247,7 +248,9 @@ PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's bud
 # TrainConfig and HParams overrides that keep each stage's runs what they were when the defaults
 # moved on: the mean bound became the default on 2026-12-23, the KL early stop on 2026-12-22
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
-STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "budget-kl": UNBOUNDED,
+PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the MLP actor's pair term
+STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS,
+                   "budget-kl": UNBOUNDED,
                    "teacher": UNBOUNDED, "teacher-budget": UNBOUNDED, "compare": UNBOUNDED,
                    "budget": UNBOUNDED}
 STAGE_HPARAMS = {"compare": {"target_kl": 0.0}, "budget": {"target_kl": 0.0}}
@@ -270,6 +273,8 @@ PROBES = [
     ("collection", "-coef1-ramp", {"teacher_coef": 1.0}, {"teacher": "ramp"}),
     ("collection", "-coef1-pairs", {"teacher_coef": 1.0},
      {"net": {**UNBOUNDED["net"], "pair_term": "radial"}}),
+    ("collection", "-noteacher", {}, {"teacher": "none", **BOUND}),          # PPO alone
+    ("collection", "-noteacher-pairs", {}, {"teacher": "none", **PAIRS}),
 ]
 
 
@@ -331,6 +336,8 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
                      "(`teacher`, `teacher_coef=1`; seeds from 1, counted in the table)",
+    "teacher-pairs": "that imitation with the MLP actor's radial pair term (`pair_term=\"radial\"`; "
+                     "MLP and ESP only)",
     "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
     "teacher": "the same imitation before the mean bound (`mean_bound=\"none\"`; seeds 1-3)",
     "teacher-budget": "that imitation at the paper's budget (`mean_bound=\"none\"`)",
@@ -562,7 +569,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
                                       "bound", "teacher", "teacher-budget", "teacher-bound",
-                                      "teacher-select",
+                                      "teacher-pairs", "teacher-select",
                                       "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
@@ -580,7 +587,8 @@ def main():
         tune(a.methods, a.lrs, a.steps or 64_000)
     elif a.stage == "teacher-select":
         teacher_select(a.tasks)
-    elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound") + PAPER_STAGES:
+    elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound",
+                     "teacher-pairs") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
 
