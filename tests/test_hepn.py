@@ -311,6 +311,27 @@ def test_options_sum_pooling_matrix_mixing_equivariant():
     np.testing.assert_allclose(aux_q["partition_loss"], aux["partition_loss"], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("method", ("hepn", "epn"))
+def test_pair_term_keeps_hepn_equivariant_and_moves_the_mean(method):
+    """``pair_term="radial"`` on observations with a 3-row neighbour block (relative positions,
+    valid flags): still O(n)-equivariant, and the term changes the mean."""
+    batch, num_agents, dim = SHAPE_2D
+    obs = batch_obs(jax.random.PRNGKey(61), batch, num_agents, dim)
+    rel = 2.0 * jax.random.normal(jax.random.PRNGKey(62), (batch, num_agents, 3, dim))
+    valid = (jax.random.uniform(jax.random.PRNGKey(63), (batch, num_agents, 3)) < 0.7)
+    obs = obs.replace(flat_vec=jnp.concatenate([obs.x[..., None, :, 0], obs.x[..., None, :, 1], rel], -2),
+                      flat_scalar=jnp.concatenate([obs.h, valid.astype(jnp.float32)], -1))
+    q = orthogonal_batch(jax.random.PRNGKey(64), batch, dim)
+    one = jax.tree.map(lambda v: v[0], obs)
+    p = random_params(module(method, pair_term="radial").init, one)
+    a, _, _ = apply_batch(method, p, obs, pair_term="radial")
+    a_q, _, _ = apply_batch(method, p, jax.vmap(Obs.transform)(obs, q), pair_term="radial")
+    assert float(jnp.max(rel_err(a_q, jnp.einsum("bij,bnj->bni", q, a)))) < TOL
+    off = {"params": {**p["params"], "pairs": jax.tree.map(jnp.zeros_like, p["params"]["pairs"])}}
+    a_off, _, _ = apply_batch(method, off, obs, pair_term="radial")
+    assert float(jnp.min(jnp.linalg.norm(a - a_off, axis=(1, 2)))) > 1e-3
+
+
 # --------------------------------------------------------------------------- trainability
 def test_gated_coordinates_are_bounded_and_ungated_grow():
     """coord_gate='tanh': |x_i'| <= 2 |x_i| + mean_j |x_i - x_j| for ANY parameters (here

@@ -21,6 +21,10 @@ Choices made where the paper and spec are silent (all config values):
 * x is multiplied by ``x_scale`` first (a scalar, so equivariance holds); use ~1 / arena size for
   world-unit observations. The norms fed to phi_o go through log1p when ``log_invariants``.
 * An agent without neighbours has x_hat = 0 (no relative information).
+* The action a_i moves agent i only along the M columns of x_i,map - x_i^(0) (Eq. 17), so it
+  cannot push away from one close neighbour; ``pair_term="radial"`` (off by default) adds
+  sum_j w(|r_ij|) r_ij / |r_ij| over the flat observation's k nearest neighbours, w a small MLP
+  of the distance (``nets.mlp.RadialPairs``; equivariant, docs/hepn.md "Learning from a teacher").
 * phi_o is Linear(head_hidden) -> act -> Linear(M); its output kernel is orthogonal with gain
   ``head_init_gain`` (0.01, the MAPPO Gaussian head's gain), so a fresh policy's action means are
   near zero, as the MLP baseline's are. ``coord_init_gain`` is the EGN layers' (see egn.py).
@@ -37,6 +41,7 @@ from hepn_jax.nets import cluster
 from hepn_jax.nets.egn import (ACTIVATIONS, AGGREGATIONS, COORD_GATES, FORMS, MIXINGS, EGNLayer,
                                check_choice)
 from hepn_jax.nets.init import orthogonal
+from hepn_jax.nets.mlp import PAIR_TERMS, RadialPairs
 from hepn_jax.nets.partition import edge_weights, partition_loss_from_weights
 from hepn_jax.errors import fail
 
@@ -77,6 +82,9 @@ class HEPNConfig:
     # 'folded' (default): EGN reassociated, the same function 1.56x faster to train; 'plain':
     # the layer step by step as the equations (nets/egn.py, tests/test_egn.py shows them equal)
     egn_form: str = "folded"
+    # 'radial': a_i += sum_j w(|r_ij|) r_ij / |r_ij| over the k nearest neighbours (nets.mlp's
+    # RadialPairs); the head alone moves agents only along x_map - x (module docstring)
+    pair_term: str = "none"
 
     def validate(self) -> "HEPNConfig":
         for name, lo in (("num_clusters", 1), ("low_layers", 1), ("high_layers", 0), ("width", 1),
@@ -85,7 +93,8 @@ class HEPNConfig:
             _check_int(self, name, lo)
         for name, allowed in (("activation", ACTIVATIONS), ("pooling", cluster.POOLINGS),
                               ("mixing", MIXINGS), ("aggregation", AGGREGATIONS),
-                              ("coord_gate", COORD_GATES), ("egn_form", FORMS)):
+                              ("coord_gate", COORD_GATES), ("egn_form", FORMS),
+                              ("pair_term", PAIR_TERMS)):
             check_choice(name, getattr(self, name), allowed)
         if not isinstance(self.hierarchical, bool):
             _fail("hierarchical", self.hierarchical, "True | False")
@@ -153,6 +162,8 @@ class HEPN(nn.Module):
         h_out = nn.Dense(x0.shape[-1], name="head_out", kernel_init=orthogonal(c.head_init_gain))(
             act(h_out))                                                         # (N, M)
         mean = jnp.einsum("iam,im->ia", x_map - x0, h_out)
+        if c.pair_term == "radial":
+            mean = mean + RadialPairs(name="pairs")(*obs.neighbours())
         return mean, aux
 
 
