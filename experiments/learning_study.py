@@ -30,7 +30,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   (``mean_bound="tanh"``, ``nets.api.bound_mean``; the default since 2026-12-23, and the other
   stages keep their runs' ``"none"`` through ``STAGE_OVERRIDES``), into
   ``results/learning/bound/``; ``teacher-bound`` is ``teacher`` with it, and ``teacher-pairs``
-  that with the MLP actor's radial pair term (``pair_term="radial"``, ``nets.mlp``; MLP, ESP).
+  that with the radial pair term (``pair_term="radial"``, ``nets.mlp.RadialPairs``; the MLP,
+  ESP and HEPN).
 * ``teacher``: PPO with the imitation of each task's observation-only reference
   (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
   ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
@@ -248,7 +249,7 @@ PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's bud
 # TrainConfig and HParams overrides that keep each stage's runs what they were when the defaults
 # moved on: the mean bound became the default on 2026-12-23, the KL early stop on 2026-12-22
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
-PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the MLP actor's pair term
+PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the radial pair term
 STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS,
                    "budget-kl": UNBOUNDED,
                    "teacher": UNBOUNDED, "teacher-budget": UNBOUNDED, "compare": UNBOUNDED,
@@ -336,8 +337,8 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
                      "(`teacher`, `teacher_coef=1`; seeds from 1, counted in the table)",
-    "teacher-pairs": "that imitation with the MLP actor's radial pair term (`pair_term=\"radial\"`; "
-                     "MLP and ESP only)",
+    "teacher-pairs": "that imitation with the radial pair term (`pair_term=\"radial\"`; the "
+                     "MLP, ESP and HEPN)",
     "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
     "teacher": "the same imitation before the mean bound (`mean_bound=\"none\"`; seeds 1-3)",
     "teacher-budget": "that imitation at the paper's budget (`mean_bound=\"none\"`)",

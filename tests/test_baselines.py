@@ -490,13 +490,14 @@ def test_radial_pair_term_is_the_weighted_sum_of_unit_vectors():
     np.testing.assert_allclose(module.apply(params, rel, valid), expected, rtol=1e-5, atol=1e-5)
 
 
-def test_pair_term_adds_to_the_mlp_mean_and_is_validated():
-    """The actor's mean with ``pair_term="radial"`` is the plain MLP's (same weights) plus the
+@pytest.mark.parametrize("method", ("mlp", "graphsage"))
+def test_pair_term_adds_to_the_mean_and_is_validated(method):
+    """The mean with ``pair_term="radial"`` is the plain network's (same weights) plus the
     radial term on the scaled observation's neighbour block."""
     from hepn_jax import envs
     from hepn_jax.nets.mlp import RadialPairs
     obs = jax.jit(envs.make("collection").reset)(jax.random.PRNGKey(0)).obs
-    plain, paired = nets.make("mlp"), nets.make("mlp", pair_term="radial")
+    plain, paired = nets.make(method), nets.make(method, pair_term="radial")
     params = fast_jit(paired.init)(jax.random.PRNGKey(1), obs)["net"]
     params = jax.tree.map(lambda p: p + jax.random.normal(jax.random.PRNGKey(8), p.shape), params)
 
@@ -504,7 +505,8 @@ def test_pair_term_adds_to_the_mlp_mean_and_is_validated():
     def parts(params, obs):
         scaled = paired.scaled(obs)
         return (paired.module.apply(params, scaled)[0],
-                plain.module.apply({"params": {"mlp": params["params"]["mlp"]}}, scaled)[0],
+                plain.module.apply({"params": {k: v for k, v in params["params"].items()
+                                               if k != "pairs"}}, scaled)[0],
                 RadialPairs().apply({"params": params["params"]["pairs"]}, *scaled.neighbours()))
 
     both, mlp, term = parts(params, obs)
@@ -513,5 +515,7 @@ def test_pair_term_adds_to_the_mlp_mean_and_is_validated():
     assert nets.make("esp", pair_term="radial").module.pair_term == "radial"
     with pytest.raises(ValueError, match="pair_term.*none.*radial"):
         nets.make("mlp", pair_term="message")
-    with pytest.raises(ValueError, match="pair_term"):
-        nets.make("graphsage", pair_term="radial")
+    assert nets.make("graphsage", pair_term="radial").module.pair_term == "radial"
+    for method in ("gcs", "hpn"):
+        with pytest.raises(ValueError, match="pair_term"):
+            nets.make(method, pair_term="radial")

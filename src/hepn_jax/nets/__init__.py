@@ -17,8 +17,8 @@ Every method takes ``init_log_std`` (default -1.0, the shared Gaussian log-std's
 its bounds ``log_std_min`` (-3.0) and ``log_std_max`` (-0.5), ``obs_transform`` ("log"; or
 "linear"), ``obs_scale`` (1.0; the trainer sets 1 / arena_size for "linear") and ``mean_bound``
 ("tanh" maps the mean radially into the unit ball, ``api.bound_mean``; "none") besides its own
-fields (:func:`defaults` lists them; the MLP actor of ``mlp`` and ``esp`` takes ``pair_term``,
-"none" or "radial", ``nets.mlp``). Unknown methods, unknown fields and invalid
+fields (:func:`defaults` lists them; ``pair_term``, "none" or "radial", adds
+``nets.mlp.RadialPairs`` to the mean of mlp, esp, graphsage, gpn, hepn and epn). Unknown methods, unknown fields and invalid
 values raise ``ValueError`` naming the field and the allowed values, before anything is traced.
 ``make_critic(**config)`` builds the centralised MAPPO critic shared by every method.
 HEPN/EPN/HPN are imported lazily so this module imports even while they are being edited.
@@ -72,7 +72,7 @@ _MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", 
 _MLP_ACTOR = {**_MLP, "pair_term": ("none", _choice(*PAIR_TERMS))}
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
-         "normalise": (True, _choice(True, False))}
+         "normalise": (True, _choice(True, False)), "pair_term": ("none", _choice(*PAIR_TERMS))}
 _ESP = {**_MLP_ACTOR, "group": ("c4", _choice(*esp_choices.GROUP_KINDS)), "group_size": (4, _int(1)),
         "consistency_coef": (0.1, _number(0.0)),
         "old_log_prob": ("behaviour", _choice(*esp_choices.OLD_LOG_PROBS))}

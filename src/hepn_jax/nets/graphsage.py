@@ -16,6 +16,8 @@ Choices where the spec is silent:
   plus the k-nearest-neighbour table), whose size changes with k = min(N - 1, 10).
 * The input is LayerNorm-ed per agent (MAPPO input normalisation), ReLU non-linearity, width 64,
   no neighbour sampling (the full neighbourhood; N is small), no self-loop beyond the concat.
+* ``pair_term="radial"`` (off by default) adds the radial pair term of ``nets.mlp`` on the flat
+  observation's neighbour block to the mean.
 Every operation is per agent or a masked sum over the adjacency, so the network is
 permutation-equivariant; acting on raw coordinates, it is not rotation-equivariant.
 """
@@ -26,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from hepn_jax.envs.base import Obs
-from hepn_jax.nets.mlp import ACTION_GAIN, ACTIVATIONS, HIDDEN_GAIN, dense
+from hepn_jax.nets.mlp import ACTION_GAIN, ACTIVATIONS, HIDDEN_GAIN, RadialPairs, dense
 
 FEATURES = ("node", "flat")
 L2_EPS = 1e-8
@@ -72,6 +74,7 @@ class GraphSAGE(nn.Module):
     activation: str = "relu"
     features: str = "node"
     normalise: bool = True
+    pair_term: str = "none"          # nets.mlp.PAIR_TERMS: "radial" adds nets.mlp.RadialPairs
 
     @nn.compact
     def __call__(self, obs: Obs):
@@ -80,4 +83,7 @@ class GraphSAGE(nn.Module):
         z = nn.LayerNorm(name="input_norm")(node_features(obs, self.features))
         for i in range(self.layers):
             z = SAGELayer(self.hidden, self.activation, self.normalise, name=f"sage_{i}")(z, adj)
-        return dense(n, ACTION_GAIN, name="out")(z), {}
+        mean = dense(n, ACTION_GAIN, name="out")(z)
+        if self.pair_term == "radial":
+            mean = mean + RadialPairs(name="pairs")(*obs.neighbours())
+        return mean, {}
