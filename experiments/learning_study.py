@@ -31,7 +31,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   stages keep their runs' ``"none"`` through ``STAGE_OVERRIDES``), into
   ``results/learning/bound/``; ``teacher-bound`` is ``teacher`` with it, and ``teacher-pairs``
   that with the radial pair term (``pair_term="radial"``, ``nets.mlp.RadialPairs``; the MLP,
-  ESP and HEPN).
+  ESP, GraphSAGE and HEPN); ``pairs`` is PPO alone with it and, on the same seeds, without
+  (tag ``-plain``), at ``TEACHER_STEPS``.
 * ``teacher``: PPO with the imitation of each task's observation-only reference
   (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
   ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
@@ -250,7 +251,7 @@ PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's bud
 # moved on: the mean bound became the default on 2026-12-23, the KL early stop on 2026-12-22
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
 PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the radial pair term
-STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS,
+STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS, "pairs": PAIRS,
                    "budget-kl": UNBOUNDED,
                    "teacher": UNBOUNDED, "teacher-budget": UNBOUNDED, "compare": UNBOUNDED,
                    "budget": UNBOUNDED}
@@ -296,6 +297,10 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
     for seed in range(first_seed, first_seed + seeds):
         for task in tasks:
             for method in methods:
+                if stage == "pairs":      # PPO alone with and without the term, same seeds
+                    for tag, net in (("", PAIRS), ("-plain", BOUND)):
+                        run_one(stage, task, method, seed, steps or TEACHER_STEPS, tag=tag, **net)
+                    continue
                 if stage.startswith("teacher"):
                     budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
                     run_one(stage, task, method, seed, steps or budget,
@@ -337,8 +342,10 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
                      "(`teacher`, `teacher_coef=1`; seeds from 1, counted in the table)",
-    "teacher-pairs": "that imitation with the radial pair term (`pair_term=\"radial\"`; the "
-                     "MLP, ESP and HEPN)",
+    "pairs": "PPO alone with the radial pair term (`pair_term=\"radial\"`) and without it "
+             "(`-plain`), the same seeds",
+    "teacher-pairs": "the imitation with the radial pair term (`pair_term=\"radial\"`; "
+                     "the MLP, ESP, GraphSAGE and HEPN)",
     "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
     "teacher": "the same imitation before the mean bound (`mean_bound=\"none\"`; seeds 1-3)",
     "teacher-budget": "that imitation at the paper's budget (`mean_bound=\"none\"`)",
@@ -570,7 +577,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
                                       "bound", "teacher", "teacher-budget", "teacher-bound",
-                                      "teacher-pairs", "teacher-select",
+                                      "teacher-pairs", "pairs", "teacher-select",
                                       "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
@@ -589,7 +596,7 @@ def main():
     elif a.stage == "teacher-select":
         teacher_select(a.tasks)
     elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound",
-                     "teacher-pairs") + PAPER_STAGES:
+                     "teacher-pairs", "pairs") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
 
