@@ -263,6 +263,37 @@ def test_gcs_graphs_are_acyclic_and_sampling_matches_evaluation(num):
     np.testing.assert_allclose(lp, lp2, rtol=1e-5, atol=1e-4)   # teacher forcing reproduces sampling
 
 
+def test_gcs_pair_term_adds_to_every_agents_mean_in_sampling_and_evaluation():
+    """With ``pair_term="radial"``, sequential sampling and teacher-forced evaluation still agree
+    (log-probs equal), and each agent's mean given its parents' actions is the plain GCS mean
+    plus the radial term."""
+    from hepn_jax import envs
+    from hepn_jax.nets.mlp import RadialPairs
+    obs = jax.jit(envs.make("collection", num_agents=6).reset)(jax.random.PRNGKey(0)).obs
+    plain = nets.make("gcs", mean_bound="none")
+    paired = nets.make("gcs", mean_bound="none", pair_term="radial")
+    params = fast_jit(paired.init)(jax.random.PRNGKey(1), obs)
+    params = jax.tree.map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(8), p.shape),
+                          params)
+    base = {**params, "net": {"params": {**params["net"]["params"], "actor": {
+        k: v for k, v in params["net"]["params"]["actor"].items() if k != "pairs"}}}}
+
+    @fast_jit
+    def run(params, base, obs, key):
+        action, log_prob, extras = paired.sample(params, obs, key)
+        again, _, _ = paired.evaluate(params, obs, action, extras)
+        term = RadialPairs().apply({"params": params["net"]["params"]["actor"]["pairs"]},
+                                   *paired.scaled(obs).neighbours())
+        scaled = paired.scaled(obs)
+        return (log_prob, again, paired.conditional_mean(params, scaled, action, extras["edges"]),
+                plain.conditional_mean(base, scaled, action, extras["edges"]), term)
+
+    log_prob, again, mean, plain_mean, term = run(params, base, obs, jax.random.PRNGKey(2))
+    np.testing.assert_allclose(again, log_prob, rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(term).max()) > 1e-2
+    np.testing.assert_allclose(mean, plain_mean + term, rtol=1e-5, atol=1e-5)
+
+
 def test_gcs_action_depends_only_on_parents():
     num = 8
     policy, params = policy_of("gcs", num), params_of("gcs", num)
@@ -516,6 +547,6 @@ def test_pair_term_adds_to_the_mean_and_is_validated(method):
     with pytest.raises(ValueError, match="pair_term.*none.*radial"):
         nets.make("mlp", pair_term="message")
     assert nets.make("graphsage", pair_term="radial").module.pair_term == "radial"
-    for method in ("gcs", "hpn"):
-        with pytest.raises(ValueError, match="pair_term"):
-            nets.make(method, pair_term="radial")
+    assert nets.make("gcs", pair_term="radial").module.pair_term == "radial"
+    with pytest.raises(ValueError, match="pair_term"):
+        nets.make("hpn", pair_term="radial")

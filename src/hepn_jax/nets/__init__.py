@@ -18,7 +18,7 @@ its bounds ``log_std_min`` (-3.0) and ``log_std_max`` (-0.5), ``obs_transform`` 
 "linear"), ``obs_scale`` (1.0; the trainer sets 1 / arena_size for "linear") and ``mean_bound``
 ("tanh" maps the mean radially into the unit ball, ``api.bound_mean``; "none") besides its own
 fields (:func:`defaults` lists them; ``pair_term``, "none" or "radial", adds
-``nets.mlp.RadialPairs`` to the mean of mlp, esp, graphsage, gpn, hepn and epn). Unknown methods, unknown fields and invalid
+``nets.mlp.RadialPairs`` to the mean of every method but hpn). Unknown methods, unknown fields and invalid
 values raise ``ValueError`` naming the field and the allowed values, before anything is traced.
 ``make_critic(**config)`` builds the centralised MAPPO critic shared by every method.
 HEPN/EPN/HPN are imported lazily so this module imports even while they are being edited.
@@ -76,7 +76,7 @@ _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
 _ESP = {**_MLP_ACTOR, "group": ("c4", _choice(*esp_choices.GROUP_KINDS)), "group_size": (4, _int(1)),
         "consistency_coef": (0.1, _number(0.0)),
         "old_log_prob": ("behaviour", _choice(*esp_choices.OLD_LOG_PROBS))}
-_GCS = {**_MLP, "gen_hidden": (64, _int(1)), "gcs_coef": (1.0, _number(0.0)),
+_GCS = {**_MLP_ACTOR, "gen_hidden": (64, _int(1)), "gcs_coef": (1.0, _number(0.0)),
         "acyclic_coef": (1.0, _number(0.0)),
         "acyclicity": ("none", _choice("none", "notears", "poly"))}
 
@@ -175,7 +175,8 @@ def make(method: str, **config) -> Policy:
         from hepn_jax.nets.graphsage import GraphSAGE
         return Policy(method, GraphSAGE(**cfg), log_std, **dist)
     from hepn_jax.nets.gcs import GCSNet, GCSPolicy
-    module = GCSNet(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"), cfg.pop("gen_hidden"))
+    module = GCSNet(cfg.pop("hidden"), cfg.pop("layers"), cfg.pop("activation"), cfg.pop("gen_hidden"),
+                    cfg.pop("pair_term"))
     return GCSPolicy(method, module, log_std, **dist, **cfg)
 
 

@@ -30,6 +30,8 @@ Actor (parameters ``actor/*``)
     the parents' CONTINUOUS (unsquashed) actions at their agent slots, zeros elsewhere (the
     original uses the parents' one-hot actions). Its size grows with N, so GCS parameters are tied
     to the agent count (GCS is not among the N-transferable graph networks).
+  * ``pair_term="radial"`` (off by default) adds the radial pair term of ``nets.mlp`` on the
+    agent's neighbour block to its mean (it does not depend on the parents' actions).
   * ``sample``: agents act sequentially in the sampled topological order with ``lax.scan``; each
     step draws a_j = mu_j(parents' sampled actions) + std * eps. ``extras`` = {'order': int32 (N,)
     the sampled order, 'edges': bool (N, N) the sampled DAG, edges[i, j] = i is a parent of j}.
@@ -57,7 +59,7 @@ import jax.numpy as jnp
 from hepn_jax.envs.base import Obs
 from hepn_jax.nets.init import orthogonal
 from hepn_jax.nets.api import Policy, bound_mean, gaussian_entropy, gaussian_log_prob
-from hepn_jax.nets.mlp import HIDDEN_GAIN, MLPCore, dense
+from hepn_jax.nets.mlp import HIDDEN_GAIN, MLPCore, RadialPairs, dense
 from hepn_jax.errors import ConfigError
 
 ACYCLICITY = ("none", "notears", "poly")
@@ -83,18 +85,24 @@ class GraphGenerator(nn.Module):
 
 
 class GCSActor(nn.Module):
-    """(flat rows (R, F), parent-action vectors (R, N * n)) -> action means (R, n)."""
+    """(flat rows (R, F), parent-action vectors (R, N * n), the rows' neighbour blocks
+    ``Obs.neighbours``: (R, k, n), (R, k)) -> action means (R, n)."""
 
     hidden: int = 64
     layers: int = 2
     activation: str = "relu"
+    pair_term: str = "none"          # nets.mlp.PAIR_TERMS: "radial" adds nets.mlp.RadialPairs
 
     @nn.compact
-    def __call__(self, flat: jax.Array, parents: jax.Array, n: int):
+    def __call__(self, flat: jax.Array, parents: jax.Array, n: int, rel: jax.Array,
+                 valid: jax.Array):
         norm = nn.LayerNorm(name="input_norm")
         z = jnp.concatenate([norm(flat), parents], axis=-1)
-        return MLPCore(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
+        mean = MLPCore(out=n, hidden=self.hidden, layers=self.layers, activation=self.activation,
                        input_norm=False, name="mlp")(z)
+        if self.pair_term == "radial":
+            mean = mean + RadialPairs(name="pairs")(rel, valid)
+        return mean
 
 
 class GCSNet(nn.Module):
@@ -104,21 +112,22 @@ class GCSNet(nn.Module):
     layers: int = 2
     activation: str = "relu"
     gen_hidden: int = 64
+    pair_term: str = "none"
 
     @nn.compact
     def __call__(self, obs: Obs):
         num, n = obs.flat_vec.shape[0], obs.flat_vec.shape[-1]
         logits, scores = GraphGenerator(self.gen_hidden, name="generator")(obs.flat)
-        actor = GCSActor(self.hidden, self.layers, self.activation,
+        actor = GCSActor(self.hidden, self.layers, self.activation, self.pair_term,
                          name="actor")
-        mean = actor(obs.flat, jnp.zeros((num, num * n), obs.flat.dtype), n)
+        mean = actor(obs.flat, jnp.zeros((num, num * n), obs.flat.dtype), n, *obs.neighbours())
         return mean, {"edge_logits": logits, "order_scores": scores}
 
 
 def standalone_parts(net: GCSNet):
     """Unbound copies of ``net``'s generator and actor, applied to their own parameter subtrees."""
     return (GraphGenerator(net.gen_hidden, parent=None),
-            GCSActor(net.hidden, net.layers, net.activation, parent=None))
+            GCSActor(net.hidden, net.layers, net.activation, net.pair_term, parent=None))
 
 
 def plackett_luce_log_prob(scores: jax.Array, order: jax.Array) -> jax.Array:
@@ -160,20 +169,22 @@ class GCSPolicy(Policy):
         gen, actor = standalone_parts(self.module)
         p = params["net"]["params"]
         gen_fn = lambda flat: gen.apply({"params": p["generator"]}, flat)
-        act_fn = lambda flat, parents: bound_mean(actor.apply(  # noqa: E731
-            {"params": p["actor"]}, flat, parents, obs.flat_vec.shape[-1]), self.mean_bound)
+        act_fn = lambda flat, parents, rel, valid: bound_mean(actor.apply(  # noqa: E731
+            {"params": p["actor"]}, flat, parents, obs.flat_vec.shape[-1], rel, valid),
+            self.mean_bound)
         return gen_fn, act_fn
 
     def _sequential(self, params, obs: Obs, order, edges, noise):
         """Act in ``order``; each agent sees its parents' actions. -> (actions, means) (N, n)."""
         _, act_fn = self._apply(params, obs)
         flat, std = obs.flat, jnp.exp(params["log_std"])
+        rel, valid = obs.neighbours()
         num, n = noise.shape
         edges = edges.astype(flat.dtype)
 
         def step(actions, j):
             parents = (actions * edges[:, j, None]).reshape(1, num * n)
-            mu = act_fn(flat[j][None], parents)[0]
+            mu = act_fn(flat[j][None], parents, rel[j][None], valid[j][None])[0]
             return actions.at[j].set(mu + std * noise[j]), mu
 
         actions, mus = jax.lax.scan(step, jnp.zeros((num, n), flat.dtype), order)
@@ -213,7 +224,7 @@ class GCSPolicy(Policy):
         _, act_fn = self._apply(params, obs)
         num, n = action.shape
         parents = edges.T.astype(action.dtype)[:, :, None] * action[None, :, :]
-        return act_fn(obs.flat, parents.reshape(num, num * n))
+        return act_fn(obs.flat, parents.reshape(num, num * n), *obs.neighbours())
 
     def graph_log_prob(self, params, obs: Obs, order: jax.Array, edges: jax.Array):
         """Joint log-probability of (order, DAG) under the generator, and its logits."""
