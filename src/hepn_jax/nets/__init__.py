@@ -18,8 +18,9 @@ its bounds ``log_std_min`` (-3.0) and ``log_std_max`` (-0.5), ``obs_transform`` 
 "linear"), ``obs_scale`` (1.0; the trainer sets 1 / arena_size for "linear") and ``mean_bound``
 ("tanh" maps the mean radially into the unit ball, ``api.bound_mean``; "none") besides its own
 fields (:func:`defaults` lists them; ``pair_term``, "none" or "radial", adds
-``nets.mlp.RadialPairs`` to the mean of every method but hpn). Unknown methods, unknown fields and invalid
-values raise ``ValueError`` naming the field and the allowed values, before anything is traced.
+``nets.mlp.RadialPairs`` to the mean of every method but hpn). Unknown methods, unknown fields
+and invalid values raise ``ValueError`` naming the field and the allowed values, before
+anything is traced.
 ``make_critic(**config)`` builds the centralised MAPPO critic shared by every method.
 HEPN/EPN/HPN are imported lazily so this module imports even while they are being edited.
 """
