@@ -30,8 +30,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   (``mean_bound="tanh"``, ``nets.api.bound_mean``; the default since 2026-12-23, and the other
   stages keep their runs' ``"none"`` through ``STAGE_OVERRIDES``), into
   ``results/learning/bound/``; ``teacher-bound`` is ``teacher`` with it, and ``teacher-pairs``
-  that with the radial pair term (``pair_term="radial"``, ``nets.mlp.RadialPairs``; the MLP,
-  ESP, GraphSAGE and HEPN); ``pairs`` is PPO alone with it and, on the same seeds, without
+  that with the radial pair term (``pair_term="radial"``, ``nets.mlp.RadialPairs``; every
+  method but HPN); ``pairs`` is PPO alone with it and, on the same seeds, without
   (tag ``-plain``), at ``TEACHER_STEPS``.
 * ``teacher``: PPO with the imitation of each task's observation-only reference
   (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
@@ -345,7 +345,7 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
     "pairs": "PPO alone with the radial pair term (`pair_term=\"radial\"`) and without it "
              "(`-plain`), the same seeds",
     "teacher-pairs": "the imitation with the radial pair term (`pair_term=\"radial\"`; "
-                     "the MLP, ESP, GraphSAGE and HEPN)",
+                     "every method but HPN)",
     "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
     "teacher": "the same imitation before the mean bound (`mean_bound=\"none\"`; seeds 1-3)",
     "teacher-budget": "that imitation at the paper's budget (`mean_bound=\"none\"`)",
