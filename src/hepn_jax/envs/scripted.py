@@ -36,9 +36,10 @@ def zero(obs, num_neighbours: int = 0):
 
 
 def _neighbours(obs, k: int):
-    """The flat observation's k-nearest-neighbour block: relative positions (N, k, n) and the
-    valid flags (N, k) (every task puts them at the same places)."""
-    return obs.flat_vec[:, 2:2 + k], obs.flat_scalar[:, -k:]
+    """The first k rows of the flat observation's neighbour block (``Obs.neighbours``):
+    relative positions (N, k, n) and the valid flags (N, k)."""
+    rel, valid = obs.neighbours()
+    return rel[:, :k], valid[:, :k]
 
 
 def rendezvous(obs, num_neighbours: int, kp: float = 0.1, kd: float = 0.2):

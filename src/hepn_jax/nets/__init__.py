@@ -70,10 +70,11 @@ _COMMON = {"init_log_std": (-1.0, _number()), "log_std_min": (-3.0, _number()),
            "obs_transform": (OBS_TRANSFORM, _choice(*OBS_TRANSFORMS)),
            "mean_bound": ("tanh", _choice(*MEAN_BOUNDS))}
 _MLP = {"hidden": (64, _int(1)), "layers": (2, _int(1)), "activation": ("relu", _choice(*_ACTIVATIONS))}
-_MLP_ACTOR = {**_MLP, "pair_term": ("none", _choice(*PAIR_TERMS))}
+_PAIR_TERM = {"pair_term": ("none", _choice(*PAIR_TERMS))}     # nets.mlp.RadialPairs
+_MLP_ACTOR = {**_MLP, **_PAIR_TERM}
 _SAGE = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
          "activation": ("relu", _choice(*_ACTIVATIONS)), "features": ("node", _choice("node", "flat")),
-         "normalise": (True, _choice(True, False)), "pair_term": ("none", _choice(*PAIR_TERMS))}
+         "normalise": (True, _choice(True, False)), **_PAIR_TERM}
 _ESP = {**_MLP_ACTOR, "group": ("c4", _choice(*esp_choices.GROUP_KINDS)), "group_size": (4, _int(1)),
         "consistency_coef": (0.1, _number(0.0)),
         "old_log_prob": ("behaviour", _choice(*esp_choices.OLD_LOG_PROBS))}
