@@ -31,8 +31,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   stages keep their runs' ``"none"`` through ``STAGE_OVERRIDES``), into
   ``results/learning/bound/``; ``teacher-bound`` is ``teacher`` with it, and ``teacher-pairs``
   that with the radial pair term (``pair_term="radial"``, ``nets.mlp.RadialPairs``; every
-  method but HPN); ``pairs`` is PPO alone with it and, on the same seeds, without
-  (tag ``-plain``), at ``TEACHER_STEPS``.
+  method but HPN), ``teacher-pairs-budget`` that at ``PAPER_STEPS``; ``pairs`` is PPO alone
+  with it and, on the same seeds, without (tag ``-plain``), at ``TEACHER_STEPS``.
 * ``teacher``: PPO with the imitation of each task's observation-only reference
   (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
   ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
@@ -252,6 +252,7 @@ PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's bud
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
 PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the radial pair term
 STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS, "pairs": PAIRS,
+                   "teacher-pairs-budget": PAIRS,
                    "budget-kl": UNBOUNDED,
                    "teacher": UNBOUNDED, "teacher-budget": UNBOUNDED, "compare": UNBOUNDED,
                    "budget": UNBOUNDED}
@@ -277,6 +278,12 @@ PROBES = [
      {"net": {**UNBOUNDED["net"], "pair_term": "radial"}}),
     ("collection", "-noteacher", {}, {"teacher": "none", **BOUND}),          # PPO alone
     ("collection", "-noteacher-pairs", {}, {"teacher": "none", **PAIRS}),
+    # PPO alone with the term and a dearer collision: does the reward then buy the controller's
+    # spacing?
+    ("collection", "-noteacher-pairs-penalty4", {},
+     {"teacher": "none", **PAIRS, "env": {"collision_penalty": 4.0}}),
+    ("collection", "-noteacher-pairs-depth4", {},
+     {"teacher": "none", **PAIRS, "env": {"collision_depth": 4.0}}),
 ]
 
 
@@ -302,7 +309,7 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                         run_one(stage, task, method, seed, steps or TEACHER_STEPS, tag=tag, **net)
                     continue
                 if stage.startswith("teacher"):
-                    budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
+                    budget = PAPER_STEPS[task] if stage.endswith("-budget") else TEACHER_STEPS
                     run_one(stage, task, method, seed, steps or budget,
                             {"teacher_coef": TEACHER_COEF}, teacher=TEACHERS[task],
                             **STAGE_OVERRIDES.get(stage, {}))
@@ -346,6 +353,7 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
              "(`-plain`), the same seeds",
     "teacher-pairs": "the imitation with the radial pair term (`pair_term=\"radial\"`; "
                      "every method but HPN)",
+    "teacher-pairs-budget": "that imitation with the pair term at the paper's budget",
     "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
     "teacher": "the same imitation before the mean bound (`mean_bound=\"none\"`; seeds 1-3)",
     "teacher-budget": "that imitation at the paper's budget (`mean_bound=\"none\"`)",
@@ -577,7 +585,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
                                       "bound", "teacher", "teacher-budget", "teacher-bound",
-                                      "teacher-pairs", "pairs", "teacher-select",
+                                      "teacher-pairs", "teacher-pairs-budget", "pairs",
+                                      "teacher-select",
                                       "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
@@ -596,7 +605,7 @@ def main():
     elif a.stage == "teacher-select":
         teacher_select(a.tasks)
     elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound",
-                     "teacher-pairs", "pairs") + PAPER_STAGES:
+                     "teacher-pairs", "teacher-pairs-budget", "pairs") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
 

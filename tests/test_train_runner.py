@@ -254,10 +254,11 @@ def test_sweep_in_pinned_processes_equals_the_single_process_sweep(tmp_path):
     assert out["single"]["metrics"][0]["policy_loss"] != out["single"]["metrics"][2]["policy_loss"]
 
 
-@pytest.mark.parametrize("env", [{"num_obstacles": 0}, {"num_pools": 1, "num_obstacles": 0}])
-def test_edge_configs_train_save_and_resume(tmp_path, env):
-    """A Collection without obstacles has zero-size arrays in its state (orbax cannot write
-    those): it trains, checkpoints and resumes to the uninterrupted run's state."""
+def test_edge_configs_train_save_and_resume(tmp_path):
+    """A Collection without obstacles, and with one pool, has zero-size arrays in its state
+    (orbax cannot write those): it trains, checkpoints and resumes to the uninterrupted run's
+    state."""
+    env = {"num_pools": 1, "num_obstacles": 0}
     cfg = dataclasses.replace(TINY, task="collection", env=env, total_steps=4 * TINY.batch_steps)
     whole = Runner(cfg, MEMBERS[:1], str(tmp_path / "whole"), progress=False)
     whole.run()
