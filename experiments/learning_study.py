@@ -38,7 +38,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
   ``TEACHER_GRID`` (MLP, seed 0), which chose ``TEACHER_COEF`` (the best mean rank of the
   deterministic return over Pursuit and Collection; a tie goes to the smaller coefficient),
-  then, outside the selection, the seed-0 ``PROBES``.
+  then, outside the selection, the seed-0 ``PROBES``; ``teacher-grid`` gives every method in
+  ``--methods`` that grid on seed 0, with the settings of its reported runs.
 """
 from __future__ import annotations
 
@@ -298,6 +299,20 @@ def teacher_select(tasks):
                     **{"teacher": TEACHERS[task], **UNBOUNDED, **overrides})
 
 
+# ``teacher-grid``: every method gets TEACHER_GRID on seed 0 with the settings its reported runs
+# use (Pursuit: ``teacher-bound``; Collection: ``teacher-pairs``), cheapest method first
+GRID_OVERRIDES = {"pursuit": BOUND, "collection": PAIRS, "rendezvous": BOUND}
+GRID_METHODS = ("mlp", "graphsage", "gcs", "hepn", "esp")
+
+
+def teacher_grid(methods, tasks):
+    for task in tasks:
+        for method in sorted(methods, key=GRID_METHODS.index):
+            for coef in TEACHER_GRID:
+                run_one("teacher-grid", task, method, 0, TEACHER_STEPS, {"teacher_coef": coef},
+                        tag=f"-coef{coef:g}", teacher=TEACHERS[task], **GRID_OVERRIDES[task])
+
+
 def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
     from hepn_jax.train.config import TASK_STEPS
     default = PAPER_STEPS if stage in PAPER_STAGES else TASK_STEPS
@@ -392,7 +407,7 @@ def report():
         lines.append("")
     for stage in STAGES:
         lines += _stage_tables(stage)
-    lines += _selection_table()
+    lines += _selection_table() + _selection_table("teacher-grid")
     os.makedirs(OUT, exist_ok=True)
     with open(os.path.join(OUT, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -480,21 +495,30 @@ def _ladder_rows(stage, entries, heading, against, base_stage):
     return lines + [""]
 
 
-def _selection_table():
-    """One row per ``teacher-select`` run: the coefficient grid and the seed-0 ``PROBES``."""
-    rows = _load("teacher-select")
+GRID = ", ".join(f"{c:g}" for c in TEACHER_GRID)
+SELECTIONS = {   # stage -> (heading, note)
+    "teacher-select": ("MLP", f"The grid {GRID} chose `teacher_coef`; the other rows (`PROBES`) "
+                              "are outside the selection. Mean actions."),
+    "teacher-grid": ("every method, the settings of its reported runs",
+                     f"Every method gets the same grid ({GRID}) on the same seed, which no "
+                     "reported table uses. Mean actions."),
+}
+
+
+def _selection_table(stage="teacher-select"):
+    """One row per run of a coefficient grid (``teacher-select``: and the seed-0 ``PROBES``)."""
+    rows = _load(stage)
     if not rows:
         return []
     keys = {t: KEYS[t][:1] if t == "pursuit" else KEYS[t] for t in KEYS}
-    lines = ["## The imitation weight (`teacher-select`, MLP, seed 0, N = 10, "
-             f"{TEACHER_STEPS:,} env steps)", "",
-             f"The grid {', '.join(f'{c:g}' for c in TEACHER_GRID)} chose `teacher_coef`; the other "
-             "rows (`PROBES`) are outside the selection. Mean actions.", "",
+    who, note = SELECTIONS[stage]
+    lines = [f"## The imitation weight (`{stage}`, {who}, seed 0, N = 10, "
+             f"{TEACHER_STEPS:,} env steps)", "", note, "",
              "| run | deterministic return | measures |", "|---|---|---|"]
     for r in rows:
         m = r["members"][0]
         measures = ", ".join([f"{k} {_fmt(m.get(v))}" for k, v in keys[r["task"]]]
-                             + [f"{k} {_fmt(_tail_mean('teacher-select', r, v))}"
+                             + [f"{k} {_fmt(_tail_mean(stage, r, v))}"
                                 for k, v in TAIL_KEYS.get(r["task"], [])])
         lines.append(f"| `{r['name']}` | {_fmt(r['policy_eval_return'])} | {measures} |")
     return lines + [""]
@@ -586,7 +610,7 @@ def main():
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
                                       "bound", "teacher", "teacher-budget", "teacher-bound",
                                       "teacher-pairs", "teacher-pairs-budget", "pairs",
-                                      "teacher-select",
+                                      "teacher-select", "teacher-grid",
                                       "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
@@ -604,6 +628,8 @@ def main():
         tune(a.methods, a.lrs, a.steps or 64_000)
     elif a.stage == "teacher-select":
         teacher_select(a.tasks)
+    elif a.stage == "teacher-grid":
+        teacher_grid(a.methods, a.tasks)
     elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound",
                      "teacher-pairs", "teacher-pairs-budget", "pairs") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
