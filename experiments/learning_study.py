@@ -407,7 +407,7 @@ def report():
         lines.append("")
     for stage in STAGES:
         lines += _stage_tables(stage)
-    lines += _selection_table() + _selection_table("teacher-grid")
+    lines += _selection_table() + _selection_table("teacher-grid") + _grid_choice()
     os.makedirs(OUT, exist_ok=True)
     with open(os.path.join(OUT, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -521,6 +521,45 @@ def _selection_table(stage="teacher-select"):
                              + [f"{k} {_fmt(_tail_mean(stage, r, v))}"
                                 for k, v in TAIL_KEYS.get(r["task"], [])])
         lines.append(f"| `{r['name']}` | {_fmt(r['policy_eval_return'])} | {measures} |")
+    return lines + [""]
+
+
+def grid_choice(rows):
+    """{method: (coefficient, {task: {coefficient: return}})}: per method the coefficient of
+    TEACHER_GRID with the best mean rank of the deterministic return over the tasks it ran on,
+    a tie to the smaller one (the rule that chose TEACHER_COEF); None until its grid is whole."""
+    out = {}
+    for method in GRID_METHODS:
+        got = {}
+        for r in rows:
+            if r["method"] == method:
+                got.setdefault(r["task"], {})[r["hparams"]["teacher_coef"]] = r["policy_eval_return"]
+        whole = {t: v for t, v in got.items() if len(v) == len(TEACHER_GRID)}
+        if not whole or len(whole) < len(got):
+            out[method] = (None, got)
+            continue
+        rank = {c: sum(sorted(v.values(), reverse=True).index(v[c]) for v in whole.values())
+                for c in TEACHER_GRID}
+        out[method] = (min(TEACHER_GRID, key=lambda c: (rank[c], c)), got)
+    return out
+
+
+def _grid_choice():
+    rows = _load("teacher-grid")
+    if not rows:
+        return []
+    tasks = [t for t in TASKS if any(r["task"] == t for r in rows)]
+    lines = ["Per method, the coefficient with the best mean rank of the deterministic return over "
+             "the tasks (a tie to the smaller one); the reported tables use "
+             f"`teacher_coef={TEACHER_COEF:g}` for every method.", "",
+             "| method | " + " | ".join(f"{t}: " + " / ".join(f"{c:g}" for c in TEACHER_GRID)
+                                       for t in tasks) + " | chosen |",
+             "|---|" + "---|" * len(tasks) + "---|"]
+    for method, (chosen, got) in grid_choice(rows).items():
+        if got:
+            cells = [" / ".join(_fmt(got.get(t, {}).get(c)) for c in TEACHER_GRID) for t in tasks]
+            lines.append(f"| {method} | " + " | ".join(cells) + " | "
+                         + ("grid not whole" if chosen is None else f"{chosen:g}") + " |")
     return lines + [""]
 
 
