@@ -305,12 +305,26 @@ GRID_OVERRIDES = {"pursuit": BOUND, "collection": PAIRS, "rendezvous": BOUND}
 GRID_METHODS = ("mlp", "graphsage", "gcs", "hepn", "esp")
 
 
+# and, outside the selection, whether the graph networks imitate the ring better when its move is
+# an observation (the MLP reads the two angular neighbours from its ordered neighbour list;
+# GraphSAGE and HEPN average over all of them): (task, tag, HParams, TrainConfig overrides)
+GRID_PROBES = [("pursuit", "-coef1-obsring", {"teacher_coef": 1.0}, {"env": RING_OBS})]
+
+
+def _grid_name(task, method, coef):
+    return f"{task}-{method}-s0-coef{coef:g}"
+
+
 def teacher_grid(methods, tasks):
     for task in tasks:
         for method in sorted(methods, key=GRID_METHODS.index):
             for coef in TEACHER_GRID:
                 run_one("teacher-grid", task, method, 0, TEACHER_STEPS, {"teacher_coef": coef},
                         tag=f"-coef{coef:g}", teacher=TEACHERS[task], **GRID_OVERRIDES[task])
+    for task, tag, hparams, overrides in GRID_PROBES:
+        for method in (m for m in methods if task in tasks and m != "mlp"):
+            run_one("teacher-grid", task, method, 0, TEACHER_STEPS, hparams, tag=tag,
+                    teacher=TEACHERS[task], **{**GRID_OVERRIDES[task], **overrides})
 
 
 def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
@@ -501,7 +515,8 @@ SELECTIONS = {   # stage -> (heading, note)
                               "are outside the selection. Mean actions."),
     "teacher-grid": ("every method, the settings of its reported runs",
                      f"Every method gets the same grid ({GRID}) on the same seed, which no "
-                     "reported table uses. Mean actions."),
+                     "reported table uses; the `GRID_PROBES` rows are outside it. Mean "
+                     "actions."),
 }
 
 
@@ -532,7 +547,8 @@ def grid_choice(rows):
     for method in GRID_METHODS:
         got = {}
         for r in rows:
-            if r["method"] == method:
+            coef = r["hparams"]["teacher_coef"]
+            if r["method"] == method and r["name"] == _grid_name(r["task"], method, coef):
                 got.setdefault(r["task"], {})[r["hparams"]["teacher_coef"]] = r["policy_eval_return"]
         whole = {t: v for t, v in got.items() if len(v) == len(TEACHER_GRID)}
         if not whole or len(whole) < len(got):
