@@ -31,7 +31,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   stages keep their runs' ``"none"`` through ``STAGE_OVERRIDES``), into
   ``results/learning/bound/``; ``teacher-bound`` is ``teacher`` with it, and ``teacher-pairs``
   that with the radial pair term (``pair_term="radial"``, ``nets.mlp.RadialPairs``; every
-  method but HPN), ``teacher-pairs-budget`` that at ``PAPER_STEPS``; ``pairs`` is PPO alone
+  method but HPN), ``teacher-pairs-budget`` that at ``PAPER_STEPS``, ``teacher-obsring``
+  ``teacher-bound`` with Pursuit's ring move observed (``observe_ring=True``); ``pairs`` is PPO alone
   with it and, on the same seeds, without (tag ``-plain``), at ``TEACHER_STEPS``.
 * ``teacher``: PPO with the imitation of each task's observation-only reference
   (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
@@ -253,7 +254,7 @@ PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's bud
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
 PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the radial pair term
 STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS, "pairs": PAIRS,
-                   "teacher-pairs-budget": PAIRS,
+                   "teacher-pairs-budget": PAIRS, "teacher-obsring": {**BOUND, "env": RING_OBS},
                    "budget-kl": UNBOUNDED,
                    "teacher": UNBOUNDED, "teacher-budget": UNBOUNDED, "compare": UNBOUNDED,
                    "budget": UNBOUNDED}
@@ -383,6 +384,8 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
     "teacher-pairs": "the imitation with the radial pair term (`pair_term=\"radial\"`; "
                      "every method but HPN)",
     "teacher-pairs-budget": "that imitation with the pair term at the paper's budget",
+    "teacher-obsring": "the imitation with the ring move observed (`observe_ring=True`, the "
+                       "mean bound)",
     "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
     "teacher": "the same imitation before the mean bound (`mean_bound=\"none\"`; seeds 1-3)",
     "teacher-budget": "that imitation at the paper's budget (`mean_bound=\"none\"`)",
@@ -665,6 +668,7 @@ def main():
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
                                       "bound", "teacher", "teacher-budget", "teacher-bound",
                                       "teacher-pairs", "teacher-pairs-budget", "pairs",
+                                      "teacher-obsring",
                                       "teacher-select", "teacher-grid",
                                       "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
@@ -686,7 +690,8 @@ def main():
     elif a.stage == "teacher-grid":
         teacher_grid(a.methods, a.tasks)
     elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound",
-                     "teacher-pairs", "teacher-pairs-budget", "pairs") + PAPER_STAGES:
+                     "teacher-pairs", "teacher-pairs-budget", "pairs",
+                     "teacher-obsring") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
 
