@@ -31,9 +31,9 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   stages keep their runs' ``"none"`` through ``STAGE_OVERRIDES``), into
   ``results/learning/bound/``; ``teacher-bound`` is ``teacher`` with it, and ``teacher-pairs``
   that with the radial pair term (``pair_term="radial"``, ``nets.mlp.RadialPairs``; every
-  method but HPN), ``teacher-pairs-budget`` that at ``PAPER_STEPS``, ``teacher-obsring``
-  ``teacher-bound`` with Pursuit's ring move observed (``observe_ring=True``); ``pairs`` is PPO alone
-  with it and, on the same seeds, without (tag ``-plain``), at ``TEACHER_STEPS``.
+  method but HPN), ``teacher-obsring`` ``teacher-bound`` with Pursuit's ring move observed
+  (``observe_ring=True``); ``pairs`` is PPO alone with the term and, on the same seeds, without
+  (tag ``-plain``), at ``TEACHER_STEPS``.
 * ``teacher``: PPO with the imitation of each task's observation-only reference
   (``TEACHERS``, ``train.imitation``) at ``TEACHER_STEPS``, into ``results/learning/teacher/``;
   ``teacher-budget`` the same at ``PAPER_STEPS``; ``teacher-select`` the coefficient grid
@@ -254,7 +254,7 @@ PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's bud
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
 PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the radial pair term
 STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS, "pairs": PAIRS,
-                   "teacher-pairs-budget": PAIRS, "teacher-obsring": {**BOUND, "env": RING_OBS},
+                   "teacher-obsring": {**BOUND, "env": RING_OBS},
                    "budget-kl": UNBOUNDED,
                    "teacher": UNBOUNDED, "teacher-budget": UNBOUNDED, "compare": UNBOUNDED,
                    "budget": UNBOUNDED}
@@ -339,7 +339,7 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                         run_one(stage, task, method, seed, steps or TEACHER_STEPS, tag=tag, **net)
                     continue
                 if stage.startswith("teacher"):
-                    budget = PAPER_STEPS[task] if stage.endswith("-budget") else TEACHER_STEPS
+                    budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
                     run_one(stage, task, method, seed, steps or budget,
                             {"teacher_coef": TEACHER_COEF}, teacher=TEACHERS[task],
                             **STAGE_OVERRIDES.get(stage, {}))
@@ -383,7 +383,6 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
              "(`-plain`), the same seeds",
     "teacher-pairs": "the imitation with the radial pair term (`pair_term=\"radial\"`; "
                      "every method but HPN)",
-    "teacher-pairs-budget": "that imitation with the pair term at the paper's budget",
     "teacher-obsring": "the imitation with the ring move observed (`observe_ring=True`, the "
                        "mean bound)",
     "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
@@ -552,7 +551,7 @@ def grid_choice(rows):
         for r in rows:
             coef = r["hparams"]["teacher_coef"]
             if r["method"] == method and r["name"] == _grid_name(r["task"], method, coef):
-                got.setdefault(r["task"], {})[r["hparams"]["teacher_coef"]] = r["policy_eval_return"]
+                got.setdefault(r["task"], {})[coef] = r["policy_eval_return"]
         whole = {t: v for t, v in got.items() if len(v) == len(TEACHER_GRID)}
         if not whole or len(whole) < len(got):
             out[method] = (None, got)
@@ -667,8 +666,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
                                       "bound", "teacher", "teacher-budget", "teacher-bound",
-                                      "teacher-pairs", "teacher-pairs-budget", "pairs",
-                                      "teacher-obsring",
+                                      "teacher-pairs", "pairs", "teacher-obsring",
                                       "teacher-select", "teacher-grid",
                                       "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
@@ -690,8 +688,7 @@ def main():
     elif a.stage == "teacher-grid":
         teacher_grid(a.methods, a.tasks)
     elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound",
-                     "teacher-pairs", "teacher-pairs-budget", "pairs",
-                     "teacher-obsring") + PAPER_STAGES:
+                     "teacher-pairs", "pairs", "teacher-obsring") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
 
