@@ -1,5 +1,6 @@
 """API conformance of every task: shapes/dtypes under jit and vmap over 1024 envs, auto-reset with
 fresh initial states, termination vs truncation, and clear errors for invalid configuration."""
+import functools
 import re
 
 import brax.envs
@@ -161,13 +162,15 @@ def test_no_neighbour_rows_changes_only_the_flat_block(task):
             return s, s
         return jax.lax.scan(body, jax.vmap(env.reset)(keys), actions)[1]
     a, b = (jax.device_get(jax.jit(roll, static_argnums=0)(env)) for env in (full, lean))
+    # two programs: XLA may fuse (and so round) them differently, by a float32 ulp or so
+    same = functools.partial(np.testing.assert_allclose, rtol=1e-6, atol=1e-6)
     for name in ("x", "h", "adj", "state_vec", "state_scalar"):
-        np.testing.assert_array_equal(getattr(a.obs, name), getattr(b.obs, name), err_msg=name)
-    np.testing.assert_array_equal(a.reward, b.reward)
-    np.testing.assert_array_equal(a.pipeline_state.pos, b.pipeline_state.pos)
+        same(getattr(a.obs, name), getattr(b.obs, name), err_msg=name)
+    same(a.reward, b.reward)
+    same(a.pipeline_state.pos, b.pipeline_state.pos)
     # flat_vec rows: [pos, vel, k rel_pos, k rel_vel, task rows]; flat_scalar: [h, k valid]
     keep = np.r_[0:2, 2 + 2 * k:a.obs.flat_vec.shape[-2]]
-    np.testing.assert_array_equal(a.obs.flat_vec[..., keep, :], b.obs.flat_vec)
+    same(a.obs.flat_vec[..., keep, :], b.obs.flat_vec)
     np.testing.assert_array_equal(a.obs.flat_scalar[..., :-k], b.obs.flat_scalar)
     assert lean.observation_size == full.observation_size - k * (2 * full.config.dim + 1)
 
