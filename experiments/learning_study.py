@@ -40,9 +40,7 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   ``TEACHER_GRID`` (MLP, seed 0), which chose ``TEACHER_COEF`` (the best mean rank of the
   deterministic return over Pursuit and Collection; a tie goes to the smaller coefficient),
   then, outside the selection, the seed-0 ``PROBES``; ``teacher-grid`` gives every method in
-  ``--methods`` that grid on seed 0, with the settings of its reported runs, and
-  ``teacher-chosen`` trains, with those settings, every method whose grid chose a coefficient
-  other than ``TEACHER_COEF`` at the one it chose.
+  ``--methods`` that grid on seed 0, with the settings of its reported runs.
 """
 from __future__ import annotations
 
@@ -340,13 +338,6 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                     for tag, net in (("", PAIRS), ("-plain", BOUND)):
                         run_one(stage, task, method, seed, steps or TEACHER_STEPS, tag=tag, **net)
                     continue
-                if stage == "teacher-chosen":     # a method whose grid chose another weight
-                    coef = grid_choice(_load("teacher-grid")).get(method, (None,))[0]
-                    if coef is not None and coef != TEACHER_COEF:
-                        run_one(stage, task, method, seed, steps or TEACHER_STEPS,
-                                {"teacher_coef": coef}, teacher=TEACHERS[task],
-                                **GRID_OVERRIDES[task])
-                    continue
                 if stage.startswith("teacher"):
                     budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
                     run_one(stage, task, method, seed, steps or budget,
@@ -394,9 +385,6 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
                      "every method but HPN)",
     "teacher-obsring": "the imitation with the ring move observed (`observe_ring=True`, the "
                        "mean bound)",
-    "teacher-chosen": "the imitation at the weight that the method's own grid chose "
-                      "(`teacher-grid`), where that is not the shared `teacher_coef=1`; the "
-                      "settings of `teacher-bound` (Pursuit) and `teacher-pairs` (Collection)",
     "budget-kl": "the defaults before the mean bound (`mean_bound=\"none\"`), the paper's budgets",
     "teacher": "the same imitation before the mean bound (`mean_bound=\"none\"`; seeds 1-3)",
     "teacher-budget": "that imitation at the paper's budget (`mean_bound=\"none\"`)",
@@ -680,7 +668,7 @@ def main():
                                       "bound", "teacher", "teacher-budget", "teacher-bound",
                                       "teacher-pairs", "pairs", "teacher-obsring",
                                       "teacher-select", "teacher-grid",
-                                      "teacher-chosen", "report"])
+                                      "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -699,7 +687,7 @@ def main():
         teacher_select(a.tasks)
     elif a.stage == "teacher-grid":
         teacher_grid(a.methods, a.tasks)
-    elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound", "teacher-chosen",
+    elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound",
                      "teacher-pairs", "pairs", "teacher-obsring") + PAPER_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
