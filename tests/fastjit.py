@@ -8,13 +8,14 @@ import numpy as np
 
 # HEPN_TEST_FULL_OPT=1: every program at XLA's defaults (no session flags, no RUN_OPT)
 XLA_DEFAULTS = os.environ.get("HEPN_TEST_FULL_OPT", "0") == "1"
-# Without XLA CPU's fusion emitters (the older elemental emitter instead) a program compiles in
-# about half the time at these levels, and runs as fast. Measured in one process each, 2026-12-24,
-# 2-core AMD EPYC, jax 0.10.2, level 0: one training update (Rendezvous, N = 4) compiled in
+# Without XLA CPU's fusion emitters (the older elemental emitter instead) a program compiles at
+# level 0 in about half the time, and runs as fast. Measured in one process each, 2026-12-24,
+# 2-core AMD EPYC, jax 0.10.2: one training update (Rendezvous, N = 4) compiled in
 # 20.1-23.2 / 11.9-12.6 s (HEPN), 11.7 / 6.0 s (MLP), 19.2 / 8.0 s (GCS), 10.6 / 6.5 s
 # (GraphSAGE) with / without them, and ran in the same time; tests/test_ppo_update.py,
-# test_egn.py and test_hepn.py took 239 / 130 CPU seconds. At XLA's default level (the library's
-# training) the two compile alike, so the library keeps XLA's defaults.
+# test_egn.py and test_hepn.py took 239 / 130 CPU seconds; the whole suite in a fresh clone,
+# machine idle, 755 / 414 s. At XLA's default level (the library's training) the two compile
+# alike, so the library keeps XLA's defaults.
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True,
                 "xla_cpu_use_fusion_emitters": False}
 # For programs that run long. Level 0 runs some programs orders of magnitude slower (the gradient
