@@ -249,6 +249,9 @@ def tune(methods, lrs, steps):
 
 
 PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's budgets
+# the stages that train methods x tasks x seeds through :func:`compare`
+COMPARE_STAGES = ("compare", "teacher", "teacher-budget", "teacher-bound", "teacher-pairs",
+                  "pairs", "teacher-obsring") + PAPER_STAGES
 # TrainConfig and HParams overrides that keep each stage's runs what they were when the defaults
 # moved on: the mean bound became the default on 2026-12-23, the KL early stop on 2026-12-22
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
@@ -310,10 +313,6 @@ GRID_METHODS = ("mlp", "graphsage", "gcs", "hepn", "esp")
 # an observation (the MLP reads the two angular neighbours from its ordered neighbour list;
 # GraphSAGE and HEPN average over all of them): (task, tag, HParams, TrainConfig overrides)
 GRID_PROBES = [("pursuit", "-coef1-obsring", {"teacher_coef": 1.0}, {"env": RING_OBS})]
-
-
-def _grid_name(task, method, coef):
-    return f"{task}-{method}-s0-coef{coef:g}"
 
 
 def teacher_grid(methods, tasks):
@@ -549,9 +548,10 @@ def grid_choice(rows):
     for method in GRID_METHODS:
         got = {}
         for r in rows:
-            coef = r["hparams"]["teacher_coef"]
-            if r["method"] == method and r["name"] == _grid_name(r["task"], method, coef):
-                got.setdefault(r["task"], {})[coef] = r["policy_eval_return"]
+            probe = any(r["name"].endswith(tag) for _, tag, _, _ in GRID_PROBES)
+            if r["method"] == method and not probe:
+                got.setdefault(r["task"], {})[r["hparams"]["teacher_coef"]] = \
+                    r["policy_eval_return"]
         whole = {t: v for t, v in got.items() if len(v) == len(TEACHER_GRID)}
         if not whole or len(whole) < len(got):
             out[method] = (None, got)
@@ -664,11 +664,8 @@ def _time_to_target(stage, runs, task):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("stage", choices=["ladder", "tune", "compare", "budget", "budget-kl",
-                                      "bound", "teacher", "teacher-budget", "teacher-bound",
-                                      "teacher-pairs", "pairs", "teacher-obsring",
-                                      "teacher-select", "teacher-grid",
-                                      "report"])
+    ap.add_argument("stage", choices=["ladder", "tune", *COMPARE_STAGES, "teacher-select",
+                                      "teacher-grid", "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -687,8 +684,7 @@ def main():
         teacher_select(a.tasks)
     elif a.stage == "teacher-grid":
         teacher_grid(a.methods, a.tasks)
-    elif a.stage in ("compare", "teacher", "teacher-budget", "teacher-bound",
-                     "teacher-pairs", "pairs", "teacher-obsring") + PAPER_STAGES:
+    elif a.stage in COMPARE_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
 
