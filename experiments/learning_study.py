@@ -289,6 +289,15 @@ PROBES = [
      {"teacher": "none", **PAIRS, "env": {"collision_penalty": 4.0}}),
     ("collection", "-noteacher-pairs-depth4", {},
      {"teacher": "none", **PAIRS, "env": {"collision_depth": 4.0}}),
+    # a collision dearer than what a crowded pool mines (at most 1 unit per agent per step)
+    ("collection", "-noteacher-pairs-penalty10", {},
+     {"teacher": "none", **PAIRS, "env": {"collision_penalty": 10.0}}),
+    ("collection", "-noteacher-pairs-penalty30", {},
+     {"teacher": "none", **PAIRS, "env": {"collision_penalty": 30.0}}),
+    ("collection", "-noteacher-pairs-penalty100", {},
+     {"teacher": "none", **PAIRS, "env": {"collision_penalty": 100.0}}),
+    ("collection", "-noteacher-penalty30", {},
+     {"teacher": "none", **BOUND, "env": {"collision_penalty": 30.0}}),
 ]
 
 
