@@ -63,6 +63,11 @@ def _net(method):
     return {"num_clusters": 3} if method in ("hepn", "hpn") else {}
 
 
+# the stages whose Collection runs have today's Collection defaults (a collision penalty of 30,
+# the radial pair term); the others keep the defaults they were trained with
+CURRENT_COLLECTION = ("collision", "defaults")
+
+
 def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides):
     """Train one run (or read its finished outcome); returns its outcome dict. ``overrides``
     are TrainConfig fields (``env``, ``net`` and ``critic`` dicts merge into the defaults)."""
@@ -76,6 +81,10 @@ def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides)
         with open(done) as f:
             return json.load(f)
     overrides = dict(overrides)
+    if task == "collection" and stage not in CURRENT_COLLECTION:   # trained before 2026-12-24
+        from hepn_jax.train.config import legacy_task_defaults
+        old = legacy_task_defaults(task, method, 5)
+        overrides.update({part: {**old[part], **overrides.get(part, {})} for part in old})
     fields = {"eval_every": 40, "checkpoint_every": 400, "eval_envs": 32, **overrides,
               "net": {**_net(method), **overrides.get("net", {})}}
     config = TrainConfig(task=task, method=method, num_agents=10, total_steps=steps, **fields)
@@ -251,7 +260,7 @@ def tune(methods, lrs, steps):
 PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's budgets
 # the stages that train methods x tasks x seeds through :func:`compare`
 COMPARE_STAGES = ("compare", "teacher", "teacher-budget", "teacher-bound", "teacher-pairs",
-                  "pairs", "teacher-obsring") + PAPER_STAGES
+                  "pairs", "teacher-obsring", "defaults") + PAPER_STAGES
 # TrainConfig and HParams overrides that keep each stage's runs what they were when the defaults
 # moved on: the mean bound became the default on 2026-12-23, the KL early stop on 2026-12-22
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
@@ -346,6 +355,9 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                     for tag, net in (("", PAIRS), ("-plain", BOUND)):
                         run_one(stage, task, method, seed, steps or TEACHER_STEPS, tag=tag, **net)
                     continue
+                if stage == "defaults":   # today's defaults, the budget of the stages above
+                    run_one(stage, task, method, seed, steps or TEACHER_STEPS)
+                    continue
                 if stage.startswith("teacher"):
                     budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
                     run_one(stage, task, method, seed, steps or budget,
@@ -384,6 +396,8 @@ def _fmt(v):
 
 
 STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous defaults
+    "defaults": "the defaults (Collection: a collision penalty of 30 and the radial pair term; "
+                "seeds from 1, counted in the table), 320k env steps",
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
                      "(`teacher`, `teacher_coef=1`; seeds from 1, counted in the table)",

@@ -28,8 +28,11 @@ def test_every_method_of_a_study_gets_the_same_budget_seeds_and_hparams():
                 cfgs = {json.dumps({**s.config().to_dict(), "method": None, "net": None},
                                    sort_keys=True) for _, s in at_n}
                 assert len(cfgs) == 1
-                # networks: their defaults in the old setup, except what the studies pin
-                assert all(s.config().net == {**plan.OLD_NET, **plan.STUDY_NET.get(s.method, {}),
+                # networks: their defaults in the old setup (Collection: no pair term), except
+                # what the studies pin
+                old = lambda m: {"pair_term": "none"} if task == "collection" and m != "hpn" else {}
+                assert all(s.config().net == {**plan.OLD_NET, **old(s.method),
+                                              **plan.STUDY_NET.get(s.method, {}),
                                               **({"x_scale": 0.02} if s.method in plan.OLD_X_SCALE
                                                  else {})} for _, s in at_n)
 

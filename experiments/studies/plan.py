@@ -23,7 +23,7 @@ import os
 
 from hepn_jax.envs import ORIGINAL_RULES, TASKS
 from hepn_jax.nets import LEGACY_DEFAULTS
-from hepn_jax.train.config import REFERENCE_SCHEDULE, HParams, TrainConfig
+from hepn_jax.train.config import REFERENCE_SCHEDULE, HParams, TrainConfig, legacy_task_defaults
 
 MAIN_METHODS = ("hepn", "mlp", "esp", "graphsage", "gcs")
 ABLATION_METHODS = ("hepn", "epn", "hpn", "gpn")
@@ -117,7 +117,8 @@ def base_config(task: str, method: str, num_agents: int, total_steps: int,
         common.update(num_envs=4, rollout_length=20, episode_length=20, num_epochs=2,
                       eval_every=2, eval_envs=2, eval_length=30, eval_metric_steps=(5, 10, 20),
                       checkpoint_every=2, chunk_updates=2)
-    net = {**OLD_NET, **({"x_scale": OLD_X_SCALE[method]} if method in OLD_X_SCALE else {}),
+    net = {**OLD_NET, **legacy_task_defaults(task, method, 1)["net"],
+           **({"x_scale": OLD_X_SCALE[method]} if method in OLD_X_SCALE else {}),
            **STUDY_NET.get(method, {})}
     return TrainConfig(net=net, **common).validate()
 

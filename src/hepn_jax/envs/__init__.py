@@ -30,7 +30,8 @@ ENV_CLASSES: dict[str, type[SwarmEnv]] = {
 ORIGINAL_RULES = {
     "rendezvous": {},
     "pursuit": {"reward": "nearest", "evader_visibility": "local", "distance_unit": "world"},
-    "collection": {"shaping": "distance", "shaping_coef": 0.01, "pool_order": "fixed"},
+    "collection": {"shaping": "distance", "shaping_coef": 0.01, "pool_order": "fixed",
+                   "collision_penalty": 1.0},
 }
 
 

@@ -61,7 +61,7 @@ empty):
   edge of its nearest non-empty pool c(i);
 * ``shaping="distance"`` (the original): S = -mean_i |x_i - c(i)| (the centre distance).
 
-Defaults: +``mine_reward`` (1) per unit mined, -``collision_penalty`` (1) per unordered agent
+Defaults: +``mine_reward`` (1) per unit mined, -``collision_penalty`` (30) per unordered agent
 pair with centre distance < 2 * agent_radius (counted once per pair), -``obstacle_penalty`` (1)
 per overlapping agent, ``shaping_coef`` 1. Each agent's share (``info["agent_reward"]``): its
 own mined units, half of each of its pairs' costs, its own obstacle penalty and its own shaping
@@ -133,7 +133,9 @@ class CollectionConfig(WorldConfig):
     agent_radius: float = 1.0
     mine_rate: float = 1.0               # units an agent removes per step from a non-empty pool
     mine_reward: float = 1.0             # team reward per unit mined
-    collision_penalty: float = 1.0       # per overlapping agent pair per step
+    # per overlapping agent pair per step: dearer than the unit a crowded pool's extra agent mines
+    # (at 1, the original weight, crowding paid; docs/tasks.md)
+    collision_penalty: float = 30.0
     # plus this times the pair's overlap depth max(0, 2 r - d) / (2 r) (0 at contact, 1 when
     # coincident), so the penalty also says how far apart to move (docs/tasks.md)
     collision_depth: float = 0.0

@@ -18,7 +18,8 @@ its bounds ``log_std_min`` (-3.0) and ``log_std_max`` (-0.5), ``obs_transform`` 
 "linear"), ``obs_scale`` (1.0; the trainer sets 1 / arena_size for "linear") and ``mean_bound``
 ("tanh" maps the mean radially into the unit ball, ``api.bound_mean``; "none") besides its own
 fields (:func:`defaults` lists them; ``pair_term``, "none" or "radial", adds
-``nets.mlp.RadialPairs`` to the mean of every method but hpn). Unknown methods, unknown fields
+``nets.mlp.RadialPairs`` to the mean of every method but hpn; the trainer's default on Collection,
+``train.config.TASK_NET_DEFAULTS``). Unknown methods, unknown fields
 and invalid values raise ``ValueError`` naming the field and the allowed values, before
 anything is traced.
 ``make_critic(**config)`` builds the centralised MAPPO critic shared by every method.
@@ -111,8 +112,9 @@ def defaults(method: str) -> dict:
 # files carry a ``format``; loading one of an older format first fills the defaults it was saved
 # under. Format 1 -> 2: HEPN's and EPN's ``edge_width`` default went from 32 to 16. Format 2 -> 3:
 # every method's log-std got bounds and a smaller initial value ("*": every method). Format 3 -> 4:
-# the log-radial observation map. Format 4 -> 5: the policy mean bounded radially.
-NET_FORMAT = 5
+# the log-radial observation map. Format 4 -> 5: the policy mean bounded radially. Format 5 -> 6:
+# Collection's defaults (a dearer collision, the radial pair term; ``train.config.TASK_DEFAULTS``).
+NET_FORMAT = 6
 LEGACY_DEFAULTS = {1: {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}},
                    2: {"*": {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0,
                          "obs_scale": 1.0}},

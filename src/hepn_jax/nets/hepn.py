@@ -22,7 +22,8 @@ Choices made where the paper and spec are silent (all config values):
   world-unit observations. The norms fed to phi_o go through log1p when ``log_invariants``.
 * An agent without neighbours has x_hat = 0 (no relative information).
 * The action a_i moves agent i only along the M columns of x_i,map - x_i^(0) (Eq. 17), so it
-  cannot push away from one close neighbour; ``pair_term="radial"`` (off by default) adds
+  cannot push away from one close neighbour; ``pair_term="radial"`` (off by default; the
+  trainer's default on Collection) adds
   sum_j w(|r_ij|) r_ij / |r_ij| over the flat observation's k nearest neighbours, w a small MLP
   of the distance (``nets.mlp.RadialPairs``; equivariant, docs/hepn.md "Learning from a teacher").
 * phi_o is Linear(head_hidden) -> act -> Linear(M); its output kernel is orthogonal with gain

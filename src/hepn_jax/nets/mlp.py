@@ -14,8 +14,9 @@ saved forward values measured 1.1x or less on the whole MAPPO update: docs/bench
 sum_j w(|r_j|) r_j / |r_j| over the k nearest valid neighbours' relative positions r_j, with w a
 small MLP of the (transformed) distance, the form of the EGN layer's coordinate update. A plain
 MLP cannot fit the push-off from close neighbours that avoids collisions on Collection, fed the
-neighbours as flat coordinates (docs/hepn.md, "Collection's push-off"); ``"none"`` (the default)
-is the reference MLP.
+neighbours as flat coordinates (docs/hepn.md, "Collection's push-off"); ``"none"`` (the network
+default) is the reference MLP. The trainer turns the term on for Collection unless the config
+sets it (``train.config.TASK_NET_DEFAULTS``).
 
 The flat observation's length depends on the neighbour table size k = min(N - 1, 10), so an MLP
 trained at one N applies at another only when k is the same (N >= 11 everywhere).

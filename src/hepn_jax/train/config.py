@@ -264,6 +264,40 @@ def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | 
         json.dump(payload, f, indent=2, sort_keys=True)
 
 
+# Network defaults that depend on the task, filled in by ``trainer.resolve`` where the config
+# leaves them out, for the methods that have the field: on Collection the radial pair term, without
+# which no network pushed off one close neighbour (docs/tasks.md, "Collisions").
+TASK_NET_DEFAULTS = {"collection": {"pair_term": "radial"}}
+# Task defaults that changed with a file format: format -> task -> the env and net values that
+# files of that format and older were saved under (5 -> 6: Collection's collision penalty 1 -> 30
+# and its pair term).
+LEGACY_TASK_DEFAULTS = {5: {"collection": {"env": {"collision_penalty": 1.0},
+                                           "net": {"pair_term": "none"}}}}
+
+
+def _own_fields(method: str, net: dict) -> dict:
+    from hepn_jax import nets
+    fields = nets.defaults(method)
+    return {k: v for k, v in net.items() if k in fields}
+
+
+def task_net_defaults(task: str, method: str) -> dict:
+    """The network defaults of ``task`` that ``method`` has (:data:`TASK_NET_DEFAULTS`)."""
+    return _own_fields(method, TASK_NET_DEFAULTS.get(task, {}))
+
+
+def legacy_task_defaults(task: str, method: str, file_format: int) -> dict:
+    """{"env": ..., "net": ...}: the task defaults a file of ``file_format`` was saved under, where
+    they have changed since (:data:`LEGACY_TASK_DEFAULTS`; empty for a current file)."""
+    from hepn_jax import nets
+    out = {"env": {}, "net": {}}
+    for fmt in range(int(file_format), nets.NET_FORMAT):
+        changed = LEGACY_TASK_DEFAULTS.get(fmt, {}).get(task, {})
+        out["env"].update(changed.get("env", {}))
+        out["net"].update(_own_fields(method, changed.get("net", {})))
+    return out
+
+
 # TrainConfig fields newer than some saved files, with the value that reproduces those files.
 ADDED_FIELDS = {"log_std_end": None, "teacher": "none", "teacher_schedule": "constant"}
 # HParams fields newer than some saved files, likewise
@@ -274,8 +308,9 @@ def upgrade_config(saved: dict, file_format: int) -> dict:
     """A saved config dict of an older ``format`` with the settings it was trained under filled
     in: the network defaults of that format (:func:`hepn_jax.nets.legacy_defaults`) and, before
     format 3, team credit, no noisy evaluation, unscaled critic inputs, a constant learning rate
-    and the original task rules (``envs.ORIGINAL_RULES``), before format 4 linear critic inputs;
-    fields added to ``TrainConfig`` since
+    and the original task rules (``envs.ORIGINAL_RULES``), before format 4 linear critic inputs,
+    the task defaults of its format (:func:`legacy_task_defaults`); fields added to
+    ``TrainConfig`` since
     (``ADDED_FIELDS``) take the value that behaves as before they existed."""
     saved = dict(saved)
     if file_format < 3:
@@ -291,6 +326,9 @@ def upgrade_config(saved: dict, file_format: int) -> dict:
         from hepn_jax import nets
         saved["net"] = nets.with_legacy_defaults(saved["method"], saved.get("net", {}),
                                                  file_format)
+        legacy = legacy_task_defaults(saved.get("task", "rendezvous"), saved["method"], file_format)
+        for part in (p for p in ("env", "net") if legacy[p]):
+            saved[part] = {**legacy[part], **saved.get(part, {})}
         for key, value in ADDED_FIELDS.items():
             saved.setdefault(key, value)
     return saved

@@ -36,9 +36,12 @@ class Actor:
     """A loaded policy: ``act(obs)`` -> mean actions; ``make_env()`` builds its task."""
 
     def __init__(self, spec: dict, params):
-        self.spec = spec
+        from hepn_jax.train.config import legacy_task_defaults
+        legacy = legacy_task_defaults(spec["task"], spec["method"], spec.get("format", 1))
+        self.spec = {**spec, "env": {**legacy["env"], **spec["env"]}}
         self.params = jax.tree.map(jnp.asarray, params)
-        net = nets.with_legacy_defaults(spec["method"], spec["net"], spec.get("format", 1))
+        net = {**legacy["net"], **nets.with_legacy_defaults(spec["method"], spec["net"],
+                                                            spec.get("format", 1))}
         self.policy = nets.make(spec["method"], **net)
         one = lambda p, o: self.policy.mean(p, o)[0]
         self._one = jax.jit(one)

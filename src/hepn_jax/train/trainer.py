@@ -384,9 +384,13 @@ def resolve(config: TrainConfig) -> TrainConfig:
     ``obs_transform`` (default ``nets.OBS_TRANSFORM``) and ``obs_scale`` written out, the scale
     1 / arena_size for ``"linear"`` and 1 (one world unit) for ``"log"`` unless the config sets
     it, so world-unit vectors enter every network at O(1) (the same map for every vector keeps
-    the symmetry; nets.api.scale_obs)."""
+    the symmetry; nets.api.scale_obs); the actor gets the task's network defaults that the config
+    leaves out (``config.TASK_NET_DEFAULTS``: Collection's radial pair term)."""
     from hepn_jax.nets import OBS_TRANSFORM
+    from hepn_jax.train.config import task_net_defaults
     config = config.validate()
+    config = dataclasses.replace(
+        config, net={**task_net_defaults(config.task, config.method), **config.net})
     size = float(build_env(config).config.arena_size)
     for part in ("net", "critic"):
         cfg = getattr(config, part)
