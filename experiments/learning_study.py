@@ -398,7 +398,9 @@ def _fmt(v):
 STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous defaults
     "defaults": "the defaults (Collection: a collision penalty of 30 and the radial pair term; "
                 "seeds from 1, counted in the table), 320k env steps",
-    "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`), the paper's budgets",
+    "collision": "those Collection defaults for longer (the MLP, seed 0, 960k env steps)",
+    "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`; Collection before "
+             "its collision penalty of 30 and pair term), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
                      "(`teacher`, `teacher_coef=1`; seeds from 1, counted in the table)",
     "pairs": "PPO alone with the radial pair term (`pair_term=\"radial\"`) and without it "

@@ -30,8 +30,9 @@ Actor (parameters ``actor/*``)
     the parents' CONTINUOUS (unsquashed) actions at their agent slots, zeros elsewhere (the
     original uses the parents' one-hot actions). Its size grows with N, so GCS parameters are tied
     to the agent count (GCS is not among the N-transferable graph networks).
-  * ``pair_term="radial"`` (off by default; the trainer's default on Collection) adds the radial pair term of ``nets.mlp`` on the
-    agent's neighbour block to its mean (it does not depend on the parents' actions).
+  * ``pair_term="radial"`` (off by default; the trainer's default on Collection) adds the radial
+    pair term of ``nets.mlp`` on the agent's neighbour block to its mean (it does not depend on
+    the parents' actions).
   * ``sample``: agents act sequentially in the sampled topological order with ``lax.scan``; each
     step draws a_j = mu_j(parents' sampled actions) + std * eps. ``extras`` = {'order': int32 (N,)
     the sampled order, 'edges': bool (N, N) the sampled DAG, edges[i, j] = i is a parent of j}.

@@ -16,8 +16,8 @@ Choices where the spec is silent:
   plus the k-nearest-neighbour table), whose size changes with k = min(N - 1, 10).
 * The input is LayerNorm-ed per agent (MAPPO input normalisation), ReLU non-linearity, width 64,
   no neighbour sampling (the full neighbourhood; N is small), no self-loop beyond the concat.
-* ``pair_term="radial"`` (off by default; the trainer's default on Collection) adds the radial pair term of ``nets.mlp`` on the flat
-  observation's neighbour block to the mean.
+* ``pair_term="radial"`` (off by default; the trainer's default on Collection) adds the radial
+  pair term of ``nets.mlp`` on the flat observation's neighbour block to the mean.
 Every operation is per agent or a masked sum over the adjacency, so the network is
 permutation-equivariant; acting on raw coordinates, it is not rotation-equivariant.
 """
