@@ -41,6 +41,10 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   deterministic return over Pursuit and Collection; a tie goes to the smaller coefficient),
   then, outside the selection, the seed-0 ``PROBES``; ``teacher-grid`` gives every method in
   ``--methods`` that grid on seed 0, with the settings of its reported runs.
+* ``defaults``: today's defaults at ``TEACHER_STEPS`` (on Collection, since 2026-12-24, a
+  collision penalty of 30 and the radial pair term; the Collection runs of every other stage
+  keep 1 and no term, ``CURRENT_COLLECTION``); ``collision``: the seed-0 ``COLLISION_PROBES``
+  of those Collection defaults.
 """
 from __future__ import annotations
 
@@ -310,6 +314,20 @@ PROBES = [
 ]
 
 
+# ``collision``: the MLP on seed 0 with Collection's defaults for longer, and with two schedules
+# that might settle the final policy's spacing (tag, env steps, TrainConfig overrides)
+COLLISION_PROBES = [
+    ("-penalty30-960k", 960_000, {**PAIRS, "env": {"collision_penalty": 30.0}}),
+    ("-lrlinear", TEACHER_STEPS, {"lr_schedule": "linear"}),
+    ("-stdend2", TEACHER_STEPS, {"log_std_end": -2.0}),
+]
+
+
+def collision():
+    for tag, steps, overrides in COLLISION_PROBES:
+        run_one("collision", "collection", "mlp", 0, steps, tag=tag, **overrides)
+
+
 def teacher_select(tasks):
     for task in tasks:
         for coef in TEACHER_GRID:
@@ -398,7 +416,8 @@ def _fmt(v):
 STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous defaults
     "defaults": "the defaults (Collection: a collision penalty of 30 and the radial pair term; "
                 "seeds from 1, counted in the table), 320k env steps",
-    "collision": "those Collection defaults for longer (the MLP, seed 0, 960k env steps)",
+    "collision": "those Collection defaults on the MLP, seed 0: for longer, and with the learning "
+                 "rate falling to 0 (`-lrlinear`) or the log-std cap to -2 (`-stdend2`)",
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`; Collection before "
              "its collision penalty of 30 and pair term), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
@@ -690,7 +709,7 @@ def _time_to_target(stage, runs, task):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", *COMPARE_STAGES, "teacher-select",
-                                      "teacher-grid", "report"])
+                                      "teacher-grid", "collision", "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -709,6 +728,8 @@ def main():
         teacher_select(a.tasks)
     elif a.stage == "teacher-grid":
         teacher_grid(a.methods, a.tasks)
+    elif a.stage == "collision":
+        collision()
     elif a.stage in COMPARE_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
