@@ -69,7 +69,7 @@ def _net(method):
 
 # the stages whose Collection runs have today's Collection defaults (a collision penalty of 30,
 # the radial pair term); the others keep the defaults they were trained with
-CURRENT_COLLECTION = ("collision", "defaults")
+CURRENT_COLLECTION = ("collision", "defaults", "margin")
 
 
 def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides):
@@ -264,11 +264,15 @@ def tune(methods, lrs, steps):
 PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's budgets
 # the stages that train methods x tasks x seeds through :func:`compare`
 COMPARE_STAGES = ("compare", "teacher", "teacher-budget", "teacher-bound", "teacher-pairs",
-                  "pairs", "teacher-obsring", "defaults") + PAPER_STAGES
+                  "pairs", "teacher-obsring", "defaults", "margin") + PAPER_STAGES
 # TrainConfig and HParams overrides that keep each stage's runs what they were when the defaults
 # moved on: the mean bound became the default on 2026-12-23, the KL early stop on 2026-12-22
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
 PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the radial pair term
+# ``margin``: Collection's collision penalty charged within 0.5 of contact (chosen on seed 0
+# from COLLISION_PROBES: the clearance whose mean actions mined the most over the last 5
+# evaluations among those colliding no more than the controller)
+MARGIN = {"env": {"collision_margin": 0.5}}
 STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS, "pairs": PAIRS,
                    "teacher-obsring": {**BOUND, "env": RING_OBS},
                    "budget-kl": UNBOUNDED,
@@ -320,6 +324,9 @@ COLLISION_PROBES = [
     ("-penalty30-960k", 960_000, {**PAIRS, "env": {"collision_penalty": 30.0}}),
     ("-lrlinear", TEACHER_STEPS, {"lr_schedule": "linear"}),
     ("-stdend2", TEACHER_STEPS, {"log_std_end": -2.0}),
+    # the penalty charged within a clearance m beyond contact (``collision_margin``)
+    ("-margin0.5", TEACHER_STEPS, {"env": {"collision_margin": 0.5}}),
+    ("-margin1", TEACHER_STEPS, {"env": {"collision_margin": 1.0}}),
 ]
 
 
@@ -376,6 +383,10 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                 if stage == "defaults":   # today's defaults, the budget of the stages above
                     run_one(stage, task, method, seed, steps or TEACHER_STEPS)
                     continue
+                if stage == "margin":     # those with Collection's penalty asking for clearance
+                    run_one(stage, task, method, seed, steps or TEACHER_STEPS,
+                            **(MARGIN if task == "collection" else {}))
+                    continue
                 if stage.startswith("teacher"):
                     budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
                     run_one(stage, task, method, seed, steps or budget,
@@ -416,8 +427,11 @@ def _fmt(v):
 STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous defaults
     "defaults": "the defaults (Collection: a collision penalty of 30 and the radial pair term; "
                 "seeds from 1, counted in the table), 320k env steps",
-    "collision": "those Collection defaults on the MLP, seed 0: for longer, and with the learning "
-                 "rate falling to 0 (`-lrlinear`) or the log-std cap to -2 (`-stdend2`)",
+    "collision": "those Collection defaults on the MLP, seed 0: for longer, with the learning "
+                 "rate falling to 0 (`-lrlinear`) or the log-std cap to -2 (`-stdend2`), and "
+                 "with the penalty charged within a clearance m of contact (`-marginm`)",
+    "margin": "the defaults with Collection's collision penalty charged within 0.5 of contact "
+              "(`collision_margin=0.5`; seeds from 1, counted in the table), 320k env steps",
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`; Collection before "
              "its collision penalty of 30 and pair term), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "

@@ -17,6 +17,8 @@ CONFIGS = {
     # tiny pools empty within the rollout; N > 16 takes the top_k neighbour path
     "square": dict(num_agents=18, arena="square", pool_capacity=6.0, comm_radius=30.0,
                    collision_penalty=0.5, collision_depth=1.5),
+    # the penalty asks for a clearance of 1.5 beyond contact
+    "margin": dict(num_agents=8, collision_margin=1.5, comm_radius=30.0),
 }
 
 
@@ -50,10 +52,12 @@ def np_reward(old, new, c):
         own_shaping = edge(nearest(np.asarray(old.pos, np.float64))) - edge(nearest(pos))
     else:
         own_shaping = -nearest(pos) / c.num_agents
-    cost = lambda d: c.collision_penalty + c.collision_depth * (1 - d / (2 * c.agent_radius))
+    cost = lambda d: (c.collision_penalty
+                      + c.collision_depth * max(0.0, 1 - d / (2 * c.agent_radius)))
+    penalised = lambda d: d < 2 * c.agent_radius + c.collision_margin
     paid = sum(cost(np.linalg.norm(pos[i] - pos[j]))
                for i, j in itertools.combinations(range(c.num_agents), 2)
-               if np.linalg.norm(pos[i] - pos[j]) < 2 * c.agent_radius)
+               if penalised(np.linalg.norm(pos[i] - pos[j])))
     reward = mined - paid - hits + c.shaping_coef * own_shaping.sum()
     # each agent's share: what it mined, half of each of its collisions, its own obstacle hit
     # and its own shaping term
@@ -64,7 +68,7 @@ def np_reward(old, new, c):
         for i in inside:
             agent[i] += min(len(inside) * c.mine_rate, rem[k]) / len(inside)
     for i, j in itertools.combinations(range(c.num_agents), 2):
-        if np.linalg.norm(pos[i] - pos[j]) < 2 * c.agent_radius:
+        if penalised(np.linalg.norm(pos[i] - pos[j])):
             agent[i] -= 0.5 * cost(np.linalg.norm(pos[i] - pos[j]))
             agent[j] -= 0.5 * cost(np.linalg.norm(pos[i] - pos[j]))
     for i, p in enumerate(pos):
@@ -194,6 +198,25 @@ def test_lone_agent_mines_min_of_rate_and_remaining():
         np.testing.assert_allclose(float(s1.reward), want["reward"], rtol=1e-5)
 
 
+def test_margin_charges_a_close_pair_that_does_not_touch():
+    """Two agents 2 r_a + 1 apart in a pool, the others far apart: a margin of 1.5 charges that
+    pair once, which the contact metric does not count; without the margin nothing is charged."""
+    rewards = {}
+    for margin in (0.0, 1.5):
+        env = Collection(num_agents=4, num_obstacles=0, collision_margin=margin)
+        c = env.config
+        state = jax.jit(env.reset)(jax.random.PRNGKey(2))
+        w = state.pipeline_state
+        pos = jnp.stack([w.pools[0], w.pools[0] + jnp.array([3.0, 0.0]), w.pools[1], w.pools[2]])
+        s0 = state.replace(pipeline_state=w.replace(pos=pos, vel=jnp.zeros_like(pos)))
+        s1 = jax.jit(env.step)(s0, jnp.zeros((c.num_agents, 2)))
+        want = np_reward(s0.pipeline_state, s1.pipeline_state, c)
+        np.testing.assert_allclose(float(s1.reward), want["reward"], rtol=1e-5)
+        assert float(s1.metrics["agent_collisions"]) == 0.0
+        rewards[margin] = float(s1.reward)
+    assert rewards[0.0] - rewards[1.5] == pytest.approx(c.collision_penalty, rel=1e-5)
+
+
 @pytest.mark.parametrize("arena", ["disk", "square"])
 def test_placement_inside_and_without_overlap(arena):
     env = Collection(num_agents=4, arena=arena)
@@ -218,7 +241,8 @@ def test_invalid_config_names_the_field():
         Collection(arena="torus")
     for field, value in [("num_obstacles", -1), ("pool_capacity", 0.0), ("agent_radius", 0.0),
                          ("shaping_coef", -0.1), ("shaping", "potential"), ("placement_candidates", 0),
-                         ("placement_max_fill", 1.0), ("obstacle_distance_unit", "km")]:
+                         ("placement_max_fill", 1.0), ("obstacle_distance_unit", "km"),
+                         ("collision_margin", -0.5)]:
         with pytest.raises(ValueError, match=field):
             Collection(**{field: value})
     Collection(num_pools=6, num_obstacles=0)                           # dense but feasible

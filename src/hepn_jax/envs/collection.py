@@ -47,10 +47,13 @@ The team reward, everything after the move and this step's mining (m_k above, r_
 centre distance < agent_radius + obstacle_radius)::
 
     r = mine_reward * sum_k m_k
-        - sum_{i<j, d_ij < 2 r_a} (collision_penalty + collision_depth * (1 - d_ij / (2 r_a)))
+        - sum_{i<j, d_ij < 2 r_a + m} (collision_penalty + collision_depth * max(0, 1 - d_ij / (2 r_a)))
         - obstacle_penalty * #{i : O_i}
         + shaping_coef * S
 
+m = ``collision_margin`` (0 by default): a pair closer than 2 r_a + m pays the collision penalty
+before it touches, so the penalty asks for a clearance between agents; the ``agent_collisions``
+metric still counts pairs in contact (d_ij < 2 r_a) only.
 ``collision_depth`` is optional (0 by default): the pair's overlap depth max(0, 2 r_a - d) /
 (2 r_a), 0 at contact and 1 when coincident. The shaping S uses each agent's nearest pool c(i)
 among those non-empty after this step's mining (the nearest pool of all once every pool is
@@ -139,6 +142,9 @@ class CollectionConfig(WorldConfig):
     # plus this times the pair's overlap depth max(0, 2 r - d) / (2 r) (0 at contact, 1 when
     # coincident), so the penalty also says how far apart to move (docs/tasks.md)
     collision_depth: float = 0.0
+    # world units of clearance the collision penalty asks for: a pair closer than
+    # 2 * agent_radius + collision_margin pays it (the metric still counts contacts only)
+    collision_margin: float = 0.0
     obstacle_penalty: float = 1.0        # per agent overlapping an obstacle per step
     # "progress": +shaping_coef per unit each agent moved towards the edge of its nearest
     # non-empty pool this step, summed over agents (at most ~1 per agent and step, the scale of
@@ -176,7 +182,8 @@ class CollectionConfig(WorldConfig):
                      "mine_rate"):
             if not getattr(self, name) > 0:
                 _fail(name, getattr(self, name), "a number > 0")
-        for name in ("mine_reward", "collision_penalty", "collision_depth", "obstacle_penalty",
+        for name in ("mine_reward", "collision_penalty", "collision_depth", "collision_margin",
+                     "obstacle_penalty",
                      "shaping_coef",
                      "placement_gap"):
             if not getattr(self, name) >= 0:
@@ -305,7 +312,8 @@ class Collection(SwarmEnv):
     def _step_world(self, world: CollectionWorld, action: jax.Array):
         # Reward (module docstring, "Reward"), after the move and this step's mining:
         #   r = mine_reward * sum_k mined_k
-        #       - sum_{i<j, d_ij < 2 r_a} (collision_penalty + collision_depth * (1 - d_ij / (2 r_a)))
+        #       - sum_{i<j, d_ij < 2 r_a + margin}
+        #             (collision_penalty + collision_depth * max(0, 1 - d_ij / (2 r_a)))
         #       - obstacle_penalty * (agents overlapping an obstacle)
         #       + shaping_coef * S,  S = sum_i (gap_i(before) - gap_i(after))   ("progress")
         #                            S = -mean_i d_near_i                        ("distance")
@@ -323,9 +331,11 @@ class Collection(SwarmEnv):
         remaining = jnp.maximum(world.remaining - mined, 0.0)
         moved = moved.replace(remaining=remaining)
         _, dist = geo.pairwise(pos, c.arena, c.arena_size)
-        close = (dist < 2.0 * c.agent_radius) & ~jnp.eye(c.num_agents, dtype=bool)
+        others = ~jnp.eye(c.num_agents, dtype=bool)
+        close = (dist < 2.0 * c.agent_radius) & others                     # in contact
+        near = (dist < 2.0 * c.agent_radius + c.collision_margin) & others  # penalised
         depth = jnp.where(close, 1.0 - dist / (2.0 * c.agent_radius), 0.0)   # (N, N) in [0, 1]
-        pair_cost = c.collision_penalty * close.astype(jnp.float32) + c.collision_depth * depth
+        pair_cost = c.collision_penalty * near.astype(jnp.float32) + c.collision_depth * depth
         pairs = 0.5 * jnp.sum(close.astype(jnp.float32))
         own_pairs = 0.5 * jnp.sum(pair_cost, axis=1)                    # half of each pair
         _, _, hit = self._obstacle_geometry(moved)
