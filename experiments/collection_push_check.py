@@ -48,7 +48,7 @@ def trained_actor():
     if not os.path.exists(os.path.join(folder, "actor.json")):
         config = TrainConfig(task="collection", method="mlp", num_agents=10, total_steps=320_000,
                              eval_every=40, checkpoint_every=10_000, eval_envs=32,
-                             teacher="scripted", env={"collision_penalty": 1.0},
+                             teacher="scripted", env={"collision_penalty": 1.0, "collision_margin": 0.0},
                              net={"mean_bound": "none", "pair_term": "none"})
         runner = Runner(config, [(1, HParams(teacher_coef=1.0))], os.path.join(OUT, "run"),
                         resume=False, progress=False)

@@ -42,9 +42,10 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   then, outside the selection, the seed-0 ``PROBES``; ``teacher-grid`` gives every method in
   ``--methods`` that grid on seed 0, with the settings of its reported runs.
 * ``defaults``: today's defaults at ``TEACHER_STEPS`` (on Collection, since 2026-12-24, a
-  collision penalty of 30 and the radial pair term; the Collection runs of every other stage
-  keep 1 and no term, ``CURRENT_COLLECTION``); ``collision``: the seed-0 ``COLLISION_PROBES``
-  of those Collection defaults.
+  collision penalty of 30 and the radial pair term, no collision margin; the Collection runs of
+  every other stage keep 1 and no term, ``COLLECTION_FORMAT``); ``collision``: the seed-0
+  ``COLLISION_PROBES`` of those Collection defaults, which chose the collision margin;
+  ``margin``: the defaults with it (0.5, the default since).
 """
 from __future__ import annotations
 
@@ -67,9 +68,10 @@ def _net(method):
     return {"num_clusters": 3} if method in ("hepn", "hpn") else {}
 
 
-# the stages whose Collection runs have today's Collection defaults (a collision penalty of 30,
-# the radial pair term); the others keep the defaults they were trained with
-CURRENT_COLLECTION = ("collision", "defaults", "margin")
+# the file format of the Collection defaults each stage trained under: 6 (since 2026-12-24: a
+# collision penalty of 30, the radial pair term) and 7 (a collision margin of 0.5); every other
+# stage keeps format 5's (train.config.LEGACY_TASK_DEFAULTS)
+COLLECTION_FORMAT = {"collision": 6, "defaults": 6, "margin": 7}
 
 
 def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides):
@@ -85,9 +87,9 @@ def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides)
         with open(done) as f:
             return json.load(f)
     overrides = dict(overrides)
-    if task == "collection" and stage not in CURRENT_COLLECTION:   # trained before 2026-12-24
+    if task == "collection":          # the Collection defaults the stage was trained under
         from hepn_jax.train.config import legacy_task_defaults
-        old = legacy_task_defaults(task, method, 5)
+        old = legacy_task_defaults(task, method, COLLECTION_FORMAT.get(stage, 5))
         overrides.update({part: {**old[part], **overrides.get(part, {})} for part in old})
     fields = {"eval_every": 40, "checkpoint_every": 400, "eval_envs": 32, **overrides,
               "net": {**_net(method), **overrides.get("net", {})}}

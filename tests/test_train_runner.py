@@ -148,7 +148,7 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     from hepn_jax.train import export
     from hepn_jax.train.config import load_json, save_json
     from hepn_jax.train.runner import upgrade_meta
-    assert nets.defaults("hepn")["edge_width"] == 16 and nets.NET_FORMAT == 6
+    assert nets.defaults("hepn")["edge_width"] == 16 and nets.NET_FORMAT == 7
     fmt2 = {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0, "obs_scale": 1.0,
             "obs_transform": "linear", "mean_bound": "none"}
     cfg = dataclasses.replace(TINY, method="hepn", net={"x_scale": 0.02, "num_clusters": 2})
@@ -198,7 +198,7 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     folder = export.export_actor(str(tmp_path / "actor"), cfg, params)
     with open(os.path.join(folder, "actor.json")) as f:
         spec = json.load(f)
-    assert spec["format"] == 6
+    assert spec["format"] == nets.NET_FORMAT
     spec["format"] = 1
     with open(os.path.join(folder, "actor.json"), "w") as f:
         json.dump(spec, f)
@@ -229,16 +229,18 @@ def test_files_of_an_older_format_load_with_the_defaults_they_were_saved_under(t
     assert upgrade_meta({**mlp_meta, "hparams": [saved]})["hparams"] == [full]
 
 
-def test_collection_files_of_format_5_keep_the_collision_penalty_and_no_pair_term(tmp_path):
+def test_older_collection_files_keep_their_collision_rules_and_no_pair_term(tmp_path):
     """Format 6 made Collection's collision dearer (1 -> 30) and gave every network but HPN's
-    the radial pair term on it: a format-5 config, checkpoint or actor keeps what it trained with,
-    a current one resolves to the new defaults, and a config that sets them keeps its own."""
+    the radial pair term on it, format 7 a collision margin (0 -> 0.5): a config, checkpoint or
+    actor of format 5 or 6 keeps what it trained with, a current one resolves to the new
+    defaults, and a config that sets them keeps its own."""
     from hepn_jax.envs import make as make_env
     from hepn_jax.train import export
     from hepn_jax.train.config import load_json, save_json
     from hepn_jax.train.runner import upgrade_meta
     from hepn_jax.train.trainer import resolve
     assert make_env("collection").config.collision_penalty == 30.0
+    assert make_env("collection").config.collision_margin == 0.5
     cfg = dataclasses.replace(TINY, task="collection", method="mlp", num_agents=3)
     assert resolve(cfg).net["pair_term"] == "radial" and resolve(cfg).env == {}
     hpn = dataclasses.replace(cfg, method="hpn", net={"num_clusters": 2})
@@ -255,10 +257,17 @@ def test_collection_files_of_format_5_keep_the_collision_penalty_and_no_pair_ter
     with open(path, "w") as f:
         json.dump(payload, f)
     old = load_json(path)[0]
-    assert old.env == {"collision_penalty": 1.0} and old.net == {"pair_term": "none"}
+    original = {"collision_penalty": 1.0, "collision_margin": 0.0}
+    assert old.env == original and old.net == {"pair_term": "none"}
     assert resolve(old).net["pair_term"] == "none"
+    payload["format"] = 6
+    with open(path, "w") as f:
+        json.dump(payload, f)
+    six = load_json(path)[0]
+    assert six.env == {"collision_margin": 0.0} and six.net == cfg.net
+    assert resolve(six).net["pair_term"] == "radial"
     meta = {"config_shapes": {"task": "collection", "method": "hpn", "net": {}}, "format": 5}
-    assert upgrade_meta(meta)["config_shapes"]["env"] == {"collision_penalty": 1.0}
+    assert upgrade_meta(meta)["config_shapes"]["env"] == original
     assert upgrade_meta(meta)["config_shapes"]["net"] == {}         # HPN has no pair term
     policy = export.nets.make("mlp")
     params = jax.jit(policy.init)(jax.random.PRNGKey(0),
@@ -270,7 +279,8 @@ def test_collection_files_of_format_5_keep_the_collision_penalty_and_no_pair_ter
     spec["format"] = 5
     with open(os.path.join(folder, "actor.json"), "w") as f:
         json.dump(spec, f)
-    assert export.load_actor(folder).make_env().config.collision_penalty == 1.0
+    env = export.load_actor(folder).make_env().config
+    assert env.collision_penalty == 1.0 and env.collision_margin == 0.0
 
 
 def test_sweep_in_pinned_processes_equals_the_single_process_sweep(tmp_path):

@@ -31,7 +31,7 @@ ORIGINAL_RULES = {
     "rendezvous": {},
     "pursuit": {"reward": "nearest", "evader_visibility": "local", "distance_unit": "world"},
     "collection": {"shaping": "distance", "shaping_coef": 0.01, "pool_order": "fixed",
-                   "collision_penalty": 1.0},
+                   "collision_penalty": 1.0, "collision_margin": 0.0},
 }
 
 

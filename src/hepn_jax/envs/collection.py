@@ -51,9 +51,9 @@ centre distance < agent_radius + obstacle_radius)::
         - obstacle_penalty * #{i : O_i}
         + shaping_coef * S
 
-m = ``collision_margin`` (0 by default): a pair closer than 2 r_a + m pays the collision penalty
-before it touches, so the penalty asks for a clearance between agents; the ``agent_collisions``
-metric still counts pairs in contact (d_ij < 2 r_a) only.
+m = ``collision_margin`` (0.5 by default; 0 in the original rules): a pair closer than 2 r_a + m
+pays the collision penalty before it touches, so the penalty asks for a clearance between
+agents; the ``agent_collisions`` metric still counts pairs in contact (d_ij < 2 r_a) only.
 ``collision_depth`` is optional (0 by default): the pair's overlap depth max(0, 2 r_a - d) /
 (2 r_a), 0 at contact and 1 when coincident. The shaping S uses each agent's nearest pool c(i)
 among those non-empty after this step's mining (the nearest pool of all once every pool is
@@ -65,7 +65,7 @@ empty):
 * ``shaping="distance"`` (the original): S = -mean_i |x_i - c(i)| (the centre distance).
 
 Defaults: +``mine_reward`` (1) per unit mined, -``collision_penalty`` (30) per unordered agent
-pair with centre distance < 2 * agent_radius (counted once per pair), -``obstacle_penalty`` (1)
+pair with centre distance < 2 * agent_radius + ``collision_margin`` (0.5; counted once per pair), -``obstacle_penalty`` (1)
 per overlapping agent, ``shaping_coef`` 1. Each agent's share (``info["agent_reward"]``): its
 own mined units, half of each of its pairs' costs, its own obstacle penalty and its own shaping
 term.
@@ -143,8 +143,9 @@ class CollectionConfig(WorldConfig):
     # coincident), so the penalty also says how far apart to move (docs/tasks.md)
     collision_depth: float = 0.0
     # world units of clearance the collision penalty asks for: a pair closer than
-    # 2 * agent_radius + collision_margin pays it (the metric still counts contacts only)
-    collision_margin: float = 0.0
+    # 2 * agent_radius + collision_margin pays it (the metric still counts contacts only; at 0,
+    # the original rule, the learnt mean actions collided 2.5-14x as often as the controller)
+    collision_margin: float = 0.5
     obstacle_penalty: float = 1.0        # per agent overlapping an obstacle per step
     # "progress": +shaping_coef per unit each agent moved towards the edge of its nearest
     # non-empty pool this step, summed over agents (at most ~1 per agent and step, the scale of

@@ -114,8 +114,8 @@ def defaults(method: str) -> dict:
 # every method's log-std got bounds and a smaller initial value ("*": every method). Format 3 -> 4:
 # the log-radial observation map. Format 4 -> 5: the policy mean bounded radially. Format 5 -> 6:
 # Collection's defaults (a dearer collision, the radial pair term;
-# ``train.config.LEGACY_TASK_DEFAULTS``).
-NET_FORMAT = 6
+# ``train.config.LEGACY_TASK_DEFAULTS``). Format 6 -> 7: Collection's collision margin 0 -> 0.5.
+NET_FORMAT = 7
 LEGACY_DEFAULTS = {1: {"hepn": {"edge_width": 32}, "epn": {"edge_width": 32}},
                    2: {"*": {"init_log_std": -0.5, "log_std_min": -20.0, "log_std_max": 2.0,
                          "obs_scale": 1.0}},

@@ -270,9 +270,10 @@ def save_json(path, config: TrainConfig, hparams: HParams | list, extra: dict | 
 TASK_NET_DEFAULTS = {"collection": {"pair_term": "radial"}}
 # Task defaults that changed with a file format: format -> task -> the env and net values that
 # files of that format and older were saved under (5 -> 6: Collection's collision penalty 1 -> 30
-# and its pair term).
+# and its pair term; 6 -> 7: its collision margin 0 -> 0.5).
 LEGACY_TASK_DEFAULTS = {5: {"collection": {"env": {"collision_penalty": 1.0},
-                                           "net": {"pair_term": "none"}}}}
+                                           "net": {"pair_term": "none"}}},
+                        6: {"collection": {"env": {"collision_margin": 0.0}}}}
 
 
 def _own_fields(method: str, net: dict) -> dict:
