@@ -650,16 +650,20 @@ def _stage_tables(stage):
         if not sub:
             continue
         keys, tail = KEYS[task], TAIL_KEYS.get(task, [])
-        extra = [k for k, _ in tail] + [TARGETS[task][0]]
+        final = FINAL_TARGETS.get(task)
+        extra = ([k for k, _ in tail] + [t[0] for t in TARGETS[task]]
+                 + ([final[0]] if final else []))
         lines += [f"## {task}: {STAGES[stage]} (N = 10, {sub[0]['env_steps']:,} env steps per seed;"
                   f" `{stage}`)", "",
                   "| policy | seeds | deterministic return | noisy return | "
                   + " | ".join([k for k, _ in keys] + extra) + " | env-steps/s | wall s |",
                   "|---|---|---|---|" + "---|" * (len(keys) + len(extra)) + "---|---|"]
-        lines[-2:-2] = [f"{TARGETS[task][0].capitalize()}: the first evaluation during training "
-                        f"(every 40 updates, mean actions) {TARGETS[task][1]}, as env steps and the "
-                        "wall time to it (the run's wall time pro rata), with the seeds that got "
-                        "there.", ""]
+        lines[-2:-2] = [" ".join(
+            f"{column.capitalize()}: the first evaluation during training (every 40 updates, mean "
+            f"actions) {what}, as env steps and the wall time to it (the run's wall time pro "
+            "rata), with the seeds that got there." for column, what, _ in TARGETS[task])
+            + (f" {final[0].capitalize()}: the seeds whose final evaluation meets it."
+               if final else ""), ""]
         for method in sorted({r["method"] for r in sub}):
             rs = [r for r in sub if r["method"] == method]
             det = [r["policy_eval_return"] for r in rs]
@@ -670,7 +674,10 @@ def _stage_tables(stage):
                 cells.append(_fmt(float(np.nanmean(vals)) if np.isfinite(vals).any() else None))
             cells += [_fmt(float(np.mean([_tail_mean(stage, r, k) for r in rs]))) for _, k in tail]
             rate = np.mean([r["steps_per_s"] for r in rs])
-            cells.append(_time_to_target(stage, rs, task))
+            cells += [_time_to_target(stage, rs, test) for _, _, test in TARGETS[task]]
+            if final:
+                met = sum(bool(final[1](r["members"][0], r["references"])) for r in rs)
+                cells.append(f"{met}/{len(rs)}")
             lines.append(f"| {method} | {len(rs)} | " + " | ".join(cells)
                          + f" | {rate:.0f} | {np.mean([r['wall_s'] for r in rs]):.0f} |")
         refs = sub[0]["references"]
@@ -695,22 +702,34 @@ def _tail_mean(stage, run, key):
     return sum(values) / len(values) if values else float("nan")
 
 
-TARGETS = {   # task -> (column, what the first evaluation reaches, test(eval row, references))
-    "rendezvous": ("first above scripted", "whose return beats the scripted reference's",
-                   lambda row, refs: float(row["eval_return"]) > refs["scripted"]["eval_return"]),
-    "pursuit": ("first 50% captures", "that captures in at least half of its episodes",
-                lambda row, refs: float(row["eval_terminated"]) >= 0.5),
-    "collection": ("first mining as scripted", "that mines at least as much per step as the "
-                   "scripted controller (collisions aside)",
-                   lambda row, refs: float(row["eval/mined_mean"])
-                   >= refs["scripted"]["eval/mined_mean"]),
+def _mines_as_scripted(row, refs):
+    return float(row["eval/mined_mean"]) >= refs["scripted"]["eval/mined_mean"]
+
+
+def _collection_target(row, refs):
+    """The Collection target: as much mining as the controller with no more colliding pairs."""
+    return _mines_as_scripted(row, refs) and (float(row["eval/agent_collisions_mean"])
+                                              <= refs["scripted"]["eval/agent_collisions_mean"])
+
+
+TARGETS = {   # task -> [(column, what the first evaluation reaches, test(eval row, references))]
+    "rendezvous": [("first above scripted", "whose return beats the scripted reference's",
+                    lambda row, refs: float(row["eval_return"]) > refs["scripted"]["eval_return"])],
+    "pursuit": [("first 50% captures", "that captures in at least half of its episodes",
+                 lambda row, refs: float(row["eval_terminated"]) >= 0.5)],
+    "collection": [("first mining as scripted", "that mines at least as much per step as the "
+                    "scripted controller (collisions aside)", _mines_as_scripted),
+                   ("first target", "that mines at least as much per step as the scripted "
+                    "controller with no more colliding pairs per step", _collection_target)],
 }
+# the seeds whose final evaluation meets the target (column, test(outcome member, references))
+FINAL_TARGETS = {"collection": ("target at the end", _collection_target)}
 
 
-def _time_to_target(stage, runs, task):
+def _time_to_target(stage, runs, reached):
     """'<env steps> (<seeds>/<runs>), ~<s> s': the mean over the seeds that got there of the
-    first training evaluation that reaches ``TARGETS[task]``."""
-    hits, reached = [], TARGETS[task][2]
+    first training evaluation for which ``reached(eval row, references)`` holds."""
+    hits = []
     for r in runs:
         steps = [int(float(row["env_steps"])) for row in _eval_rows(stage, r)
                  if reached(row, r["references"])]
