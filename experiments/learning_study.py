@@ -45,7 +45,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   collision penalty of 30 and the radial pair term, no collision margin; the Collection runs of
   every other stage keep 1 and no term, ``COLLECTION_FORMAT``); ``collision``: the seed-0
   ``COLLISION_PROBES`` of those Collection defaults, which chose the collision margin;
-  ``margin``: the defaults with it (0.5, the default since).
+  ``margin``: the defaults with it (0.5, the default since), ``margin-budget`` the same at
+  ``PAPER_STEPS``.
 """
 from __future__ import annotations
 
@@ -71,7 +72,7 @@ def _net(method):
 # the file format of the Collection defaults each stage trained under: 6 (since 2026-12-24: a
 # collision penalty of 30, the radial pair term) and 7 (a collision margin of 0.5); every other
 # stage keeps format 5's (train.config.LEGACY_TASK_DEFAULTS)
-COLLECTION_FORMAT = {"collision": 6, "defaults": 6, "margin": 7}
+COLLECTION_FORMAT = {"collision": 6, "defaults": 6, "margin": 7, "margin-budget": 7}
 
 
 def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides):
@@ -266,7 +267,7 @@ def tune(methods, lrs, steps):
 PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's budgets
 # the stages that train methods x tasks x seeds through :func:`compare`
 COMPARE_STAGES = ("compare", "teacher", "teacher-budget", "teacher-bound", "teacher-pairs",
-                  "pairs", "teacher-obsring", "defaults", "margin") + PAPER_STAGES
+                  "pairs", "teacher-obsring", "defaults", "margin", "margin-budget") + PAPER_STAGES
 # TrainConfig and HParams overrides that keep each stage's runs what they were when the defaults
 # moved on: the mean bound became the default on 2026-12-23, the KL early stop on 2026-12-22
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
@@ -385,8 +386,9 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                 if stage == "defaults":   # today's defaults, the budget of the stages above
                     run_one(stage, task, method, seed, steps or TEACHER_STEPS)
                     continue
-                if stage == "margin":     # those with Collection's penalty asking for clearance
-                    run_one(stage, task, method, seed, steps or TEACHER_STEPS,
+                if stage in ("margin", "margin-budget"):   # Collection's clearance explicit
+                    budget = PAPER_STEPS[task] if stage == "margin-budget" else TEACHER_STEPS
+                    run_one(stage, task, method, seed, steps or budget,
                             **(MARGIN if task == "collection" else {}))
                     continue
                 if stage.startswith("teacher"):
@@ -434,6 +436,7 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
                  "with the penalty charged within a clearance m of contact (`-marginm`)",
     "margin": "the defaults with Collection's collision penalty charged within 0.5 of contact "
               "(`collision_margin=0.5`; seeds from 1, counted in the table), 320k env steps",
+    "margin-budget": "the same at the paper's budget (seeds from 1, counted in the table)",
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`; Collection before "
              "its collision penalty of 30 and pair term), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
