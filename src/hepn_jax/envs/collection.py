@@ -65,8 +65,8 @@ empty):
 * ``shaping="distance"`` (the original): S = -mean_i |x_i - c(i)| (the centre distance).
 
 Defaults: +``mine_reward`` (1) per unit mined, -``collision_penalty`` (30) per unordered agent
-pair with centre distance < 2 * agent_radius + ``collision_margin`` (0.5; counted once per pair), -``obstacle_penalty`` (1)
-per overlapping agent, ``shaping_coef`` 1. Each agent's share (``info["agent_reward"]``): its
+pair with centre distance < 2 * agent_radius + ``collision_margin`` (0.5; counted once per
+pair), -``obstacle_penalty`` (1) per overlapping agent, ``shaping_coef`` 1. Each agent's share (``info["agent_reward"]``): its
 own mined units, half of each of its pairs' costs, its own obstacle penalty and its own shaping
 term.
 
