@@ -14,7 +14,11 @@ CPU cores, so an interrupted one restarts). Two measures:
 
 The rungs: a static evader (``evader_speed=0.01``), every episode starting on a ring around the
 evader (``ring_start=1``), each with the per-agent credit, the team reward, the two mixed
-(``team_share``), and the difference reward for driving the evader (``push_coef``). Table -> ``results/learning/rungs/README.md``.
+(``team_share``), the difference reward for driving the evader (``push_coef``), and the team
+reward with each agent's advantage cleared of the other agents' action noise
+(``credit="counterfactual"``). The first eight rungs ran under the defaults of 2026-12-21, which
+``OLD`` pins (no mean bound, no KL early stop); the rest under today's. Table ->
+``results/learning/rungs/README.md``.
 """
 from __future__ import annotations
 
@@ -26,17 +30,30 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 OUT = os.path.join(HERE, "results", "learning", "rungs")
 STATIC = {"evader_speed": 0.01}
 RING = {"ring_start": 1.0}
+OLD, OLD_HP = {"net": {"mean_bound": "none"}}, {"target_kl": 0.0}   # the defaults of 2026-12-21
+TEAM, CF = {"credit": "team"}, {"credit": "counterfactual"}
 # (name, env steps, Pursuit fields, TrainConfig fields, HParams fields)
 RUNGS = [
-    ("static-own", 48_000, STATIC, {}, {}),
-    ("static-team", 48_000, STATIC, {"credit": "team"}, {}),
-    ("static-share1", 48_000, STATIC, {"team_share": 1.0}, {}),
-    ("ring-own", 192_000, RING, {}, {}),
-    ("ring-team", 192_000, RING, {"credit": "team"}, {}),
-    ("ring-team-envs64", 192_000, RING, {"credit": "team", "num_envs": 64}, {}),
-    ("ring-share0.5", 96_000, RING, {"team_share": 0.5}, {}),
-    ("ring-push1", 96_000, {**RING, "push_coef": 1.0}, {}, {}),
+    ("static-own", 48_000, STATIC, OLD, OLD_HP),
+    ("static-team", 48_000, STATIC, {**OLD, **TEAM}, OLD_HP),
+    ("static-share1", 48_000, STATIC, {**OLD, "team_share": 1.0}, OLD_HP),
+    ("ring-own", 192_000, RING, OLD, OLD_HP),
+    ("ring-team", 192_000, RING, {**OLD, **TEAM}, OLD_HP),
+    ("ring-team-envs64", 192_000, RING, {**OLD, **TEAM, "num_envs": 64}, OLD_HP),
+    ("ring-share0.5", 96_000, RING, {**OLD, "team_share": 0.5}, OLD_HP),
+    ("ring-push1", 96_000, {**RING, "push_coef": 1.0}, OLD, OLD_HP),
+    # today's defaults: the own share and the team reward again, then the counterfactual credit
+    ("static-own-now", 48_000, STATIC, {}, {}),
+    ("static-team-now", 48_000, STATIC, TEAM, {}),
+    ("static-counterfactual", 48_000, STATIC, CF, {}),
+    ("ring-own-now", 192_000, RING, {}, {}),
+    ("ring-team-now", 192_000, RING, TEAM, {}),
+    ("ring-counterfactual", 192_000, RING, CF, {}),
 ]
+
+
+# training diagnostics averaged over the last 10 updates (gain_loss: counterfactual credit only)
+TAIL_KEYS = ("gain_loss", "value_loss", "approx_kl", "clip_frac")
 
 
 def probe(env, act, key, steps=200, envs=64):
@@ -78,6 +95,8 @@ def run_rung(name, steps, env, fields, hparams):
         runner.run()
         with open(os.path.join(tmp, "eval.jsonl")) as f:
             last = [json.loads(line) for line in f][-1]
+        with open(os.path.join(tmp, "metrics.jsonl")) as f:
+            tail = [json.loads(line) for line in f][-10:]
     trainer = runner.trainer
     params = jax.tree.map(lambda x: x[0], runner.state.actor_params)
     k = trainer.env.config.k_neighbours
@@ -91,6 +110,7 @@ def run_rung(name, steps, env, fields, hparams):
            "eval_return": last["eval_return"], "eval_captures": last["eval_terminated"],
            "eval_distance": last["eval/d_mean_mean"],
            "log_std": float(params["log_std"]), "policy": floats(policy(key)),
+           "train_tail": {k: sum(r[k] for r in tail) / len(tail) for k in TAIL_KEYS if k in tail[0]},
            "chase": floats(chase(key)), "no_action": floats(zero(key))}
     os.makedirs(OUT, exist_ok=True)
     with open(path, "w") as f:
@@ -117,11 +137,18 @@ def table(rows) -> str:
             f"{r['eval_distance']:.1f} | {p['captures']:.0%} ({c['captures']:.0%}, "
             f"{z['captures']:.0%}) | {p['norm_early']:.2f} / {p['norm_late']:.2f} | "
             f"{p['cos_early']:.2f} / {p['cos_late']:.2f} |")
+    fits = [f"{r['name']} {r['train_tail']['gain_loss']:.3f}" for r in rows
+            if "gain_loss" in r.get("train_tail", {})]
+    if fits:
+        lines += ["", "Counterfactual credit: the part of the (normalised, unit-variance) team "
+                  "advantage that the critic's noise gains leave unexplained, mean of the last 10 "
+                  "updates (1: they explain nothing): " + ", ".join(fits) + "."]
     return "\n".join(lines) + "\n"
 
 
 def main():
-    rows = [run_rung(*rung) for rung in RUNGS]
+    # the fields as declared here (the first rungs' files predate the pins of OLD)
+    rows = [{**run_rung(*rung), "fields": rung[3], "hparams": rung[4]} for rung in RUNGS]
     with open(os.path.join(OUT, "README.md"), "w") as f:
         f.write(table(rows))
     print(table(rows))

@@ -188,15 +188,17 @@ def make(method: str, **config) -> Policy:
 _CRITIC = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
            "activation": ("relu", _choice(*_ACTIVATIONS)),
            "obs_scale": (1.0, _number(1e-12)), "obs_transform": (OBS_TRANSFORM, _choice(*OBS_TRANSFORMS)),
-           "per_agent": (False, _choice(True, False))}
+           "per_agent": (False, _choice(True, False)),
+           "noise_gain": (False, _choice(True, False))}
 
 
 def make_critic(**config):
     """The centralised MAPPO critic (nets.critic.Critic): fields hidden=64, layers=2, activation,
     obs_scale=1.0 (multiplies the state's vectors), obs_transform="log" | "linear" (then maps
     them, nets.api.scale_obs), per_agent=False (one
-    value per agent from the state and its own observation)."""
-    from hepn_jax.nets.critic import Critic, CriticNet
+    value per agent from the state and its own observation), noise_gain=False (also the
+    per-agent noise gains of counterfactual credit, nets.critic.NoiseGainNet)."""
+    from hepn_jax.nets.critic import Critic, CriticNet, NoiseGainNet
     for key, value in config.items():
         if key not in _CRITIC:
             _fail(key, value, "a critic config field: " + ", ".join(sorted(_CRITIC)))
@@ -204,7 +206,10 @@ def make_critic(**config):
     config = dict(config)
     scale = float(config.pop("obs_scale", 1.0))
     transform = config.pop("obs_transform", _CRITIC["obs_transform"][0])
-    return Critic(CriticNet(**config), obs_scale=scale, obs_transform=transform)
+    gain = (NoiseGainNet(hidden=config.get("hidden", 64), layers=config.get("layers", 2),
+                         activation=config.get("activation", "relu"))
+            if config.pop("noise_gain", False) else None)
+    return Critic(CriticNet(**config), obs_scale=scale, obs_transform=transform, gain_module=gain)
 
 
 __all__ = ["METHODS", "NET_FORMAT", "Policy", "defaults", "legacy_defaults", "make", "with_legacy_defaults", "make_critic"]

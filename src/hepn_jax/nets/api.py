@@ -131,6 +131,11 @@ class Policy:
         entropy = jnp.broadcast_to(gaussian_entropy(params["log_std"], action.shape[-1]), log_prob.shape)
         return log_prob, entropy, aux
 
+    def noise(self, params: Params, obs: Obs, action: jax.Array, extras: Any) -> jax.Array:
+        """The standardised noise z (N, n) that drew ``action``: (action - mean) / sigma."""
+        mean, _ = self.mean(params, obs)
+        return (action - mean) * jnp.exp(-params["log_std"])
+
     def extra_loss(self, aux: dict, advantages: jax.Array, hparams: dict):
         """Method-specific loss added to the actor loss, for one env: (scalar, metrics dict).
 

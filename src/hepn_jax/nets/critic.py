@@ -9,6 +9,12 @@ on-policy reference critic: LayerNorm on the input, ``layers`` x [Dense(hidden),
 LayerNorm], a scalar Dense read-out with orthogonal gain 1. The spec makes this critic the
 default for all methods so comparisons are about the actor; it is not rotation-invariant (ESP's
 consistency loss penalises that, the others ignore it).
+
+With a :class:`NoiseGainNet` (``TrainConfig.credit="counterfactual"``) the critic also predicts,
+per agent j, the vector g_j(s, o_j) of the team advantage's first-order response to that agent's
+standardised action noise z_j, A ~ sum_j g_j . z_j (:func:`hepn_jax.train.ppo.counterfactual_advantages`
+uses it to take the other agents' noise out of each agent's advantage). Its parameters then sit
+beside the value's: ``{"value": ..., "gain": ...}``.
 """
 from __future__ import annotations
 
@@ -42,17 +48,48 @@ class CriticNet(nn.Module):
         return v[..., 0]
 
 
+class NoiseGainNet(nn.Module):
+    """g_j(s, o_j) in R^n for every agent j: the critic's MLP over the global state concatenated
+    with agent j's flat observation, n outputs (the world's dimension, read from ``obs.x``),
+    read-out gain 0.01 so the first predictions are ~0 and the first advantages the team's."""
+
+    hidden: int = 64
+    layers: int = 2
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        flat = obs.flat
+        state = jnp.broadcast_to(obs.state, flat.shape[:-1] + obs.state.shape[-1:])
+        return MLPCore(out=obs.x.shape[-2], hidden=self.hidden, layers=self.layers,
+                       activation=self.activation, out_gain=0.01, name="mlp")(
+            jnp.concatenate([state, flat], axis=-1))
+
+
 @dataclasses.dataclass(frozen=True)
 class Critic:
     """``init(key, obs) -> params``; ``apply(params, obs) -> value`` for ONE env (vmap for more):
-    a scalar, or (N,) with ``per_agent``."""
+    a scalar, or (N,) with ``per_agent``; with a ``gain_module``, ``gain(params, obs)`` -> (N, n)."""
 
     module: CriticNet
     obs_scale: float = 1.0          # multiplies the state's vectors (see nets.api.scale_obs)
     obs_transform: str = "linear"   # then "linear" | "log" (nets.api.scale_obs)
+    gain_module: NoiseGainNet | None = None
+
+    def _scaled(self, obs: Obs) -> Obs:
+        return scale_obs(obs, self.obs_scale, self.obs_transform)
 
     def init(self, key: jax.Array, obs: Obs) -> Any:
-        return self.module.init(key, scale_obs(obs, self.obs_scale, self.obs_transform))
+        if self.gain_module is None:
+            return self.module.init(key, self._scaled(obs))
+        k_value, k_gain = jax.random.split(key)
+        return {"value": self.module.init(k_value, self._scaled(obs)),
+                "gain": self.gain_module.init(k_gain, self._scaled(obs))}
 
     def apply(self, params: Any, obs: Obs) -> jax.Array:
-        return jnp.asarray(self.module.apply(params, scale_obs(obs, self.obs_scale, self.obs_transform)), jnp.float32)
+        if self.gain_module is not None:
+            params = params["value"]
+        return jnp.asarray(self.module.apply(params, self._scaled(obs)), jnp.float32)
+
+    def gain(self, params: Any, obs: Obs) -> jax.Array:
+        return jnp.asarray(self.gain_module.apply(params["gain"], self._scaled(obs)), jnp.float32)

@@ -236,6 +236,11 @@ class GCSPolicy(Policy):
         edge_lp = jnp.sum(order_mask(order) * bern)
         return plackett_luce_log_prob(scores, order) + edge_lp, logits
 
+    def noise(self, params, obs: Obs, action: jax.Array, extras):
+        """Each agent's own noise: its action less its mean given its parents' actions."""
+        mean = self.conditional_mean(params, self.scaled(obs), action, extras["edges"])
+        return (action - mean) * jnp.exp(-params["log_std"])
+
     def evaluate(self, params, obs: Obs, action: jax.Array, extras):
         obs = self.scaled(obs)
         mean = self.conditional_mean(params, obs, action, extras["edges"])

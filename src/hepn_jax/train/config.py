@@ -27,7 +27,7 @@ from hepn_jax.errors import fail
 from hepn_jax.nets import METHODS
 
 LR_SCHEDULES = ("constant", "linear")
-CREDITS = ("agent", "team")
+CREDITS = ("agent", "team", "counterfactual")
 HIERARCHICAL = ("hepn", "hpn")          # methods with K clusters (K < N)
 CLUSTER_KEYS = ("num_clusters",)        # the net-config name(s) of K
 
@@ -61,7 +61,9 @@ class TrainConfig:
     # action, which evaluation applies, is what it trained (docs/hepn.md, "Policy distribution")
     log_std_end: float | None = None
     # "agent": every agent's advantage comes from its own share of the team reward and its own
-    # critic value (docs/hepn.md, "Credit assignment"); "team": the team reward for all agents
+    # critic value (docs/hepn.md, "Credit assignment"); "team": the team reward for all agents;
+    # "counterfactual": the team reward, each agent's advantage without the other agents' action
+    # noise as far as the critic predicts it (train.ppo.counterfactual_advantages)
     credit: str = "agent"
     # "agent" credit only: each agent's reward is (1 - team_share) * its own share
     # + team_share * team reward / N (0: its own share; 1: the team reward split equally)
@@ -142,6 +144,9 @@ class TrainConfig:
             _fail("credit", self.credit, " | ".join(CREDITS))
         if not (isinstance(self.team_share, (int, float)) and 0.0 <= self.team_share <= 1.0):
             _fail("team_share", self.team_share, "a number in [0, 1]")
+        if "noise_gain" in self.critic:
+            _fail("critic.noise_gain", self.critic["noise_gain"],
+                  'left out (credit="counterfactual" sets it)')
         if self.team_share and self.credit != "agent":
             _fail("team_share", self.team_share, '0 unless credit="agent"')
         from hepn_jax.train import imitation

@@ -79,6 +79,34 @@ def gae(rewards, values, next_values, dones, truncations, gamma, lam):
     return adv, adv + values
 
 
+def counterfactual_advantages(adv, gain_noise, dones, gamma, lam):
+    """Per-agent advantages with the other agents' action noise taken out of a team advantage.
+
+    ``adv`` (T, ...) is the team's GAE advantage, ``gain_noise`` (T, ..., N) holds
+    c_{j,t} = g_j(s_t) . z_{j,t}, agent j's standardised action noise z times the critic's
+    prediction g of the advantage's first-order response to it (A_t ~ sum_j c_{j,t}). With
+    C_t = sum_k (gamma lam)^k sum_j c_{j,t+k} (within the episode, as GAE discounts), agent i
+    gets::
+
+        A_{i,t} = A_t - C_t + c_{i,t}
+
+    Everything subtracted is a function of the state and of noise drawn independently of
+    a_{i,t} (the other agents' noise now, everyone's later), so its mean given (s_t, a_{i,t}) is
+    0 whatever g is: the policy gradient stays unbiased and loses the variance g explains.
+    Returns (T, ..., N).
+    """
+    decay = gamma * lam * (1.0 - dones)
+
+    def body(carry, x):
+        c, k = x
+        carry = c + k * carry
+        return carry, carry
+
+    _, total = jax.lax.scan(body, jnp.zeros_like(adv[0]), (jnp.sum(gain_noise, axis=-1), decay),
+                            reverse=True, unroll=8)
+    return (adv - total)[..., None] + gain_noise
+
+
 def normalize_advantages(adv: jax.Array) -> jax.Array:
     return (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
 

@@ -76,7 +76,8 @@ def build_policy(config: TrainConfig):
 
 def build_critic(config: TrainConfig):
     from hepn_jax import nets
-    return nets.make_critic(**{"per_agent": config.credit == "agent", **config.critic})
+    return nets.make_critic(**{"per_agent": config.credit == "agent",
+                               "noise_gain": config.credit == "counterfactual", **config.critic})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,6 +178,12 @@ class Trainer:
         critic_loss = hp["vf_coef"] * vloss + critic_extra
         metrics = {"policy_loss": pg, "entropy": ent, "clip_frac": clip_frac, "approx_kl": kl,
                    "value_loss": vloss, **extra_m}
+        if mb.noise is not None:          # counterfactual credit: fit A ~ sum_j g_j . z_j
+            gain = _vmap_b(self.critic.gain, (None, 0))(critic_params, mb.obs)
+            pred = jnp.sum(gain * mb.noise, axis=(-2, -1))
+            gain_loss = jnp.mean(jnp.square(mb.gain_target - pred))
+            critic_loss = critic_loss + gain_loss
+            metrics["gain_loss"] = gain_loss
         if self.teacher is not None:      # train.imitation: pull the mean towards the teacher
             mean = _vmap_b(self.policy.mean, (None, 0))(actor_params, mb.obs)[0]
             imitation_loss = imitation.imitation_loss(mean, mb.teacher)
@@ -250,6 +257,16 @@ class Trainer:
         else:
             target = ret
         adv_n = ppo.normalize_advantages(adv) if c.adv_norm else adv
+        gain_target = noise = None
+        if c.credit == "counterfactual":     # the other agents' noise out of each advantage
+            noise = jax.vmap(_vmap_b(self.policy.noise, (None, 0, 0, 0)), (None, 0, 0, 0))(
+                state.actor_params, traj.obs, traj.action, traj.extras)           # (T, B, N, n)
+            gain = jax.vmap(_vmap_b(self.critic.gain, (None, 0)), (None, 0))(
+                state.critic_params, traj.obs)
+            gain_target = adv_n
+            adv_n = ppo.counterfactual_advantages(adv_n, jnp.sum(gain * noise, axis=-1),
+                                                  traj.done, hp["gamma"], hp["gae_lambda"])
+            adv_n = ppo.normalize_advantages(adv_n) if c.adv_norm else adv_n
         key, k_perm, k_group = jax.random.split(state.key, 3)
         state = state.replace(key=key, value_norm=vn)
         group = self.views.group(k_group)
@@ -257,7 +274,8 @@ class Trainer:
 
         flat = lambda x: x.reshape((c.batch_steps,) + x.shape[2:])
         batch = {"obs": traj.obs, "action": traj.action, "extras": traj.extras,
-                 "adv": adv_n, "target": target, "teacher": traj.teacher}
+                 "adv": adv_n, "target": target, "teacher": traj.teacher,
+                 "gain_target": gain_target, "noise": noise}
         batch = jax.tree.map(flat, batch)
         if group is None:
             old_lp, old_v = flat(traj.log_prob)[None], flat(traj.value)[None]
@@ -377,6 +395,8 @@ class _MB:
     old_log_prob: Any = None
     old_value: Any = None
     teacher: Any = None
+    gain_target: Any = None    # counterfactual credit: the team advantage (b,)
+    noise: Any = None          # and the standardised action noise (b, N, n)
 
 
 def resolve(config: TrainConfig) -> TrainConfig:
