@@ -434,8 +434,9 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
     "collision": "those Collection defaults on the MLP, seed 0: for longer, with the learning "
                  "rate falling to 0 (`-lrlinear`) or the log-std cap to -2 (`-stdend2`), and "
                  "with the penalty charged within a clearance m of contact (`-marginm`)",
-    "margin": "the defaults with Collection's collision penalty charged within 0.5 of contact "
-              "(`collision_margin=0.5`; seeds from 1, counted in the table), 320k env steps",
+    "margin": "the defaults (for Collection its collision penalty charged within 0.5 of "
+              "contact, `collision_margin=0.5`; seeds from 1, counted in the table), 320k env "
+              "steps",
     "margin-budget": "the same at the paper's budget (seeds from 1, counted in the table)",
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`; Collection before "
              "its collision penalty of 30 and pair term), the paper's budgets",
