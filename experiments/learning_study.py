@@ -186,16 +186,23 @@ CURRENT_LADDER = [
     ("-collide10", "collection", "mlp", 320_000, {"env": {"collision_penalty": 10.0}}, {}),
 ]
 # staged runs: name -> (evader speed per stage, env steps per stage, the Pursuit fields of every
-# stage, those of the task it is evaluated on); one stage at speed 2 is a plain run evaluated on
-# another start distribution
+# stage, those of the task it is evaluated on, TrainConfig and HParams overrides); one stage at
+# speed 2 is a plain run evaluated on another start distribution. The first six ran under the
+# defaults of 2026-12-21, which OLD_DEFAULTS pins (no mean bound, no KL early stop).
+OLD_DEFAULTS = ({"net": {"mean_bound": "none"}}, {"target_kl": 0.0})
+FINE = (0.5, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8, 1.9, 2.0)
 CURRICULA = {
-    "curriculum": ((0.5, 1.0, 1.5, 2.0), 160_000, {}, {}),
-    "curriculum-fine": ((0.5, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8, 1.9, 2.0), 160_000,
-                        {}, {}),
-    "curriculum-obsring": ((0.5, 1.0, 1.5, 2.0), 160_000, RING_OBS, RING_OBS),
-    "ringstart": ((2.0,), 320_000, {"ring_start": 0.5}, {}),
-    "ringstart-obsring": ((2.0,), 320_000, {**RING_OBS, "ring_start": 0.5}, RING_OBS),
-    "ringstart-push3": ((2.0,), 320_000, {"ring_start": 0.5, "push_coef": 3.0}, PUSH3),
+    "curriculum": ((0.5, 1.0, 1.5, 2.0), 160_000, {}, {}, *OLD_DEFAULTS),
+    "curriculum-fine": (FINE, 160_000, {}, {}, *OLD_DEFAULTS),
+    "curriculum-obsring": ((0.5, 1.0, 1.5, 2.0), 160_000, RING_OBS, RING_OBS, *OLD_DEFAULTS),
+    "ringstart": ((2.0,), 320_000, {"ring_start": 0.5}, {}, *OLD_DEFAULTS),
+    "ringstart-obsring": ((2.0,), 320_000, {**RING_OBS, "ring_start": 0.5}, RING_OBS,
+                          *OLD_DEFAULTS),
+    "ringstart-push3": ((2.0,), 320_000, {"ring_start": 0.5, "push_coef": 3.0}, PUSH3,
+                        *OLD_DEFAULTS),
+    # today's defaults (the mean bound and the KL early stop)
+    "curriculum-now": ((0.5, 1.0, 1.5, 2.0), 160_000, {}, {}, {}, {}),
+    "curriculum-fine-now": (FINE, 160_000, {}, {}, {}, {}),
 }
 
 
@@ -204,15 +211,18 @@ def ladder():
         run_one("ladder", task, method, 0, steps, hparams, tag=tag, **overrides)
     for tag, task, method, steps, overrides, hparams in CURRENT_LADDER:
         run_one("current-ladder", task, method, 0, steps, hparams, tag=tag, **overrides)
-    for name, (speeds, steps, env, task_env) in CURRICULA.items():
-        curriculum("mlp", speeds, steps, name=name, env=env, task_env=task_env)
+    for name, (speeds, steps, env, task_env, fields, hparams) in CURRICULA.items():
+        curriculum("mlp", speeds, steps, name=name, env=env, task_env=task_env, fields=fields,
+                   hparams=hparams)
 
 
-def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_env=None):
+def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_env=None,
+               fields=None, hparams=None):
     """Pursuit with the evader's speed raised stage by stage: each stage starts from the previous
     stage's networks, optimiser and value normaliser (fresh envs and schedule); every stage is
     evaluated at its own speed and on the task (speed 2). ``env``: other Pursuit fields of every
-    stage; ``task_env``: those of the task it is evaluated on (default ``env``).
+    stage; ``task_env``: those of the task it is evaluated on (default ``env``); ``fields`` and
+    ``hparams``: TrainConfig (``net`` merged into the method's) and HParams overrides.
     Rows -> current-ladder/<name>-....json."""
     import jax
     from hepn_jax.train.config import HParams, TrainConfig
@@ -224,10 +234,12 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_
     rows, learnt = [], None
     for i, speed in enumerate(speeds):
         folder = os.path.join(OUT, "current-ladder", f"{name}-{method}-s{seed}-stage{i}")
+        extra = dict(fields or {})
         config = TrainConfig(task="pursuit", method=method, num_agents=10, total_steps=steps,
-                             eval_envs=32, checkpoint_every=10_000, net=_net(method),
-                             env={**(env or {}), "evader_speed": speed})
-        runner = Runner(config, [(seed, HParams())], folder, progress=False)
+                             eval_envs=32, checkpoint_every=10_000,
+                             net={**_net(method), **extra.pop("net", {})},
+                             env={**(env or {}), "evader_speed": speed}, **extra)
+        runner = Runner(config, [(seed, HParams(**(hparams or {})))], folder, progress=False)
         if learnt is not None:
             runner.state = runner.state.replace(
                 actor_params=learnt.actor_params, critic_params=learnt.critic_params,
@@ -239,8 +251,8 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_
         shutil.rmtree(os.path.join(folder, "checkpoints"), ignore_errors=True)   # finished
         with tempfile.TemporaryDirectory() as tmp:     # the same policy at the task's speed
             task = env if task_env is None else task_env
-            at_task = Runner(dataclasses.replace(config, env=task or {}), [(seed, HParams())], tmp,
-                             progress=False)
+            at_task = Runner(dataclasses.replace(config, env=task or {}),
+                             [(seed, HParams(**(hparams or {})))], tmp, progress=False)
             at_task.state = at_task.state.replace(actor_params=learnt.actor_params)
             ev = at_task.evaluate(write=False)[0]
         with open(os.path.join(folder, "outcome.json")) as f:
@@ -520,13 +532,15 @@ def _ladder_table():
         "current-ladder", CURRENT_LADDER,
         "## The Pursuit ladder: one change at a time against the current defaults (seed 0, N = 10)",
         "Every change against the defaults (the first row: the `compare` run at 160k).", "compare")
-    for name, (speeds, steps, env, task_env) in CURRICULA.items():
+    for name, (speeds, steps, env, task_env, overrides, _) in CURRICULA.items():
         path = os.path.join(OUT, "current-ladder", f"{name}-mlp-s0.json")
         if not os.path.exists(path):
             continue
         with open(path) as f:
             rows = json.load(f)
         fields = f"; every stage `{env}`, evaluated on `{task_env}`" if env else ""
+        fields += ("; the defaults of 2026-12-21 (no mean bound, no KL early stop)" if overrides
+                   else "; today's defaults")
         lines += [f"### Staged run {', '.join(f'{v:g}' for v in speeds)} "
                   f"(`learning_study.curriculum`, `{name}`)", "",
                   "Each stage starts from the previous stage's networks, optimiser and value "
