@@ -23,6 +23,8 @@ CONFIGS = {  # name: overrides; small N, the rank path (N > 10) and the top_k pa
                       observe_ring=True, comm_radius=30.0, push_coef=2.0),
     "torus-cell": dict(num_agents=12, arena="torus", cell_coef=1.0, cell_rays=16, ring_coef=0.5,
                        push_coef=1.0),
+    # each episode's evader speed drawn from [0.5, 2]
+    "disk-speeds": dict(num_agents=6, evader_speed_min=0.5, push_coef=1.0),
 }
 
 
@@ -81,7 +83,7 @@ def np_push(old, new, c):
         rest = np.delete(old["pos"], i, axis=0)
         d = oracle(old["evader"], rest, c.arena, c.arena_size, c.evader_sense_radius,
                    c.max_candidates)
-        e_cf, _ = np_boundary(old["evader"] + c.evader_speed * d, np.zeros(2), c)
+        e_cf, _ = np_boundary(old["evader"] + old["speed"] * d, np.zeros(2), c)
         out[i] = (others(e_cf, i) - others(new["evader"], i)) / (n * c.arena_size)
     return out
 
@@ -143,9 +145,12 @@ def np_integrate(x, v, a, c):
     return x, v
 
 
-def np_world(state):
+def np_world(state, c):
+    """The world as NumPy arrays, with this episode's evader speed under "speed"."""
     w = state.pipeline_state
-    return {k: np.asarray(getattr(w, k), np.float64) for k in ("pos", "vel", "evader")}
+    out = {k: np.asarray(getattr(w, k), np.float64) for k in ("pos", "vel", "evader")}
+    out["speed"] = c.evader_speed if w.evader_speed is None else float(w.evader_speed)
+    return out
 
 
 # ----------------------------------------------------------------------------------- tests
@@ -160,14 +165,14 @@ def test_rollout_matches_numpy(name):
     state = state.replace(pipeline_state=w.replace(evader=w.pos[0] + jnp.array([6.0, -3.0])))
     moved = 0
     for _ in range(12):
-        old = np_world(state)
+        old = np_world(state, c)
         action = rng.normal(size=(c.num_agents, 2)).astype(np.float32) * 1.5
         state = step(state, jnp.asarray(action))
-        new = np_world(state)
+        new = np_world(state, c)
         d = oracle(old["evader"], old["pos"], c.arena, c.arena_size, c.evader_sense_radius,
                    c.max_candidates)
         moved += np.any(d != 0)
-        want_e, _ = np_boundary(old["evader"] + c.evader_speed * d, np.zeros(2), c)
+        want_e, _ = np_boundary(old["evader"] + old["speed"] * d, np.zeros(2), c)
         np.testing.assert_allclose(new["evader"], want_e, atol=1e-3)
         want_x, want_v = np_integrate(old["pos"], old["vel"], action.astype(np.float64), c)
         np.testing.assert_allclose(new["pos"], want_x, atol=1e-3)
@@ -197,7 +202,7 @@ def test_rollout_matches_numpy(name):
 
 
 def check_obs(state, c):
-    w, o = np_world(state), state.obs
+    w, o = np_world(state, c), state.obs
     pos, vel = w["pos"], w["vel"]
     to_e = np_wrap(w["evader"] - pos, c)
     d_e = np.linalg.norm(to_e, axis=-1)
@@ -288,7 +293,8 @@ def test_coincident_pursuers_give_no_nan():
     ("max_candidates", 0), ("num_agents", 1), ("reward", "capped"), ("capture_reward", -1.0),
     ("evader_visibility", "radius"), ("distance_unit", "metre"), ("cell_coef", -1.0),
     ("ring_coef", -0.5), ("ring_start", 1.5), ("ring_start_radius", 0.0),
-    ("push_coef", -1.0), ("cell_rays", 5), ("cell_rays", 2)])
+    ("push_coef", -1.0), ("cell_rays", 5), ("cell_rays", 2), ("evader_speed_min", 0.0),
+    ("evader_speed_min", 2.5)])
 def test_invalid_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         Pursuit(**{field: value})
@@ -421,3 +427,23 @@ def test_cell_area_converges_to_the_exact_voronoi_cell():
 
 def test_step_is_equivariant_under_square_symmetries():
     assert_step_equivariant(*env_fns("square"), square_group(), atol=1e-5)
+
+
+def test_each_episode_draws_its_evader_speed_from_the_range():
+    env = Pursuit(num_agents=4, evader_speed_min=0.5)
+    starts = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 256))
+    speed = np.asarray(starts.pipeline_state.evader_speed)
+    assert speed.min() >= 0.5 and speed.max() <= 2.0
+    assert speed.std() > 0.3                      # uniform on [0.5, 2]: std 0.43
+    w = starts.pipeline_state                     # the evader next to pursuer 0: it moves
+    starts = starts.replace(pipeline_state=w.replace(evader=w.pos[:, 0] + jnp.array([3.0, 0.0])))
+    after = jax.vmap(env.step)(starts, jnp.zeros((256, 4, 2)))
+    moved = np.linalg.norm(np.asarray(after.pipeline_state.evader_vel), axis=-1)
+    inside = np.linalg.norm(np.asarray(after.pipeline_state.evader), axis=-1) < 49.0
+    np.testing.assert_allclose(moved[inside], speed[inside], rtol=1e-4)
+    assert np.all(np.asarray(after.pipeline_state.evader_speed) == speed)   # kept all episode
+    assert Pursuit(num_agents=4).reset(jax.random.PRNGKey(0)).pipeline_state.evader_speed is None
+
+
+def test_step_with_episode_speeds_is_o2_equivariant_on_disk():
+    assert_step_equivariant(*env_fns("disk-speeds"), random_orthogonal(2), atol=1e-4)

@@ -323,3 +323,48 @@ def test_edge_configs_train_save_and_resume(tmp_path):
     resumed.run()
     for a, b in zip(_leaves(whole.state), _leaves(resumed.state)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_run_on_mixed_evader_speeds_trains_and_resumes_but_is_scored_on_the_task(tmp_path):
+    """``env`` draws each episode's evader speed from [0.5, 2]; ``eval_env`` scores the run, its
+    references and its exported actor on the task's fixed speed."""
+    from hepn_jax.train.export import export_actor, load_actor
+    from hepn_jax.train.outcome import reference_scores
+    from hepn_jax.train.trainer import make_train
+    cfg = dataclasses.replace(TINY, task="pursuit", env={"evader_speed_min": 0.5},
+                              eval_env={"evader_speed_min": None}, total_steps=4 * TINY.batch_steps)
+    whole = Runner(cfg, MEMBERS[:1], str(tmp_path / "whole"), progress=False)
+    whole.run()
+    part = Runner(cfg, MEMBERS[:1], str(tmp_path / "part"), progress=False)
+    part.run(max_chunks=1)
+    resumed = Runner(cfg, MEMBERS[:1], str(tmp_path / "part"), resume=True, progress=False)
+    resumed.run()
+    for a, b in zip(_leaves(whole.state), _leaves(resumed.state)):
+        np.testing.assert_array_equal(a, b)
+    speeds = np.asarray(whole.state.env_state.pipeline_state.evader_speed)
+    assert speeds.shape == (1, cfg.num_envs) and np.all((speeds >= 0.5) & (speeds <= 2.0))
+
+    trained = whole.trainer
+    on_task = make_train(dataclasses.replace(cfg, env={}, eval_env={}))
+    assert trained.env.config.evader_speed_min == 0.5
+    assert trained.task_env.config == on_task.env.config
+    params = jax.tree.map(lambda x: x[0], whole.state.actor_params)
+    key = jax.random.PRNGKey(5)
+    got, want = trained.evaluate(params, key), on_task.evaluate(params, key)
+    assert got.keys() == want.keys()
+    for k in got:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    got, want = reference_scores(trained, key), reference_scores(on_task, key)
+    assert got.keys() == want.keys()
+    for name in got:
+        for k in got[name]:
+            np.testing.assert_array_equal(got[name][k], want[name][k], err_msg=f"{name} {k}")
+    actor = load_actor(export_actor(str(tmp_path / "actor"), trained.config, params))
+    assert actor.make_env().config == on_task.env.config
+
+
+@pytest.mark.parametrize("eval_env", [{"bogus": 1.0}, {"observe_ring": True}, [1]])
+def test_bad_eval_env_names_the_field(eval_env):
+    from hepn_jax.train.trainer import make_train
+    with pytest.raises(ValueError, match="eval_env"):
+        make_train(dataclasses.replace(TINY, task="pursuit", eval_env=eval_env))

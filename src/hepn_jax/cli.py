@@ -7,9 +7,10 @@
     hepn-train eval RUN_DIR          hepn-train export RUN_DIR          hepn-train plot RUN_DIR...
 
 Every field of ``TrainConfig`` and ``HParams`` is an option (``--help`` of a subcommand lists
-them with their defaults); ``--env/--net/--critic`` take JSON dicts of extra task/network/critic
-settings. A run folder holds config.json, metrics.{jsonl,csv}, eval.{jsonl,csv}, checkpoints/,
-learning_curve.png, eval_curve.png, actor/ (exported policy) and episode.gif.
+them with their defaults); ``--env/--eval-env/--net/--critic`` take JSON dicts of extra task,
+evaluation-task, network and critic settings. A run folder holds config.json,
+metrics.{jsonl,csv}, eval.{jsonl,csv}, checkpoints/, learning_curve.png, eval_curve.png,
+actor/ (exported policy) and episode.gif.
 """
 from __future__ import annotations
 

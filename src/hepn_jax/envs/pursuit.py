@@ -9,7 +9,9 @@ The evader moves first each step, ``evader_speed`` (2) units along :func:`evader
 computed from the pursuers' positions before their move (Voronoi escape from the candidates
 strictly closer than ``evader_sense_radius`` (20), at most the ``max_candidates`` (10) nearest;
 with none it stands still), and is projected back into the arena (wrapped on the torus); then
-the pursuers integrate their actions. Arenas: disk, square or torus; n = 2 only.
+the pursuers integrate their actions. With ``evader_speed_min`` each episode draws its evader's
+speed uniformly from [evader_speed_min, evader_speed] (a mix of slow and fast evaders to train
+on; docs/tasks.md, "A slow evader first"). Arenas: disk, square or torus; n = 2 only.
 
 Observation
 -----------
@@ -113,6 +115,9 @@ class PursuitConfig(WorldConfig):
     """Pursuit constants; every number is a default (docs/tasks.md, "Pursuit")."""
 
     evader_speed: float = 2.0            # units per env step (pursuers' top speed is 1)
+    # None: every episode's evader moves at evader_speed; a number: each episode draws its speed
+    # uniformly from [evader_speed_min, evader_speed] (PursuitWorld.evader_speed)
+    evader_speed_min: float | None = None
     evader_sense_radius: float = 20.0    # the evader reacts to pursuers strictly closer than this
     pursuer_sense_radius: float = 20.0   # pursuers see the evader strictly closer than this
     capture_radius: float = 1.0
@@ -167,6 +172,9 @@ class PursuitConfig(WorldConfig):
                      "capture_radius", "ring_start_radius"):
             if not getattr(self, name) > 0:
                 _fail(name, getattr(self, name), "a number > 0")
+        lo = self.evader_speed_min
+        if lo is not None and not (isinstance(lo, (int, float)) and 0 < lo <= self.evader_speed):
+            _fail("evader_speed_min", lo, f"null or a number in (0, evader_speed={self.evader_speed}]")
         if not isinstance(self.max_candidates, int) or self.max_candidates < 1:
             _fail("max_candidates", self.max_candidates, "an integer >= 1")
         if self.reward_norm not in REWARD_NORMS:
@@ -210,7 +218,8 @@ class PursuitWorld:
     """Everything dynamic in one Pursuit env.
 
     pos, vel (N, 2): pursuers; evader (2,): evader position; evader_vel (2,): the evader's last
-    displacement per step (zero when it stood still); t: int32 step counter.
+    displacement per step (zero when it stood still); t: int32 step counter; evader_speed: this
+    episode's evader speed with ``evader_speed_min`` (else None: ``evader_speed``).
     """
 
     pos: jax.Array
@@ -218,6 +227,7 @@ class PursuitWorld:
     evader: jax.Array
     evader_vel: jax.Array
     t: jax.Array
+    evader_speed: jax.Array | None = None
 
     def transform(self, q: jax.Array) -> "PursuitWorld":
         """The world with the orthogonal map ``q`` applied to every vector."""
@@ -383,8 +393,17 @@ class Pursuit(SwarmEnv):
         evader = geo.sample_in_arena(ke, (), c.dim, c.arena, c.arena_size)
         if c.ring_start > 0:
             pos, evader = self._ring_start(jax.random.fold_in(key, 1), pos, evader)
+        speed = None
+        if c.evader_speed_min is not None:
+            speed = jax.random.uniform(jax.random.fold_in(key, 2), (), minval=c.evader_speed_min,
+                                       maxval=c.evader_speed)
         return PursuitWorld(pos=pos, vel=jnp.zeros_like(pos), evader=evader,
-                            evader_vel=jnp.zeros_like(evader), t=jnp.zeros((), jnp.int32))
+                            evader_vel=jnp.zeros_like(evader), t=jnp.zeros((), jnp.int32),
+                            evader_speed=speed)
+
+    def _speed(self, world: PursuitWorld):
+        """The evader's speed in ``world``'s episode."""
+        return self.config.evader_speed if world.evader_speed is None else world.evader_speed
 
     def _ring_start(self, key, pos, evader):
         """With probability ``ring_start``: the evader at least ``ring_start_radius`` inside the
@@ -412,7 +431,7 @@ class Pursuit(SwarmEnv):
         without = jnp.where(jnp.eye(n, dtype=bool)[:, :, None], far, before.pos[None])
 
         def evader_without(p):
-            step = c.evader_speed * evader_direction(before.evader, p, c.evader_sense_radius,
+            step = self._speed(before) * evader_direction(before.evader, p, c.evader_sense_radius,
                                                      c.arena, c.arena_size, c.max_candidates)
             return geo.apply_boundary(before.evader + step, step, c.arena, c.arena_size)[0]
 
@@ -432,14 +451,14 @@ class Pursuit(SwarmEnv):
         c = self.config
         direction = evader_direction(world.evader, world.pos, c.evader_sense_radius, c.arena,
                                      c.arena_size, c.max_candidates)
-        step = c.evader_speed * direction
+        step = self._speed(world) * direction
         evader, _ = geo.apply_boundary(world.evader + step, step, c.arena, c.arena_size)
         pos, vel = geo.integrate(world.pos, world.vel, action, arena=c.arena,
                                  size=c.arena_size, dt=c.dt, substeps=c.substeps,
                                  damping=c.damping, accel=c.accel, max_speed=c.max_speed)
         moved = geo.displacement(world.evader, evader, c.arena, c.arena_size)
         before = world
-        world = PursuitWorld(pos=pos, vel=vel, evader=evader, evader_vel=moved, t=world.t + 1)
+        world = world.replace(pos=pos, vel=vel, evader=evader, evader_vel=moved, t=world.t + 1)
         rel, dist = self._evader_dist(evader, pos)
         d_min = jnp.min(dist)
         captured = d_min < c.capture_radius

@@ -47,6 +47,9 @@ class TrainConfig:
     method: str = "hepn"
     num_agents: int = 10
     env: dict = dataclasses.field(default_factory=dict)      # extra kwargs of envs.make
+    # env fields that replace env's in evaluation, the references and the exported task, so a
+    # run can train on another distribution than the task it is scored on ({}: the same env)
+    eval_env: dict = dataclasses.field(default_factory=dict)
     net: dict = dataclasses.field(default_factory=dict)      # extra kwargs of nets.make
     critic: dict = dataclasses.field(default_factory=dict)   # extra kwargs of nets.make_critic
     num_envs: int = 16
@@ -131,7 +134,7 @@ class TrainConfig:
                      "eval_length", "checkpoint_every", "keep_checkpoints"):
             if not _is_int(getattr(self, name)) or getattr(self, name) < 1:
                 _fail(name, getattr(self, name), "an integer >= 1")
-        for name in ("env", "net", "critic"):
+        for name in ("env", "eval_env", "net", "critic"):
             if not isinstance(getattr(self, name), dict):
                 _fail(name, getattr(self, name), "a dict of keyword arguments")
         if self.batch_steps % self.num_minibatches:

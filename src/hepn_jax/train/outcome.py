@@ -32,7 +32,7 @@ OUTCOME_KEYS = {   # task -> (label, evaluation key) of the outcome metrics repo
 
 def reference_scores(trainer, key) -> dict:
     """{name: evaluation dict} of the task's reference policies under ``trainer``'s protocol."""
-    c, env = trainer.config, trainer.env
+    c, env = trainer.config, trainer.task_env
     k = env.config.k_neighbours
     out = {}
     for name in scripted.names(c.task):

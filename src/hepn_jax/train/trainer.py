@@ -27,6 +27,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from hepn_jax.errors import ConfigError
 from hepn_jax.train import imitation, ppo
 from hepn_jax.train.config import HParams, TrainConfig
 from hepn_jax.train.evaluation import evaluate_policy
@@ -64,9 +65,16 @@ class Transition:
     teacher: Any = None        # the teacher's (squashed) action, with TrainConfig.teacher
 
 
-def build_env(config: TrainConfig):
+def build_env(config: TrainConfig, evaluation: bool = False):
+    """The training env, or with ``evaluation`` the one runs are scored on (``eval_env``)."""
     from hepn_jax import envs
-    return envs.make(config.task, num_agents=config.num_agents, **config.env)
+    if not evaluation:
+        return envs.make(config.task, num_agents=config.num_agents, **config.env)
+    try:
+        return envs.make(config.task, num_agents=config.num_agents,
+                         **{**config.env, **config.eval_env})
+    except ConfigError as e:
+        raise ConfigError(f"eval_env: {e}") from None
 
 
 def build_policy(config: TrainConfig):
@@ -98,6 +106,12 @@ class Trainer:
     critic: Any
     views: Any          # train.views: how the losses see a sample (ESP: group copies)
     teacher: Any = None  # train.imitation.make_teacher, with TrainConfig.teacher
+    eval_env: Any = None  # the env evaluation scores on (TrainConfig.eval_env; None: env)
+
+    @property
+    def task_env(self):
+        """The env runs are scored on: ``eval_env``, else the training env."""
+        return self.env if self.eval_env is None else self.eval_env
 
     # --- setup ---------------------------------------------------------------------------------
     def init(self, key, hparams) -> RunnerState:
@@ -378,9 +392,9 @@ class Trainer:
         kw = dict(num_envs=c.eval_envs, length=c.eval_length, horizon=c.episode_length,
                   metric_steps=c.eval_metric_steps)
         k_mean, k_noise = jax.random.split(key)
-        out = evaluate_policy(self.env, act, k_mean, **kw)
+        out = evaluate_policy(self.task_env, act, k_mean, **kw)
         if c.eval_noise:      # the same episodes' starts, with the training noise
-            noisy = evaluate_policy(self.env, sample, k_mean, sample_key=k_noise, **kw)
+            noisy = evaluate_policy(self.task_env, sample, k_mean, sample_key=k_noise, **kw)
             out.update({f"noisy/{k}": v for k, v in noisy.items()})
         return out
 
@@ -436,8 +450,15 @@ def make_train(config: TrainConfig) -> Trainer:
     views = make_views(config.method, policy, critic, env.config.dim)
     teacher = (None if config.teacher == "none" else
                imitation.make_teacher(config.task, config.teacher, env.config.k_neighbours))
+    eval_env = build_env(config, evaluation=True) if config.eval_env else None
+    if eval_env is not None:
+        shapes = [jax.tree.map(lambda a: a.shape, jax.eval_shape(e.reset, jax.random.PRNGKey(0)))
+                  .obs for e in (env, eval_env)]
+        if shapes[0] != shapes[1]:
+            raise ConfigError(f"invalid eval_env={config.eval_env!r}; allowed: fields that keep "
+                              "the training env's observation shapes")
     return Trainer(config=config, env=env, wrapper=wrapper, policy=policy, critic=critic,
-                   views=views, teacher=teacher)
+                   views=views, teacher=teacher, eval_env=eval_env)
 
 
 def check_hparams(hparams) -> dict:
