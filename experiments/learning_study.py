@@ -217,12 +217,13 @@ def ladder():
 
 
 def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_env=None,
-               fields=None, hparams=None):
+               fields=None, hparams=None, stage_fields=None):
     """Pursuit with the evader's speed raised stage by stage: each stage starts from the previous
     stage's networks, optimiser and value normaliser (fresh envs and schedule); every stage is
     evaluated at its own speed and on the task (speed 2). ``env``: other Pursuit fields of every
     stage; ``task_env``: those of the task it is evaluated on (default ``env``); ``fields`` and
-    ``hparams``: TrainConfig (``net`` merged into the method's) and HParams overrides.
+    ``hparams``: TrainConfig (``net`` merged into the method's) and HParams overrides;
+    ``stage_fields(speed)``: more TrainConfig overrides of the stage at that evader speed.
     Rows -> current-ladder/<name>-....json."""
     import jax
     from hepn_jax.train.config import HParams, TrainConfig
@@ -234,7 +235,7 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_
     rows, learnt = [], None
     for i, speed in enumerate(speeds):
         folder = os.path.join(OUT, "current-ladder", f"{name}-{method}-s{seed}-stage{i}")
-        extra = dict(fields or {})
+        extra = {**(fields or {}), **(stage_fields(speed) if stage_fields else {})}
         config = TrainConfig(task="pursuit", method=method, num_agents=10, total_steps=steps,
                              eval_envs=32, checkpoint_every=10_000,
                              net={**_net(method), **extra.pop("net", {})},
@@ -530,8 +531,10 @@ def _ladder_table():
         " / arena size).", "previous-compare")
     lines += _ladder_rows(
         "current-ladder", CURRENT_LADDER,
-        "## The Pursuit ladder: one change at a time against the current defaults (seed 0, N = 10)",
-        "Every change against the defaults (the first row: the `compare` run at 160k).", "compare")
+        "## The Pursuit ladder: one change at a time (seed 0, N = 10)",
+        "Every change against the defaults of its day (the first row: the `compare` run at 160k)."
+        " Runs from before 2026-12-23 have no mean bound; those from before 2026-12-22, and the"
+        " ones pinned to `target_kl` 0, no KL early stop.", "compare")
     for name, (speeds, steps, env, task_env, overrides, _) in CURRICULA.items():
         path = os.path.join(OUT, "current-ladder", f"{name}-mlp-s0.json")
         if not os.path.exists(path):
