@@ -16,6 +16,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
 * ``ladder``: one change at a time, MLP (HEPN, GCS where named) seed 0: ``LADDER`` against
   the previous defaults (``ladder/``), ``CURRENT_LADDER`` against the current ones on Pursuit
   (``current-ladder/``), and the evader-speed curricula ``CURRICULA`` (:func:`curriculum`).
+* ``curricula``: the fine curriculum of today's defaults on seeds ``--first-seed``.. (``--seeds``
+  of them), and ``CURRICULUM_PROBES`` on the seeds where it failed (into ``current-ladder/``).
 * ``tune``: every method in ``--methods`` gets the same grid (``--lrs``, actor and critic alike)
   on the held-out seed ``TUNE_SEED`` (never reported in ``compare``), at ``--steps`` per run on
   Collection and Pursuit. The chosen rate is the one with the best mean rank of the
@@ -204,6 +206,38 @@ CURRICULA = {
     "curriculum-now": ((0.5, 1.0, 1.5, 2.0), 160_000, {}, {}, {}, {}),
     "curriculum-fine-now": (FINE, 160_000, {}, {}, {}, {}),
 }
+
+# probes of the fine curriculum on the seeds where it failed (notes.md, "what does not rescue
+# the fine curriculum"): name -> (seeds, curriculum() keyword arguments); the log-std floor and
+# push_coef probes were stopped by hand after the stages at speed 1.6 and 1.4
+MIXED = {"evader_speed_min": 0.5}        # each episode's evader speed uniform in [0.5, v]
+
+
+def _team_share_after(speed, share):
+    return lambda v: {"team_share": share if v > speed else 0.0}
+
+
+CURRICULUM_PROBES = {
+    "curriculum-fine-std2": ((1,), {"fields": {"net": {"log_std_min": -2.0}}}),
+    "curriculum-fine-share1": ((1,), {"stage_fields": _team_share_after(1.0, 1.0)}),
+    "curriculum-fine-share0.5": ((1,), {"stage_fields": _team_share_after(1.0, 0.5)}),
+    "curriculum-fine-mixed": ((1,), {"env": MIXED, "task_env": {}}),
+    "curriculum-fine-mixed-share1": ((1,), {"env": MIXED, "task_env": {},
+                                            "stage_fields": _team_share_after(1.0, 1.0)}),
+    "curriculum-fine-push3": ((1, 2), {"env": PUSH3, "task_env": {}}),
+}
+
+
+def curricula(seeds, first_seed):
+    """``curriculum-fine-now`` on seeds first_seed.., the probes, and mixed speeds from scratch
+    (1.92M env steps, no stages, scored at speed 2)."""
+    for seed in range(first_seed, first_seed + seeds):
+        curriculum("mlp", FINE, 160_000, seed=seed, name="curriculum-fine-now")
+    for name, (probe_seeds, kw) in CURRICULUM_PROBES.items():
+        for seed in probe_seeds:
+            curriculum("mlp", FINE, 160_000, seed=seed, name=name, **kw)
+    run_one("current-ladder", "pursuit", "mlp", 1, 1_920_000, tag="-speeds0.5-2-1.9M",
+            env=MIXED, eval_env={"evader_speed_min": None})
 
 
 def ladder():
@@ -765,7 +799,7 @@ def _time_to_target(stage, runs, reached):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", *COMPARE_STAGES, "teacher-select",
-                                      "teacher-grid", "collision", "report"])
+                                      "teacher-grid", "collision", "curricula", "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -786,6 +820,8 @@ def main():
         teacher_grid(a.methods, a.tasks)
     elif a.stage == "collision":
         collision()
+    elif a.stage == "curricula":
+        curricula(a.seeds, a.first_seed)
     elif a.stage in COMPARE_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
