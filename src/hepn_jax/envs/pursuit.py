@@ -174,7 +174,8 @@ class PursuitConfig(WorldConfig):
                 _fail(name, getattr(self, name), "a number > 0")
         lo = self.evader_speed_min
         if lo is not None and not (isinstance(lo, (int, float)) and 0 < lo <= self.evader_speed):
-            _fail("evader_speed_min", lo, f"null or a number in (0, evader_speed={self.evader_speed}]")
+            _fail("evader_speed_min", lo,
+                  f"null or a number in (0, evader_speed={self.evader_speed}]")
         if not isinstance(self.max_candidates, int) or self.max_candidates < 1:
             _fail("max_candidates", self.max_candidates, "an integer >= 1")
         if self.reward_norm not in REWARD_NORMS:

@@ -25,8 +25,10 @@ def export_actor(folder: str, config, actor_params) -> str:
     params = jax.tree.map(np.asarray, jax.device_get(actor_params))
     with open(os.path.join(folder, "actor.msgpack"), "wb") as f:
         f.write(serialization.msgpack_serialize(params))
+    # the actor's task is the env its run was scored on (TrainConfig.eval_env over env)
     spec = {"method": config.method, "net": config.net, "task": config.task,
-            "num_agents": config.num_agents, "env": {**config.env, **config.eval_env}, "format": nets.NET_FORMAT}
+            "num_agents": config.num_agents, "env": {**config.env, **config.eval_env},
+            "format": nets.NET_FORMAT}
     with open(os.path.join(folder, "actor.json"), "w") as f:
         json.dump(spec, f, indent=2, sort_keys=True)
     return folder
