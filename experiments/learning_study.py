@@ -231,11 +231,12 @@ CURRICULUM_PROBES = {
 def curricula(seeds, first_seed):
     """``curriculum-fine-now`` on seeds first_seed.., the probes, and mixed speeds from scratch
     (1.92M env steps, no stages, scored at speed 2)."""
+    speeds, steps = CURRICULA["curriculum-fine-now"][:2]
     for seed in range(first_seed, first_seed + seeds):
-        curriculum("mlp", FINE, 160_000, seed=seed, name="curriculum-fine-now")
+        curriculum("mlp", speeds, steps, seed=seed, name="curriculum-fine-now")
     for name, (probe_seeds, kw) in CURRICULUM_PROBES.items():
         for seed in probe_seeds:
-            curriculum("mlp", FINE, 160_000, seed=seed, name=name, **kw)
+            curriculum("mlp", speeds, steps, seed=seed, name=name, **kw)
     run_one("current-ladder", "pursuit", "mlp", 1, 1_920_000, tag="-speeds0.5-2-1.9M",
             env=MIXED, eval_env={"evader_speed_min": None})
 
