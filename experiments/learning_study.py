@@ -17,7 +17,11 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   the previous defaults (``ladder/``), ``CURRENT_LADDER`` against the current ones on Pursuit
   (``current-ladder/``), and the evader-speed curricula ``CURRICULA`` (:func:`curriculum`).
 * ``curricula``: the fine curriculum of today's defaults on seeds ``--first-seed``.. (``--seeds``
-  of them), and ``CURRICULUM_PROBES`` on the seeds where it failed (into ``current-ladder/``).
+  of them), ``CURRICULUM_PROBES`` on the seeds where it failed and the sensing-radius curriculum
+  ``SENSE_CURRICULA`` (into ``current-ladder/``).
+* ``population``: the fine curriculum for ``POPULATIONS`` (:func:`population`: members trained
+  side by side, all continuing after each stage from the one that returns most on the task) on
+  seeds ``--first-seed``.. (``--seeds`` of them), into ``current-ladder/``.
 * ``tune``: every method in ``--methods`` gets the same grid (``--lrs``, actor and critic alike)
   on the held-out seed ``TUNE_SEED`` (never reported in ``compare``), at ``--steps`` per run on
   Collection and Pursuit. The chosen rate is the one with the best mean rank of the
@@ -208,8 +212,9 @@ CURRICULA = {
 }
 
 # probes of the fine curriculum on the seeds where it failed (notes.md, "what does not rescue
-# the fine curriculum"): name -> (seeds, curriculum() keyword arguments); the log-std floor and
-# push_coef probes were stopped by hand after the stages at speed 1.6 and 1.4
+# the fine curriculum"): name -> (seeds, curriculum() keyword arguments); stopped by hand: the
+# log-std floor after the stage at speed 1.6, push_coef after 1.4, ring_coef after 1, cell_coef
+# after 1.6 (seed 1) and 1.1 (seed 2)
 MIXED = {"evader_speed_min": 0.5}        # each episode's evader speed uniform in [0.5, v]
 
 
@@ -225,7 +230,20 @@ CURRICULUM_PROBES = {
     "curriculum-fine-mixed-share1": ((1,), {"env": MIXED, "task_env": {},
                                             "stage_fields": _team_share_after(1.0, 1.0)}),
     "curriculum-fine-push3": ((1, 2), {"env": PUSH3, "task_env": {}}),
+    # shaping terms with the curriculum, scored on the task's reward
+    "curriculum-fine-ring1": ((1,), {"env": {"ring_coef": 1.0}, "task_env": {}}),
+    "curriculum-fine-cell1": ((1, 2), {"env": {"cell_coef": 1.0}, "task_env": {}}),
 }
+# the evader at the task's speed from the start, its sensing radius raised stage by stage from
+# 2 (it wakes only when a pursuer is close) to the task's 20: closing in from several sides is
+# needed at every stage, where a slow evader is caught by a plain chase
+SENSE = (2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 20.0, 20.0, 20.0)
+SENSE_CURRICULA = {"curriculum-sense": (SENSE, 160_000)}     # stopped by hand after 4 stages
+# the fine curriculum for a population (:func:`population`): name -> (members, env steps per
+# member and stage); the population spends what one run of the fine curriculum does
+POPULATIONS = {"population4": (4, 40_000)}
+# the control: the same members without the exploit step (the final pick still the best member)
+CONTROLS = {"population4-noselect": (4, 40_000)}
 
 
 def curricula(seeds, first_seed):
@@ -239,6 +257,8 @@ def curricula(seeds, first_seed):
             curriculum("mlp", speeds, steps, seed=seed, name=name, **kw)
     run_one("current-ladder", "pursuit", "mlp", 1, 1_920_000, tag="-speeds0.5-2-1.9M",
             env=MIXED, eval_env={"evader_speed_min": None})
+    for name, (values, steps) in SENSE_CURRICULA.items():
+        curriculum("mlp", values, steps, seed=1, name=name, field="evader_sense_radius")
 
 
 def ladder():
@@ -252,10 +272,11 @@ def ladder():
 
 
 def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_env=None,
-               fields=None, hparams=None, stage_fields=None):
-    """Pursuit with the evader's speed raised stage by stage: each stage starts from the previous
-    stage's networks, optimiser and value normaliser (fresh envs and schedule); every stage is
-    evaluated at its own speed and on the task (speed 2). ``env``: other Pursuit fields of every
+               fields=None, hparams=None, stage_fields=None, field="evader_speed"):
+    """Pursuit with the evader's speed (or another Pursuit ``field``) raised stage by stage: each
+    stage starts from the previous stage's networks, optimiser and value normaliser (fresh envs
+    and schedule); every stage is evaluated at its own setting and on the task (speed 2, sense
+    radius 20). ``env``: other Pursuit fields of every
     stage; ``task_env``: those of the task it is evaluated on (default ``env``); ``fields`` and
     ``hparams``: TrainConfig (``net`` merged into the method's) and HParams overrides;
     ``stage_fields(speed)``: more TrainConfig overrides of the stage at that evader speed.
@@ -274,7 +295,7 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_
         config = TrainConfig(task="pursuit", method=method, num_agents=10, total_steps=steps,
                              eval_envs=32, checkpoint_every=10_000,
                              net={**_net(method), **extra.pop("net", {})},
-                             env={**(env or {}), "evader_speed": speed}, **extra)
+                             env={**(env or {}), field: speed}, **extra)
         runner = Runner(config, [(seed, HParams(**(hparams or {})))], folder, progress=False)
         if learnt is not None:
             runner.state = runner.state.replace(
@@ -293,15 +314,85 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_
             ev = at_task.evaluate(write=False)[0]
         with open(os.path.join(folder, "outcome.json")) as f:
             out = json.load(f)
-        rows.append({"stage": i, "evader_speed": speed, "env_steps": steps * (i + 1),
+        rows.append({"stage": i, field: speed, "env_steps": steps * (i + 1),
                      "captures": out["members"][0]["eval_terminated"],
                      "return": out["policy_eval_return"],
                      "chase_captures": out["references"]["scripted"]["eval_terminated"],
                      "captures_at_task_speed": ev["eval_terminated"],
                      "return_at_task_speed": ev["eval_return"]})
         jax.clear_caches()
+        with open(path + ".partial", "w") as f:       # the stages so far, to watch a long run
+            json.dump(rows, f, indent=2)
     with open(path, "w") as f:
         json.dump(rows, f, indent=2)
+    os.remove(path + ".partial")
+
+
+def population(method, speeds, steps, size, seed=0, name="population", select=True):
+    """The evader-speed curriculum for a population of ``size`` members trained side by side
+    (one vmapped program per stage, ``steps`` env steps per member and stage, so the population
+    spends what one run of ``size * steps`` per stage does). After every stage each member's
+    mean actions are evaluated on the task (speed 2) on the same 32 starts, and every member
+    continues from the networks, optimiser and value normaliser of the one with the highest
+    return there (the exploit step of population-based training, with the task's return as the
+    fitness). The final pick is scored again on 32 other starts. ``select=False``: the same
+    members without the exploit step (the control; the final pick is still the best member).
+    Rows -> current-ladder/."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from hepn_jax.train.config import HParams, TrainConfig
+    from hepn_jax.train.outcome import write_outcome
+    from hepn_jax.train.runner import Runner
+    path = os.path.join(OUT, "current-ladder", f"{name}-{method}-s{seed}.json")
+    if os.path.exists(path):
+        return
+    seeds = [1000 * (seed + 1) + j for j in range(size)]
+    rows, learnt, hp = [], None, HParams()
+    carried = ("actor_params", "critic_params", "actor_opt", "critic_opt", "value_norm")
+    for i, speed in enumerate(speeds):
+        folder = os.path.join(OUT, "current-ladder", f"{name}-{method}-s{seed}-stage{i}")
+        config = TrainConfig(task="pursuit", method=method, num_agents=10, total_steps=steps,
+                             eval_envs=32, checkpoint_every=10_000, net=_net(method),
+                             env={"evader_speed": speed})
+        runner = Runner(config, [(s, hp) for s in seeds], folder, progress=False)
+        if learnt is not None:
+            runner.state = runner.state.replace(**learnt)
+        runner.run()
+        write_outcome(runner)
+        shutil.rmtree(os.path.join(folder, "checkpoints"), ignore_errors=True)   # finished
+        with tempfile.TemporaryDirectory() as tmp:     # every member on the same task starts
+            at_task = Runner(dataclasses.replace(config, env={}), [(seed, hp)] * size, tmp,
+                             progress=False)
+            at_task.state = at_task.state.replace(actor_params=runner.state.actor_params)
+            task_evals = at_task.evaluate(write=False)
+        best = int(np.argmax([ev["eval_return"] for ev in task_evals]))
+        learnt = {k: getattr(runner.state, k) for k in carried}
+        if select:                    # the exploit step; the control keeps every member its own
+            learnt = jax.tree.map(lambda x: jnp.repeat(x[best:best + 1], size, axis=0), learnt)
+        with open(os.path.join(folder, "outcome.json")) as f:
+            out = json.load(f)
+        rows.append({"stage": i, "evader_speed": speed, "env_steps": steps * size * (i + 1),
+                     "captures": [m["eval_terminated"] for m in out["members"]],
+                     "captures_at_task_speed": [ev["eval_terminated"] for ev in task_evals],
+                     "return_at_task_speed": [ev["eval_return"] for ev in task_evals],
+                     "chase_captures": out["references"]["scripted"]["eval_terminated"],
+                     "best": best})
+        jax.clear_caches()
+        with open(path + ".partial", "w") as f:
+            json.dump(rows, f, indent=2)
+    with tempfile.TemporaryDirectory() as tmp:         # the pick on 32 other starts
+        final = Runner(dataclasses.replace(config, env={}), [(seed + 100, hp)], tmp,
+                       progress=False)
+        final.state = final.state.replace(actor_params=jax.tree.map(
+            lambda x: x[best:best + 1], runner.state.actor_params))
+        ev = final.evaluate(write=False)[0]
+    rows.append({"final": True, "captures_at_task_speed": ev["eval_terminated"],
+                 "return_at_task_speed": ev["eval_return"],
+                 "end_step_median": ev.get("eval_end_step_median")})
+    with open(path, "w") as f:
+        json.dump(rows, f, indent=2)
+    os.remove(path + ".partial")
 
 
 def tune(methods, lrs, steps):
@@ -517,7 +608,7 @@ def report():
     if os.path.exists(notes):
         with open(notes) as f:
             lines += [f.read().strip(), ""]
-    lines += _ladder_table()
+    lines += _ladder_table() + _population_table()
     tune_rows = _load("previous-tune")
     if tune_rows:
         lines += ["## Tuning grid of the previous defaults (held-out seed %d, 64k env steps)"
@@ -590,6 +681,48 @@ def _ladder_table():
             lines.append(f"| {r['stage']} | {r['evader_speed']:g} | {r['env_steps']:,} | "
                          f"{r['captures']:.0%} | {_fmt(r['return'])} | {r['chase_captures']:.0%} | "
                          f"{r['captures_at_task_speed']:.0%} | {_fmt(r['return_at_task_speed'])} |")
+        lines.append("")
+    return lines
+
+
+def _population_table():
+    lines = []
+    for name, (size, steps) in {**POPULATIONS, **CONTROLS}.items():
+        runs = {}
+        for seed in range(10):
+            path = os.path.join(OUT, "current-ladder", f"{name}-mlp-s{seed}.json")
+            if os.path.exists(path):
+                with open(path) as f:
+                    runs[seed] = json.load(f)
+        if not runs:
+            continue
+        lines += [f"### Population curriculum: {size} members, {steps // 1000}k env steps per "
+                  f"member and stage (`learning_study.population`, `{name}`)", "",
+                  f"The fine evader-speed curriculum ({', '.join(f'{v:g}' for v in FINE)}) for "
+                  f"{size} MLP members side by side; after each stage "
+                  + ("every member continues from the one whose mean actions return most on the "
+                     "task (speed 2, the same 32 starts)" if name in POPULATIONS else
+                     "every member continues on its own (the control: no exploit step)")
+                  + ". Captures on the task of each member after each stage (in bold the one "
+                  "that returns most there); the last row scores the final pick on 32 other "
+                  "starts.", "",
+                  "| stage's evader speed | env steps so far (all members) | "
+                  + " | ".join(f"seed {s}" for s in runs) + " |",
+                  "|---|---|" + "---|" * len(runs)]
+        stages = max(len(r) - 1 for r in runs.values())
+        for i in range(stages):
+            row = next(r[i] for r in runs.values() if len(r) > i)
+            cells = []
+            for r in runs.values():
+                caps, best = r[i]["captures_at_task_speed"], r[i]["best"]
+                cells.append(" / ".join(f"**{c:.0%}**" if j == best else f"{c:.0%}"
+                                        for j, c in enumerate(caps)))
+            lines.append(f"| {row['evader_speed']:g} | {row['env_steps']:,} | "
+                         + " | ".join(cells) + " |")
+        finals = [r[-1] for r in runs.values()]
+        lines.append("| the pick, other starts | | " + " | ".join(
+            f"**{f['captures_at_task_speed']:.0%}** ({_fmt(f['return_at_task_speed'])})"
+            for f in finals) + " |")
         lines.append("")
     return lines
 
@@ -800,7 +933,8 @@ def _time_to_target(stage, runs, reached):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["ladder", "tune", *COMPARE_STAGES, "teacher-select",
-                                      "teacher-grid", "collision", "curricula", "report"])
+                                      "teacher-grid", "collision", "curricula", "population",
+                                      "report"])
     ap.add_argument("--methods", nargs="+", default=["mlp", "hepn"])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--lrs", type=float, nargs="+", default=[5e-4, 1e-3])
@@ -823,6 +957,11 @@ def main():
         collision()
     elif a.stage == "curricula":
         curricula(a.seeds, a.first_seed)
+    elif a.stage == "population":
+        for name, (size, steps) in {**POPULATIONS, **CONTROLS}.items():
+            for seed in range(a.first_seed, a.first_seed + a.seeds):
+                population("mlp", FINE, steps, size, seed=seed, name=name,
+                           select=name in POPULATIONS)
     elif a.stage in COMPARE_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()
