@@ -328,6 +328,14 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_
     os.remove(path + ".partial")
 
 
+def exploit(members, best):
+    """The exploit step of population-based training: every member (the leading axis of each
+    leaf of ``members``) becomes a copy of member ``best``."""
+    import jax
+    import jax.numpy as jnp
+    return jax.tree.map(lambda x: jnp.repeat(x[best:best + 1], x.shape[0], axis=0), members)
+
+
 def population(method, speeds, steps, size, seed=0, name="population", select=True):
     """The evader-speed curriculum for a population of ``size`` members trained side by side
     (one vmapped program per stage, ``steps`` env steps per member and stage, so the population
@@ -339,7 +347,6 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
     members without the exploit step (the control; the final pick is still the best member).
     Rows -> current-ladder/."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
     from hepn_jax.train.config import HParams, TrainConfig
     from hepn_jax.train.outcome import write_outcome
@@ -369,7 +376,7 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
         best = int(np.argmax([ev["eval_return"] for ev in task_evals]))
         learnt = {k: getattr(runner.state, k) for k in carried}
         if select:                    # the exploit step; the control keeps every member its own
-            learnt = jax.tree.map(lambda x: jnp.repeat(x[best:best + 1], size, axis=0), learnt)
+            learnt = exploit(learnt, best)
         with open(os.path.join(folder, "outcome.json")) as f:
             out = json.load(f)
         rows.append({"stage": i, "evader_speed": speed, "env_steps": steps * size * (i + 1),
