@@ -20,8 +20,9 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   of them), ``CURRICULUM_PROBES`` on the seeds where it failed and the sensing-radius curriculum
   ``SENSE_CURRICULA`` (into ``current-ladder/``).
 * ``population``: the fine curriculum for ``POPULATIONS`` (:func:`population`: members trained
-  side by side, all continuing after each stage from the one that returns most on the task) on
-  seeds ``--first-seed``.. (``--seeds`` of them), into ``current-ladder/``.
+  side by side, all continuing after each stage from the one that returns most on the task),
+  ``SELECTIONS_BY`` (ranked by captures instead) and ``CONTROLS`` (no exploit step) on seeds
+  ``--first-seed``.. (``--seeds`` of them), into ``current-ladder/``.
 * ``tune``: every method in ``--methods`` gets the same grid (``--lrs``, actor and critic alike)
   on the held-out seed ``TUNE_SEED`` (never reported in ``compare``), at ``--steps`` per run on
   Collection and Pursuit. The chosen rate is the one with the best mean rank of the
@@ -242,8 +243,17 @@ SENSE_CURRICULA = {"curriculum-sense": (SENSE, 160_000)}     # stopped by hand a
 # the fine curriculum for a population (:func:`population`): name -> (members, env steps per
 # member and stage); the population spends what one run of the fine curriculum does
 POPULATIONS = {"population4": (4, 40_000)}
+# selection on the target itself: the members ranked by captures (ties by return) on 64 task
+# starts, where 32 leave one score a standard error of ~8 points; the pick scored on 64 others
+SELECTIONS_BY = {"population4-captures": (4, 40_000, {"fitness": "captures", "episodes": 64})}
 # the control: the same members without the exploit step (the final pick still the best member)
 CONTROLS = {"population4-noselect": (4, 40_000)}
+
+
+def population_runs():
+    """name -> (members, env steps per member and stage, :func:`population` keywords)."""
+    return {**{k: (*v, {}) for k, v in POPULATIONS.items()}, **SELECTIONS_BY,
+            **{k: (*v, {"select": False}) for k, v in CONTROLS.items()}}
 
 
 def curricula(seeds, first_seed):
@@ -336,7 +346,17 @@ def exploit(members, best):
     return jax.tree.map(lambda x: jnp.repeat(x[best:best + 1], x.shape[0], axis=0), members)
 
 
-def population(method, speeds, steps, size, seed=0, name="population", select=True):
+def fittest(evals, fitness="return"):
+    """The index of the best of the members' evaluation dicts: the highest ``eval_return``, or
+    with ``fitness="captures"`` the most ``eval_terminated`` and among those the highest return."""
+    import numpy as np
+    returns = [ev["eval_return"] for ev in evals]
+    caught = [ev["eval_terminated"] if fitness == "captures" else 0.0 for ev in evals]
+    return int(np.lexsort((returns, caught))[-1])
+
+
+def population(method, speeds, steps, size, seed=0, name="population", select=True,
+               fitness="return", episodes=32):
     """The evader-speed curriculum for a population of ``size`` members trained side by side
     (one vmapped program per stage, ``steps`` env steps per member and stage, so the population
     spends what one run of ``size * steps`` per stage does). After every stage each member's
@@ -345,9 +365,9 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
     return there (the exploit step of population-based training, with the task's return as the
     fitness). The final pick is scored again on 32 other starts. ``select=False``: the same
     members without the exploit step (the control; the final pick is still the best member).
-    Rows -> current-ladder/."""
+    ``fitness="captures"``: members ranked by captures, ties by return; ``episodes``: the task
+    starts of each selection and of the final score. Rows -> current-ladder/."""
     import jax
-    import numpy as np
     from hepn_jax.train.config import HParams, TrainConfig
     from hepn_jax.train.outcome import write_outcome
     from hepn_jax.train.runner import Runner
@@ -369,11 +389,11 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
         write_outcome(runner)
         shutil.rmtree(os.path.join(folder, "checkpoints"), ignore_errors=True)   # finished
         with tempfile.TemporaryDirectory() as tmp:     # every member on the same task starts
-            at_task = Runner(dataclasses.replace(config, env={}), [(seed, hp)] * size, tmp,
-                             progress=False)
+            at_task = Runner(dataclasses.replace(config, env={}, eval_envs=episodes),
+                             [(seed, hp)] * size, tmp, progress=False)
             at_task.state = at_task.state.replace(actor_params=runner.state.actor_params)
             task_evals = at_task.evaluate(write=False)
-        best = int(np.argmax([ev["eval_return"] for ev in task_evals]))
+        best = fittest(task_evals, fitness)
         learnt = {k: getattr(runner.state, k) for k in carried}
         if select:                    # the exploit step; the control keeps every member its own
             learnt = exploit(learnt, best)
@@ -389,12 +409,13 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
         with open(path + ".partial", "w") as f:
             json.dump(rows, f, indent=2)
     with tempfile.TemporaryDirectory() as tmp:         # the pick on 32 other starts
-        final = Runner(dataclasses.replace(config, env={}), [(seed + 100, hp)], tmp,
-                       progress=False)
+        final = Runner(dataclasses.replace(config, env={}, eval_envs=episodes),
+                       [(seed + 100, hp)], tmp, progress=False)
         final.state = final.state.replace(actor_params=jax.tree.map(
             lambda x: x[best:best + 1], runner.state.actor_params))
         ev = final.evaluate(write=False)[0]
-    rows.append({"final": True, "captures_at_task_speed": ev["eval_terminated"],
+    rows.append({"final": True, "episodes": episodes,
+                 "captures_at_task_speed": ev["eval_terminated"],
                  "return_at_task_speed": ev["eval_return"],
                  "end_step_median": ev.get("eval_end_step_median")})
     with open(path, "w") as f:
@@ -694,7 +715,7 @@ def _ladder_table():
 
 def _population_table():
     lines = []
-    for name, (size, steps) in {**POPULATIONS, **CONTROLS}.items():
+    for name, (size, steps, kw) in population_runs().items():
         runs = {}
         for seed in range(10):
             path = os.path.join(OUT, "current-ladder", f"{name}-mlp-s{seed}.json")
@@ -703,15 +724,18 @@ def _population_table():
                     runs[seed] = json.load(f)
         if not runs:
             continue
+        episodes = kw.get("episodes", 32)
+        best = ("capture most (ties: return most)" if kw.get("fitness") == "captures"
+                else "return most")
         lines += [f"### Population curriculum: {size} members, {steps // 1000}k env steps per "
                   f"member and stage (`learning_study.population`, `{name}`)", "",
                   f"The fine evader-speed curriculum ({', '.join(f'{v:g}' for v in FINE)}) for "
                   f"{size} MLP members side by side; after each stage "
-                  + ("every member continues from the one whose mean actions return most on the "
-                     "task (speed 2, the same 32 starts)" if name in POPULATIONS else
+                  + (f"every member continues from the one whose mean actions {best} on the "
+                     f"task (speed 2, the same {episodes} starts)" if kw.get("select", True) else
                      "every member continues on its own (the control: no exploit step)")
-                  + ". Captures on the task of each member after each stage (in bold the one "
-                  "that returns most there); the last row scores the final pick on 32 other "
+                  + f". Captures on the task of each member after each stage (in bold the one "
+                  f"that {best} there); the last row scores the final pick on {episodes} other "
                   "starts.", "",
                   "| stage's evader speed | env steps so far (all members) | "
                   + " | ".join(f"seed {s}" for s in runs) + " |",
@@ -965,10 +989,9 @@ def main():
     elif a.stage == "curricula":
         curricula(a.seeds, a.first_seed)
     elif a.stage == "population":
-        for name, (size, steps) in {**POPULATIONS, **CONTROLS}.items():
+        for name, (size, steps, kw) in population_runs().items():
             for seed in range(a.first_seed, a.first_seed + a.seeds):
-                population("mlp", FINE, steps, size, seed=seed, name=name,
-                           select=name in POPULATIONS)
+                population("mlp", FINE, steps, size, seed=seed, name=name, **kw)
     elif a.stage in COMPARE_STAGES:
         compare(a.methods, a.tasks, a.seeds, a.steps, a.stage, a.first_seed)
     report()

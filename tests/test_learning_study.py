@@ -1,4 +1,4 @@
-"""experiments/learning_study.py: the exploit step of the population curriculum."""
+"""experiments/learning_study.py: the exploit step and the ranking of the population curriculum."""
 import os
 import sys
 
@@ -7,7 +7,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 
-from learning_study import exploit  # noqa: E402
+from learning_study import exploit, fittest  # noqa: E402
 
 
 def test_the_exploit_step_copies_the_best_member_into_every_member():
@@ -22,3 +22,13 @@ def test_the_exploit_step_copies_the_best_member_into_every_member():
         assert new.shape == leaf.shape
         for j in range(4):
             np.testing.assert_array_equal(np.asarray(new[j]), leaf[2])
+
+
+def test_the_fittest_member_by_return_or_by_captures_then_return():
+    evals = [{"eval_return": -90.0, "eval_terminated": 0.25},
+             {"eval_return": -80.0, "eval_terminated": 0.125},
+             {"eval_return": -95.0, "eval_terminated": 0.5},
+             {"eval_return": -85.0, "eval_terminated": 0.5}]
+    assert fittest(evals) == 1                       # the highest return
+    assert fittest(evals, "captures") == 3           # the most captures; of those, more return
+    assert fittest(evals[:3], "captures") == 2
