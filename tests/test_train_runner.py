@@ -98,6 +98,32 @@ def test_far_policy_moves_are_reported(tmp_path, capsys, monkeypatch):
     assert err.count("approximate KL") == 4                        # 2 updates x 2 members
 
 
+def test_adaptive_lr_shrinks_after_far_moves_grows_after_small_ones_and_resumes(tmp_path):
+    """``lr_schedule="adaptive"``: a member whose steps move the policy far (lr 0.05) has its
+    rates scaled down, one that barely moves it (lr 1e-7) up by 1.5 per update; the scale is
+    part of the checkpointed state, so a resumed run equals the uninterrupted one."""
+    from hepn_jax.errors import ConfigError
+    cfg = dataclasses.replace(TINY, lr_schedule="adaptive")
+    members = [(0, HParams(lr=0.05, critic_lr=0.05)), (7, HParams(lr=1e-7, critic_lr=1e-7))]
+    whole = Runner(cfg, members, str(tmp_path / "whole"), progress=False)
+    whole.run()
+    scale = np.asarray(whole.state.lr_scale)
+    assert scale[0] < 1.0
+    np.testing.assert_allclose(scale[1], 1.5 ** 4, rtol=1e-6)
+    rows = read_rows(os.path.join(tmp_path, "whole", "metrics.jsonl"))
+    assert [r["lr_scale"] for r in rows if r["member"] == 1] == pytest.approx(
+        [1.5, 1.5 ** 2, 1.5 ** 3, 1.5 ** 4])
+    part = Runner(cfg, members, str(tmp_path / "part"), progress=False)
+    part.run(max_chunks=1)
+    resumed = open_run(str(tmp_path / "part"), progress=False)
+    resumed.run()
+    for a, b in zip(_leaves(whole.state), _leaves(resumed.state)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ConfigError, match="target_kl"):
+        Runner(cfg, [(0, HParams(target_kl=0.0))], str(tmp_path / "bad"), progress=False)
+    assert not os.path.exists(tmp_path / "bad")                 # rejected before anything is written
+
+
 def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path):
     d = str(tmp_path / "nan")
     r = Runner(TINY, MEMBERS, d, progress=False)

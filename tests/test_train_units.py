@@ -113,6 +113,18 @@ def test_policy_loss_clips_ratio():
     assert float(frac) == pytest.approx(0.75)
 
 
+def test_adaptive_lr_scale_follows_the_kl_it_reached():
+    target = 0.02
+    kl = np.array([0.0, 0.009, 0.0101, 0.02, 0.039, 0.0401, 1.78, 0.03])
+    scale = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.011])
+    want = np.where(kl > 2 * target, scale / 1.5, np.where(kl < target / 2, scale * 1.5, scale))
+    want = np.clip(want, 0.01, 10.0)
+    got = ppo.adapt_lr_scale(jnp.asarray(scale), jnp.asarray(kl), target)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6)
+    assert float(ppo.adapt_lr_scale(9.0, 0.0, target)) == 10.0          # the upper bound
+    assert float(ppo.adapt_lr_scale(0.011, 1.0, target)) == pytest.approx(0.01)
+
+
 def test_cli_help_lists_every_option_and_default(capsys):
     from hepn_jax.cli import main
     for argv in (["--help"], ["train", "--help"], ["sweep", "--help"], ["resume", "--help"]):

@@ -26,7 +26,7 @@ from hepn_jax.envs import TASKS
 from hepn_jax.errors import fail
 from hepn_jax.nets import METHODS
 
-LR_SCHEDULES = ("constant", "linear")
+LR_SCHEDULES = ("constant", "linear", "adaptive")
 CREDITS = ("agent", "team", "counterfactual")
 HIERARCHICAL = ("hepn", "hpn")          # methods with K clusters (K < N)
 CLUSTER_KEYS = ("num_clusters",)        # the net-config name(s) of K
@@ -58,7 +58,9 @@ class TrainConfig:
     num_epochs: int = 5
     num_minibatches: int = 4
     total_steps: int = 64_000         # env steps (one env step = N agent steps); quick default
-    lr_schedule: str = "constant"     # "constant" | "linear" (decay to 0 at num_updates)
+    # "constant" | "linear" (decay to 0 at num_updates) | "adaptive": both rates scaled after each
+    # update by the KL it reached (train.ppo.adapt_lr_scale; needs target_kl > 0)
+    lr_schedule: str = "constant"
     # The policy's log-std cap falls linearly from the net's log_std_max to this at the last
     # update (None: the cap stays), so the final policy acts with little noise and its mean
     # action, which evaluation applies, is what it trained (docs/hepn.md, "Policy distribution")

@@ -124,6 +124,23 @@ def policy_loss(log_prob, old_log_prob, adv, clip_eps):
     return -jnp.mean(surr), clipped
 
 
+# the KL-adaptive learning rate (TrainConfig.lr_schedule="adaptive"): its factor per update and
+# the bounds of the multiplier it keeps
+ADAPT_FACTOR = 1.5
+ADAPT_BOUNDS = (0.01, 10.0)
+
+
+def adapt_lr_scale(scale, kl, target_kl):
+    """The learning-rate multiplier after an update whose policy reached approximate KL ``kl``
+    from its rollout policy: divided by 1.5 when ``kl > 2 target_kl``, multiplied by 1.5 when
+    ``kl < target_kl / 2``, and kept within ``ADAPT_BOUNDS`` (the adaptive schedule of
+    continuous-control PPO, as in rsl_rl, applied once per update so the KL early stop's
+    skipped minibatches do not count again)."""
+    factor = jnp.where(kl > 2.0 * target_kl, 1.0 / ADAPT_FACTOR,
+                       jnp.where(kl < 0.5 * target_kl, ADAPT_FACTOR, 1.0))
+    return jnp.clip(scale * factor, *ADAPT_BOUNDS)
+
+
 def approx_kl(log_prob, old_log_prob):
     """The k3 estimate of KL(old || new), mean of (r - 1) - log r with r the probability ratio."""
     log_ratio = log_prob - old_log_prob

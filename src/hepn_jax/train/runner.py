@@ -158,6 +158,10 @@ class Runner:
         self.members = [(int(s), h.validate()) for s, h in members]
         if not self.members:
             raise ConfigError("invalid config: members=[]; allowed: at least one (seed, hparams)")
+        if self.config.lr_schedule == "adaptive" and any(h.target_kl <= 0 for _, h in self.members):
+            raise ConfigError("invalid config: target_kl=0 with lr_schedule='adaptive'; allowed: "
+                              "target_kl > 0 (the KL the adaptive schedule steers to), or another "
+                              "lr_schedule")
         self.run_dir = run_dir
         self.progress = progress
         os.makedirs(run_dir, exist_ok=True)

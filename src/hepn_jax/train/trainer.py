@@ -49,6 +49,7 @@ class RunnerState:
     ep_return: jax.Array       # (B,) return of the running episode
     last_return: jax.Array     # (B,) return of the last finished episode
     has_return: jax.Array      # (B,) 1 once an episode finished
+    lr_scale: jax.Array        # the learning rates' multiplier of lr_schedule="adaptive" (else 1)
 
 
 @struct.dataclass
@@ -127,7 +128,8 @@ class Trainer:
         return RunnerState(actor_params=actor_params, critic_params=critic_params,
                            actor_opt=opt.init(actor_params), critic_opt=opt.init(critic_params),
                            value_norm=ppo.value_norm_init(), env_state=env_state, key=k_run,
-                           update=jnp.zeros((), jnp.int32), ep_return=z, last_return=z, has_return=z)
+                           update=jnp.zeros((), jnp.int32), ep_return=z, last_return=z, has_return=z,
+                           lr_scale=jnp.ones((), jnp.float32))
 
     # --- rollout -------------------------------------------------------------------------------
     def _critic_b(self, params, obs):
@@ -206,11 +208,13 @@ class Trainer:
         return actor_loss + critic_loss, metrics
 
     # --- one update ----------------------------------------------------------------------------
-    def _lr_fraction(self, update):
-        """The learning-rate multiplier of ``lr_schedule`` at ``update`` (updates done)."""
+    def _lr_fraction(self, state: RunnerState):
+        """The learning-rate multiplier of ``lr_schedule`` in ``state`` (after its updates)."""
         if self.config.lr_schedule == "constant":
             return jnp.float32(1.0)
-        return 1.0 - update.astype(jnp.float32) / self.config.num_updates
+        if self.config.lr_schedule == "adaptive":
+            return state.lr_scale
+        return 1.0 - state.update.astype(jnp.float32) / self.config.num_updates
 
     def _log_std_cap(self, update):
         """The log-std's upper bound during update ``update`` (0-based): the net's
@@ -236,7 +240,7 @@ class Trainer:
         grads, metrics = jax.grad(self._loss, has_aux=True)(
             (state.actor_params, state.critic_params), mb, group, hp)
         stopped = stopped | ((hp["target_kl"] > 0) & (metrics["approx_kl"] > 1.5 * hp["target_kl"]))
-        frac = self._lr_fraction(state.update)
+        frac = self._lr_fraction(state)
         actor_opt = self._optimiser(frac * hp["lr"], hp["max_grad_norm"])
         critic_opt = self._optimiser(frac * hp["critic_lr"], hp["max_grad_norm"])
         u_actor, actor_state = actor_opt.update(grads[0], state.actor_opt)
@@ -320,6 +324,9 @@ class Trainer:
         (state, _), sgd_metrics = jax.lax.scan(epoch, (state, jnp.zeros((), bool)),
                                                jax.random.split(k_perm, c.num_epochs))
         state = state.replace(update=state.update + 1)
+        if c.lr_schedule == "adaptive":      # by the largest KL a minibatch saw before its step
+            state = state.replace(lr_scale=ppo.adapt_lr_scale(
+                state.lr_scale, jnp.max(sgd_metrics["approx_kl"]), hp["target_kl"]))
         # --- diagnostics
         finished = jnp.sum(state.has_return)
         mean_std = ppo.value_norm_stats(vn)
@@ -335,6 +342,7 @@ class Trainer:
             "return_mean": jnp.mean(ret),
             "value_norm_mean": mean_std[0], "value_norm_std": mean_std[1],
             "log_std": jnp.asarray(state.actor_params["log_std"], jnp.float32),
+            "lr_scale": state.lr_scale,
             "param_norm": jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in
                                        jax.tree.leaves((state.actor_params, state.critic_params)))),
             **jax.tree.map(jnp.mean, sgd_metrics),
