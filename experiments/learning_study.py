@@ -245,7 +245,11 @@ SENSE_CURRICULA = {"curriculum-sense": (SENSE, 160_000)}     # stopped by hand a
 POPULATIONS = {"population4": (4, 40_000)}
 # selection on the target itself: the members ranked by captures (ties by return) on 64 task
 # starts, where 32 leave one score a standard error of ~8 points; the pick scored on 64 others
-SELECTIONS_BY = {"population4-captures": (4, 40_000, {"fitness": "captures", "episodes": 64})}
+SELECTIONS_BY = {"population4-captures": (4, 40_000, {"fitness": "captures", "episodes": 64}),
+                 # and only the worse half copy the better half (PBT's truncation selection):
+                 # with every member a copy of one, seed 4's members all stayed at 5-16%
+                 "population4-truncation": (4, 40_000, {"fitness": "captures", "episodes": 64,
+                                                        "truncation": True})}
 # the control: the same members without the exploit step (the final pick still the best member)
 CONTROLS = {"population4-noselect": (4, 40_000)}
 
@@ -338,25 +342,43 @@ def curriculum(method, speeds, steps, seed=0, name="curriculum", env=None, task_
     os.remove(path + ".partial")
 
 
-def exploit(members, best):
-    """The exploit step of population-based training: every member (the leading axis of each
-    leaf of ``members``) becomes a copy of member ``best``."""
+def exploit(members, source):
+    """The exploit step of population-based training: member j (the leading axis of each leaf
+    of ``members``) becomes a copy of member ``source[j]``; an int ``source``: every member
+    becomes a copy of that one."""
     import jax
-    import jax.numpy as jnp
-    return jax.tree.map(lambda x: jnp.repeat(x[best:best + 1], x.shape[0], axis=0), members)
+    import numpy as np
+    size = jax.tree.leaves(members)[0].shape[0]
+    src = np.broadcast_to(np.asarray(source), (size,))
+    return jax.tree.map(lambda x: x[src], members)
 
 
-def fittest(evals, fitness="return"):
-    """The index of the best of the members' evaluation dicts: the highest ``eval_return``, or
-    with ``fitness="captures"`` the most ``eval_terminated`` and among those the highest return."""
+def ranking(evals, fitness="return"):
+    """The members' indices from best to worst by their evaluation dicts: the highest
+    ``eval_return``, or with ``fitness="captures"`` the most ``eval_terminated`` and among those
+    the highest return."""
     import numpy as np
     returns = [ev["eval_return"] for ev in evals]
     caught = [ev["eval_terminated"] if fitness == "captures" else 0.0 for ev in evals]
-    return int(np.lexsort((returns, caught))[-1])
+    return [int(j) for j in np.lexsort((returns, caught))[::-1]]
+
+
+def fittest(evals, fitness="return"):
+    """The index of the best member (:func:`ranking`)."""
+    return ranking(evals, fitness)[0]
+
+
+def truncation_sources(order):
+    """PBT's truncation selection from a ranking (best first): the k-th worst member copies the
+    k-th best, for the worse half; the better half continue as they are."""
+    src = list(range(len(order)))
+    for k in range(len(order) // 2):
+        src[order[-1 - k]] = order[k]
+    return src
 
 
 def population(method, speeds, steps, size, seed=0, name="population", select=True,
-               fitness="return", episodes=32):
+               fitness="return", episodes=32, truncation=False):
     """The evader-speed curriculum for a population of ``size`` members trained side by side
     (one vmapped program per stage, ``steps`` env steps per member and stage, so the population
     spends what one run of ``size * steps`` per stage does). After every stage each member's
@@ -366,7 +388,9 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
     fitness). The final pick is scored again on 32 other starts. ``select=False``: the same
     members without the exploit step (the control; the final pick is still the best member).
     ``fitness="captures"``: members ranked by captures, ties by return; ``episodes``: the task
-    starts of each selection and of the final score. Rows -> current-ladder/."""
+    starts of each selection and of the final score; ``truncation``: only the worse half copy
+    the better half (:func:`truncation_sources`), so two lines survive each selection.
+    Rows -> current-ladder/."""
     import jax
     from hepn_jax.train.config import HParams, TrainConfig
     from hepn_jax.train.outcome import write_outcome
@@ -393,10 +417,11 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
                              [(seed, hp)] * size, tmp, progress=False)
             at_task.state = at_task.state.replace(actor_params=runner.state.actor_params)
             task_evals = at_task.evaluate(write=False)
-        best = fittest(task_evals, fitness)
+        order = ranking(task_evals, fitness)
+        best = order[0]
         learnt = {k: getattr(runner.state, k) for k in carried}
         if select:                    # the exploit step; the control keeps every member its own
-            learnt = exploit(learnt, best)
+            learnt = exploit(learnt, truncation_sources(order) if truncation else best)
         with open(os.path.join(folder, "outcome.json")) as f:
             out = json.load(f)
         rows.append({"stage": i, "evader_speed": speed, "env_steps": steps * size * (i + 1),
@@ -404,7 +429,7 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
                      "captures_at_task_speed": [ev["eval_terminated"] for ev in task_evals],
                      "return_at_task_speed": [ev["eval_return"] for ev in task_evals],
                      "chase_captures": out["references"]["scripted"]["eval_terminated"],
-                     "best": best})
+                     "best": best, "ranking": order})
         jax.clear_caches()
         with open(path + ".partial", "w") as f:
             json.dump(rows, f, indent=2)
@@ -731,9 +756,13 @@ def _population_table():
                   f"member and stage (`learning_study.population`, `{name}`)", "",
                   f"The fine evader-speed curriculum ({', '.join(f'{v:g}' for v in FINE)}) for "
                   f"{size} MLP members side by side; after each stage "
-                  + (f"every member continues from the one whose mean actions {best} on the "
-                     f"task (speed 2, the same {episodes} starts)" if kw.get("select", True) else
-                     "every member continues on its own (the control: no exploit step)")
+                  + ("every member continues on its own (the control: no exploit step)"
+                     if not kw.get("select", True) else
+                     f"the k-th worst member continues from the k-th best, for the worse half, "
+                     f"ranked by how their mean actions {best} on the task (speed 2, the same "
+                     f"{episodes} starts)" if kw.get("truncation") else
+                     f"every member continues from the one whose mean actions {best} on the "
+                     f"task (speed 2, the same {episodes} starts)")
                   + f". Captures on the task of each member after each stage (in bold the one "
                   f"that {best} there); the last row scores the final pick on {episodes} other "
                   "starts.", "",

@@ -7,7 +7,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 
-from learning_study import exploit, fittest  # noqa: E402
+from learning_study import exploit, fittest, ranking, truncation_sources  # noqa: E402
 
 
 def test_the_exploit_step_copies_the_best_member_into_every_member():
@@ -32,3 +32,15 @@ def test_the_fittest_member_by_return_or_by_captures_then_return():
     assert fittest(evals) == 1                       # the highest return
     assert fittest(evals, "captures") == 3           # the most captures; of those, more return
     assert fittest(evals[:3], "captures") == 2
+
+
+def test_truncation_selection_copies_the_better_half_over_the_worse_half():
+    evals = [{"eval_return": r, "eval_terminated": c}
+             for r, c in ((-90.0, 0.3), (-80.0, 0.1), (-95.0, 0.5), (-85.0, 0.2))]
+    order = ranking(evals, "captures")
+    assert order == [2, 0, 3, 1]
+    src = truncation_sources(order)
+    assert src == [0, 2, 2, 0]                       # the worst (1) copies the best (2), 3 copies 0
+    members = {"w": np.arange(4.0)[:, None] * np.ones((4, 3))}
+    np.testing.assert_array_equal(np.asarray(exploit(members, src)["w"][:, 0]), [0, 2, 2, 0])
+    assert truncation_sources([1, 0, 2]) == [0, 1, 1]          # an odd middle member continues
