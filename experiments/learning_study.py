@@ -750,22 +750,21 @@ def _population_table():
         if not runs:
             continue
         episodes = kw.get("episodes", 32)
-        best = ("capture most (ties: return most)" if kw.get("fitness") == "captures"
-                else "return most")
+        best = ("the most captures, ties broken by return" if kw.get("fitness") == "captures"
+                else "the highest return")
         lines += [f"### Population curriculum: {size} members, {steps // 1000}k env steps per "
                   f"member and stage (`learning_study.population`, `{name}`)", "",
                   f"The fine evader-speed curriculum ({', '.join(f'{v:g}' for v in FINE)}) for "
                   f"{size} MLP members side by side; after each stage "
                   + ("every member continues on its own (the control: no exploit step)"
                      if not kw.get("select", True) else
-                     f"the k-th worst member continues from the k-th best, for the worse half, "
-                     f"ranked by how their mean actions {best} on the task (speed 2, the same "
-                     f"{episodes} starts)" if kw.get("truncation") else
-                     f"every member continues from the one whose mean actions {best} on the "
-                     f"task (speed 2, the same {episodes} starts)")
-                  + f". Captures on the task of each member after each stage (in bold the one "
-                  f"that {best} there); the last row scores the final pick on {episodes} other "
-                  "starts.", "",
+                     "the k-th worst member continues from the k-th best, for the worse half"
+                     if kw.get("truncation") else
+                     "every member continues from the best")
+                  + f". The members are ranked by their mean actions on the task (speed 2, the "
+                  f"same {episodes} starts): {best}. Captures on the task of each member after "
+                  f"each stage (in bold the best); the last row scores the final pick on "
+                  f"{episodes} other starts.", "",
                   "| stage's evader speed | env steps so far (all members) | "
                   + " | ".join(f"seed {s}" for s in runs) + " |",
                   "|---|---|" + "---|" * len(runs)]
