@@ -363,11 +363,6 @@ def ranking(evals, fitness="return"):
     return [int(j) for j in np.lexsort((returns, caught))[::-1]]
 
 
-def fittest(evals, fitness="return"):
-    """The index of the best member (:func:`ranking`)."""
-    return ranking(evals, fitness)[0]
-
-
 def truncation_sources(order):
     """PBT's truncation selection from a ranking (best first): the k-th worst member copies the
     k-th best, for the worse half; the better half continue as they are."""
@@ -382,10 +377,10 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
     """The evader-speed curriculum for a population of ``size`` members trained side by side
     (one vmapped program per stage, ``steps`` env steps per member and stage, so the population
     spends what one run of ``size * steps`` per stage does). After every stage each member's
-    mean actions are evaluated on the task (speed 2) on the same 32 starts, and every member
+    mean actions are evaluated on the task (speed 2) on the same ``episodes`` starts, and every member
     continues from the networks, optimiser and value normaliser of the one with the highest
     return there (the exploit step of population-based training, with the task's return as the
-    fitness). The final pick is scored again on 32 other starts. ``select=False``: the same
+    fitness). The final pick is scored again on as many other starts. ``select=False``: the same
     members without the exploit step (the control; the final pick is still the best member).
     ``fitness="captures"``: members ranked by captures, ties by return; ``episodes``: the task
     starts of each selection and of the final score; ``truncation``: only the worse half copy
@@ -433,7 +428,7 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
         jax.clear_caches()
         with open(path + ".partial", "w") as f:
             json.dump(rows, f, indent=2)
-    with tempfile.TemporaryDirectory() as tmp:         # the pick on 32 other starts
+    with tempfile.TemporaryDirectory() as tmp:         # the pick on other starts
         final = Runner(dataclasses.replace(config, env={}, eval_envs=episodes),
                        [(seed + 100, hp)], tmp, progress=False)
         final.state = final.state.replace(actor_params=jax.tree.map(

@@ -7,7 +7,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 
-from learning_study import exploit, fittest, ranking, truncation_sources  # noqa: E402
+from learning_study import exploit, ranking, truncation_sources  # noqa: E402
 
 
 def test_the_exploit_step_copies_the_best_member_into_every_member():
@@ -29,9 +29,9 @@ def test_the_fittest_member_by_return_or_by_captures_then_return():
              {"eval_return": -80.0, "eval_terminated": 0.125},
              {"eval_return": -95.0, "eval_terminated": 0.5},
              {"eval_return": -85.0, "eval_terminated": 0.5}]
-    assert fittest(evals) == 1                       # the highest return
-    assert fittest(evals, "captures") == 3           # the most captures; of those, more return
-    assert fittest(evals[:3], "captures") == 2
+    assert ranking(evals)[0] == 1                       # the highest return
+    assert ranking(evals, "captures")[0] == 3           # the most captures; of those, more return
+    assert ranking(evals[:3], "captures")[0] == 2
 
 
 def test_truncation_selection_copies_the_better_half_over_the_worse_half():
