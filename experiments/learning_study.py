@@ -249,6 +249,9 @@ SELECTIONS_BY = {"population4-captures": (4, 40_000, {"fitness": "captures", "ep
                  # and only the worse half copy the better half (PBT's truncation selection):
                  # with every member a copy of one, seed 4's members all stayed at 5-16%
                  "population4-truncation": (4, 40_000, {"fitness": "captures", "episodes": 64,
+                                                        "truncation": True}),
+                 # twice the members on half the env steps each (the same 1.92M in all)
+                 "population8-truncation": (8, 20_000, {"fitness": "captures", "episodes": 64,
                                                         "truncation": True})}
 # the control: the same members without the exploit step (the final pick still the best member)
 CONTROLS = {"population4-noselect": (4, 40_000)}

@@ -32,6 +32,7 @@ STATIC = {"evader_speed": 0.01}
 RING = {"ring_start": 1.0}
 OLD, OLD_HP = {"net": {"mean_bound": "none"}}, {"target_kl": 0.0}   # the defaults of 2026-12-21
 TEAM, CF = {"credit": "team"}, {"credit": "counterfactual"}
+SET = {"critic": {"inputs": "agents"}}
 # (name, env steps, Pursuit fields, TrainConfig fields, HParams fields)
 RUNGS = [
     ("static-own", 48_000, STATIC, OLD, OLD_HP),
@@ -49,6 +50,11 @@ RUNGS = [
     ("ring-own-now", 192_000, RING, {}, {}),
     ("ring-team-now", 192_000, RING, TEAM, {}),
     ("ring-counterfactual", 192_000, RING, CF, {}),
+    # the critic as Deep Sets over the agents' own observations
+    ("static-team-set", 48_000, STATIC, {**TEAM, **SET}, {}),
+    ("static-own-set", 48_000, STATIC, SET, {}),
+    ("ring-team-set", 192_000, RING, {**TEAM, **SET}, {}),
+    ("ring-own-set", 192_000, RING, SET, {}),
 ]
 
 

@@ -421,6 +421,27 @@ def test_critic_one_value_per_env():
         assert float(jnp.abs(v[0] - v[1])) > 0           # the value depends on the state
 
 
+@pytest.mark.parametrize("per_agent", (False, True))
+def test_set_critic_is_permutation_invariant(per_agent):
+    """``inputs="agents"``: relabelling the agents leaves V(s) unchanged and permutes V_i(s),
+    and the value still depends on the observations."""
+    critic = nets.make_critic(inputs="agents", per_agent=per_agent)
+    obs = jax.tree.map(lambda v: v[0], random_and_zero_envs(2))
+    perm = jnp.asarray(np.random.default_rng(0).permutation(obs.flat.shape[0]))
+    shuffled = obs.replace(flat_vec=obs.flat_vec[perm], flat_scalar=obs.flat_scalar[perm])
+    other = obs.replace(flat_vec=obs.flat_vec * 2.0)
+
+    def values(key):
+        params = critic.init(key, obs)
+        return critic.apply(params, obs), critic.apply(params, shuffled), critic.apply(params, other)
+
+    v, v_perm, v_other = fast_jit(values)(jax.random.PRNGKey(1))
+    want = v[perm] if per_agent else v
+    assert v.shape == ((obs.flat.shape[0],) if per_agent else ())
+    np.testing.assert_allclose(np.asarray(v_perm), np.asarray(want), rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(v_other - v))) > 1e-4
+
+
 @pytest.mark.parametrize("method", ("mlp", "graphsage", "gcs"))
 def test_gradients_finite_on_zero_inputs(method):
     """d(log-prob + extra loss)/d params is finite on random and all-zero inputs (the baselines'

@@ -189,15 +189,18 @@ _CRITIC = {"hidden": (64, _int(1)), "layers": (2, _int(1)),
            "activation": ("relu", _choice(*_ACTIVATIONS)),
            "obs_scale": (1.0, _number(1e-12)), "obs_transform": (OBS_TRANSFORM, _choice(*OBS_TRANSFORMS)),
            "per_agent": (False, _choice(True, False)),
-           "noise_gain": (False, _choice(True, False))}
+           "noise_gain": (False, _choice(True, False)),
+           "inputs": ("state", _choice("state", "agents"))}
 
 
 def make_critic(**config):
     """The centralised MAPPO critic (nets.critic.Critic): fields hidden=64, layers=2, activation,
     obs_scale=1.0 (multiplies the state's vectors), obs_transform="log" | "linear" (then maps
     them, nets.api.scale_obs), per_agent=False (one
-    value per agent from the state and its own observation), noise_gain=False (also the
-    per-agent noise gains of counterfactual credit, nets.critic.NoiseGainNet)."""
+    value per agent from the state and its own observation), inputs="state" | "agents" (an MLP
+    over the global state, or Deep Sets over the agents' own observations,
+    nets.critic.CriticNet), noise_gain=False (also the per-agent noise gains of counterfactual
+    credit, nets.critic.NoiseGainNet)."""
     from hepn_jax.nets.critic import Critic, CriticNet, NoiseGainNet
     for key, value in config.items():
         if key not in _CRITIC:

@@ -30,14 +30,20 @@ from hepn_jax.nets.api import scale_obs
 from hepn_jax.nets.mlp import MLPCore
 
 
+CRITIC_INPUTS = ("state", "agents")
+
+
 class CriticNet(nn.Module):
     hidden: int = 64
     layers: int = 2
     activation: str = "relu"
     per_agent: bool = False               # one value per agent from (state, own observation)
+    inputs: str = "state"                 # "state" | "agents" (a set of the agents' observations)
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
+        if self.inputs == "agents":
+            return self._over_agents(obs)
         inputs = obs.state
         if self.per_agent:
             flat = obs.flat
@@ -45,6 +51,21 @@ class CriticNet(nn.Module):
             inputs = jnp.concatenate([state, flat], axis=-1)
         v = MLPCore(out=1, hidden=self.hidden, layers=self.layers, activation=self.activation,
                     out_gain=1.0, name="mlp")(inputs)
+        return v[..., 0]
+
+    def _over_agents(self, obs: Obs) -> jax.Array:
+        """Deep Sets over the agents (Zaheer et al. 2017): every agent's flat observation o_i is
+        embedded by one shared MLP phi, the embeddings are averaged, and rho reads the mean
+        (and, with ``per_agent``, agent i's own embedding beside it):
+        ``V(s) = rho(mean_j phi(o_j))``, ``V_i(s) = rho(mean_j phi(o_j), phi(o_i))``. The value
+        is then the same for every ordering of the agents, which a state MLP must learn."""
+        phi = MLPCore(out=self.hidden, hidden=self.hidden, layers=1, activation=self.activation,
+                      out_gain=1.0, name="phi")(obs.flat)                    # (N, hidden)
+        pooled = jnp.mean(phi, axis=-2)
+        if self.per_agent:
+            pooled = jnp.concatenate([jnp.broadcast_to(pooled, phi.shape), phi], axis=-1)
+        v = MLPCore(out=1, hidden=self.hidden, layers=self.layers, activation=self.activation,
+                    out_gain=1.0, name="rho")(pooled)
         return v[..., 0]
 
 
