@@ -252,7 +252,11 @@ SELECTIONS_BY = {"population4-captures": (4, 40_000, {"fitness": "captures", "ep
                                                         "truncation": True}),
                  # twice the members on half the env steps each (the same 1.92M in all)
                  "population8-truncation": (8, 20_000, {"fitness": "captures", "episodes": 64,
-                                                        "truncation": True})}
+                                                        "truncation": True}),
+                 # the critic as Deep Sets over the agents' observations (the Pursuit rungs)
+                 "population4-truncation-set": (4, 40_000, {"fitness": "captures", "episodes": 64,
+                                                            "truncation": True,
+                                                            "critic": {"inputs": "agents"}})}
 # the control: the same members without the exploit step (the final pick still the best member)
 CONTROLS = {"population4-noselect": (4, 40_000)}
 
@@ -376,7 +380,7 @@ def truncation_sources(order):
 
 
 def population(method, speeds, steps, size, seed=0, name="population", select=True,
-               fitness="return", episodes=32, truncation=False):
+               fitness="return", episodes=32, truncation=False, critic=None):
     """The evader-speed curriculum for a population of ``size`` members trained side by side
     (one vmapped program per stage, ``steps`` env steps per member and stage, so the population
     spends what one run of ``size * steps`` per stage does). After every stage each member's
@@ -387,8 +391,8 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
     members without the exploit step (the control; the final pick is still the best member).
     ``fitness="captures"``: members ranked by captures, ties by return; ``episodes``: the task
     starts of each selection and of the final score; ``truncation``: only the worse half copy
-    the better half (:func:`truncation_sources`), so two lines survive each selection.
-    Rows -> current-ladder/."""
+    the better half (:func:`truncation_sources`), so two lines survive each selection;
+    ``critic``: the critic's fields (``TrainConfig.critic``). Rows -> current-ladder/."""
     import jax
     from hepn_jax.train.config import HParams, TrainConfig
     from hepn_jax.train.outcome import write_outcome
@@ -403,7 +407,7 @@ def population(method, speeds, steps, size, seed=0, name="population", select=Tr
         folder = os.path.join(OUT, "current-ladder", f"{name}-{method}-s{seed}-stage{i}")
         config = TrainConfig(task="pursuit", method=method, num_agents=10, total_steps=steps,
                              eval_envs=32, checkpoint_every=10_000, net=_net(method),
-                             env={"evader_speed": speed})
+                             env={"evader_speed": speed}, critic=critic or {})
         runner = Runner(config, [(s, hp) for s in seeds], folder, progress=False)
         if learnt is not None:
             runner.state = runner.state.replace(**learnt)
@@ -753,7 +757,9 @@ def _population_table():
         lines += [f"### Population curriculum: {size} members, {steps // 1000}k env steps per "
                   f"member and stage (`learning_study.population`, `{name}`)", "",
                   f"The fine evader-speed curriculum ({', '.join(f'{v:g}' for v in FINE)}) for "
-                  f"{size} MLP members side by side; after each stage "
+                  f"{size} MLP members side by side"
+                  + (f" (critic fields `{kw['critic']}`)" if kw.get("critic") else "")
+                  + "; after each stage "
                   + ("every member continues on its own (the control: no exploit step)"
                      if not kw.get("select", True) else
                      "the k-th worst member continues from the k-th best, for the worse half"
