@@ -53,7 +53,8 @@ checkpoint (every 400 updates), so an interrupted stage goes on where it stopped
   every other stage keep 1 and no term, ``COLLECTION_FORMAT``); ``collision``: the seed-0
   ``COLLISION_PROBES`` of those Collection defaults, which chose the collision margin;
   ``margin``: the defaults with it (0.5, the default since), ``margin-budget`` the same at
-  ``PAPER_STEPS``.
+  ``PAPER_STEPS``, ``margin-set`` ``margin`` with the critic over the set of agents
+  (``SET_CRITIC``).
 """
 from __future__ import annotations
 
@@ -79,7 +80,8 @@ def _net(method):
 # the file format of the Collection defaults each stage trained under: 6 (since 2026-12-24: a
 # collision penalty of 30, the radial pair term) and 7 (a collision margin of 0.5); every other
 # stage keeps format 5's (train.config.LEGACY_TASK_DEFAULTS)
-COLLECTION_FORMAT = {"collision": 6, "defaults": 6, "margin": 7, "margin-budget": 7}
+COLLECTION_FORMAT = {"collision": 6, "defaults": 6, "margin": 7, "margin-budget": 7,
+                     "margin-set": 7}
 
 
 def run_one(stage, task, method, seed, steps, hparams=None, tag="", **overrides):
@@ -461,7 +463,8 @@ def tune(methods, lrs, steps):
 PAPER_STAGES = ("budget", "budget-kl", "bound")      # stages at the paper's budgets
 # the stages that train methods x tasks x seeds through :func:`compare`
 COMPARE_STAGES = ("compare", "teacher", "teacher-budget", "teacher-bound", "teacher-pairs",
-                  "pairs", "teacher-obsring", "defaults", "margin", "margin-budget") + PAPER_STAGES
+                  "pairs", "teacher-obsring", "defaults", "margin", "margin-budget",
+                  "margin-set") + PAPER_STAGES
 # TrainConfig and HParams overrides that keep each stage's runs what they were when the defaults
 # moved on: the mean bound became the default on 2026-12-23, the KL early stop on 2026-12-22
 BOUND, UNBOUNDED = {"net": {"mean_bound": "tanh"}}, {"net": {"mean_bound": "none"}}
@@ -470,6 +473,7 @@ PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the radial pa
 # from COLLISION_PROBES: the clearance whose mean actions mined the most over the last 5
 # evaluations among those colliding no more than the controller)
 MARGIN = {"env": {"collision_margin": 0.5}}
+SET_CRITIC = {"inputs": "agents"}      # nets.critic.CriticNet: Deep Sets over the agents
 STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS, "pairs": PAIRS,
                    "teacher-obsring": {**BOUND, "env": RING_OBS},
                    "budget-kl": UNBOUNDED,
@@ -580,10 +584,11 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                 if stage == "defaults":   # today's defaults, the budget of the stages above
                     run_one(stage, task, method, seed, steps or TEACHER_STEPS)
                     continue
-                if stage in ("margin", "margin-budget"):   # Collection's clearance explicit
+                if stage in ("margin", "margin-budget", "margin-set"):   # Collection's clearance
                     budget = PAPER_STEPS[task] if stage == "margin-budget" else TEACHER_STEPS
                     run_one(stage, task, method, seed, steps or budget,
-                            **(MARGIN if task == "collection" else {}))
+                            **(MARGIN if task == "collection" else {}),
+                            **({"critic": SET_CRITIC} if stage == "margin-set" else {}))
                     continue
                 if stage.startswith("teacher"):
                     budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
@@ -632,6 +637,8 @@ STAGES = {   # folder -> heading; "previous-*" hold the runs of the previous def
               "contact, `collision_margin=0.5`; seeds from 1, counted in the table), 320k env "
               "steps",
     "margin-budget": "the same at the paper's budget (seeds from 1, counted in the table)",
+    "margin-set": "the same as `margin` with the critic over the set of agents "
+                  "(`critic={\"inputs\": \"agents\"}`; seeds from 1, counted in the table)",
     "bound": "the defaults (the mean bounded radially, `mean_bound=\"tanh\"`; Collection before "
              "its collision penalty of 30 and pair term), the paper's budgets",
     "teacher-bound": "the defaults with the imitation of the task's observation-only reference "
