@@ -30,9 +30,6 @@ from hepn_jax.nets.api import scale_obs
 from hepn_jax.nets.mlp import MLPCore
 
 
-CRITIC_INPUTS = ("state", "agents")
-
-
 class CriticNet(nn.Module):
     hidden: int = 64
     layers: int = 2
