@@ -244,6 +244,7 @@ SENSE = (2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 20.0, 20.0, 20.0)
 SENSE_CURRICULA = {"curriculum-sense": (SENSE, 160_000)}     # stopped by hand after 4 stages
 # the fine curriculum for a population (:func:`population`): name -> (members, env steps per
 # member and stage); the population spends what one run of the fine curriculum does
+SET_CRITIC = {"inputs": "agents"}      # nets.critic.CriticNet: Deep Sets over the agents
 POPULATIONS = {"population4": (4, 40_000)}
 # selection on the target itself: the members ranked by captures (ties by return) on 64 task
 # starts, where 32 leave one score a standard error of ~8 points; the pick scored on 64 others
@@ -258,7 +259,7 @@ SELECTIONS_BY = {"population4-captures": (4, 40_000, {"fitness": "captures", "ep
                  # the critic as Deep Sets over the agents' observations (the Pursuit rungs)
                  "population4-truncation-set": (4, 40_000, {"fitness": "captures", "episodes": 64,
                                                             "truncation": True,
-                                                            "critic": {"inputs": "agents"}})}
+                                                            "critic": SET_CRITIC})}
 # the control: the same members without the exploit step (the final pick still the best member)
 CONTROLS = {"population4-noselect": (4, 40_000)}
 
@@ -473,12 +474,11 @@ PAIRS = {"net": {"mean_bound": "tanh", "pair_term": "radial"}}   # the radial pa
 # from COLLISION_PROBES: the clearance whose mean actions mined the most over the last 5
 # evaluations among those colliding no more than the controller)
 MARGIN = {"env": {"collision_margin": 0.5}}
-SET_CRITIC = {"inputs": "agents"}      # nets.critic.CriticNet: Deep Sets over the agents
 STAGE_OVERRIDES = {"bound": BOUND, "teacher-bound": BOUND, "teacher-pairs": PAIRS, "pairs": PAIRS,
                    "teacher-obsring": {**BOUND, "env": RING_OBS},
                    "budget-kl": UNBOUNDED,
                    "teacher": UNBOUNDED, "teacher-budget": UNBOUNDED, "compare": UNBOUNDED,
-                   "budget": UNBOUNDED}
+                   "budget": UNBOUNDED, "margin-set": {"critic": SET_CRITIC}}
 STAGE_HPARAMS = {"compare": {"target_kl": 0.0}, "budget": {"target_kl": 0.0}}
 # ``teacher``: PPO with the imitation term (train.imitation) of each task's reference controller
 # that reads only the agents' observations; teacher_coef 1 was chosen on seed 0 (against 10),
@@ -588,7 +588,7 @@ def compare(methods, tasks, seeds, steps, stage="compare", first_seed=0):
                     budget = PAPER_STEPS[task] if stage == "margin-budget" else TEACHER_STEPS
                     run_one(stage, task, method, seed, steps or budget,
                             **(MARGIN if task == "collection" else {}),
-                            **({"critic": SET_CRITIC} if stage == "margin-set" else {}))
+                            **STAGE_OVERRIDES.get(stage, {}))
                     continue
                 if stage.startswith("teacher"):
                     budget = PAPER_STEPS[task] if stage == "teacher-budget" else TEACHER_STEPS
